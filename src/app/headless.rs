@@ -1,0 +1,1 @@
+//! Drives the same wizard from the CLI (`emcal run --headless`) with simulated or real devices.

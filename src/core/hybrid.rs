@@ -1,0 +1,253 @@
+//! Calibration pairs in the transmitter frame (METHOD.md "Frames and the
+//! hybrid"): for every valid magnetic sample, the optical truth of the same
+//! receiver at the same instant,
+//! `receiver_in_transmitter_true = (generator_marker_in_camera * transmitter_in_generator_marker)^-1
+//!     * stylus_marker_in_camera * receiver_in_stylus_marker`,
+//! with the optical poses interpolated at the magnetic time mapped onto the
+//! optical clock. Samples whose optical neighbours are missing or too far
+//! apart in time are dropped, never interpolated across.
+
+use crate::core::pose::{Pose, interpolate};
+use crate::core::sample::{Recording, Stream, Tool};
+use crate::core::temporal::ClockCorrection;
+
+/// The two fixed transforms of the rig, calibrated beforehand.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Setup {
+    /// `T_om_mt`: the EM transmitter frame in the generator's optical marker frame.
+    pub transmitter_in_generator_marker: Pose,
+    /// `T_om'_mr`: the EM receiver frame in the rod's optical marker frame.
+    pub receiver_in_stylus_marker: Pose,
+}
+
+/// One calibration datum, both poses of the receiver in the transmitter frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pair {
+    /// Magnetic host timestamp (s).
+    pub t_s: f64,
+    /// What the EM tracker reported (distorted).
+    pub measured: Pose,
+    /// What the optical tracker says it was (truth).
+    pub truth: Pose,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct HybridOptions {
+    /// Largest time between the two optical samples that bracket a magnetic
+    /// sample; wider gaps are not interpolated across (s).
+    pub max_bracket_s: f64,
+}
+
+impl Default for HybridOptions {
+    fn default() -> Self {
+        Self { max_bracket_s: 0.1 }
+    }
+}
+
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct HybridPairs {
+    pub pairs: Vec<Pair>,
+    /// Magnetic samples that were valid but had no usable optical bracket.
+    pub dropped: usize,
+    /// Magnetic samples flagged invalid by the device.
+    pub invalid: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum HybridError {
+    #[error("the recording has no {0} samples")]
+    MissingTool(&'static str),
+    #[error("no magnetic sample has optical data on both sides within {0} s")]
+    NoPairs(f64),
+}
+
+/// A tool's readings sorted by time, ready for interpolation.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TimedStream {
+    pub t_s: Vec<f64>,
+    pub valid: Vec<bool>,
+    pub poses: Vec<Pose>,
+}
+
+impl TimedStream {
+    /// Sort a recorded stream by time (stable, so equal stamps keep order).
+    pub fn from_stream(s: &Stream) -> Self {
+        let mut idx: Vec<usize> = (0..s.len()).collect();
+        idx.sort_by(|&a, &b| s.t_s[a].total_cmp(&s.t_s[b]));
+        Self {
+            t_s: idx.iter().map(|&i| s.t_s[i]).collect(),
+            valid: idx.iter().map(|&i| s.valid[i]).collect(),
+            poses: idx.iter().map(|&i| s.poses[i]).collect(),
+        }
+    }
+
+    /// The pose at time `t_s`, interpolated between the two readings that
+    /// bracket it; None when either is invalid, they are more than
+    /// `max_bracket_s` apart, or `t_s` lies outside the stream.
+    pub fn at(&self, t_s: f64, max_bracket_s: f64) -> Option<Pose> {
+        let j = self.t_s.partition_point(|&t| t <= t_s);
+        if j == 0 || j >= self.t_s.len() {
+            // exactly on the last reading is still usable
+            let last = self.t_s.len().checked_sub(1)?;
+            return (j == self.t_s.len() && self.t_s[last] == t_s && self.valid[last])
+                .then(|| self.poses[last]);
+        }
+        let (a, b) = (j - 1, j);
+        let dt = self.t_s[b] - self.t_s[a];
+        if !self.valid[a] || !self.valid[b] || dt > max_bracket_s || dt <= 0.0 {
+            return None;
+        }
+        Some(interpolate(
+            &self.poses[a],
+            &self.poses[b],
+            (t_s - self.t_s[a]) / dt,
+        ))
+    }
+}
+
+/// The optical truth of the receiver in the transmitter frame from the two
+/// marker poses (METHOD.md, transmitter-frame form of eqs. 3-5).
+pub fn receiver_in_transmitter_from_optical(
+    setup: &Setup,
+    generator_marker_in_camera: &Pose,
+    stylus_marker_in_camera: &Pose,
+) -> Pose {
+    (generator_marker_in_camera * setup.transmitter_in_generator_marker).inverse()
+        * stylus_marker_in_camera
+        * setup.receiver_in_stylus_marker
+}
+
+/// The two optical streams of a recording, sorted, for repeated
+/// interpolation (e.g. while searching over latencies).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct OpticalStreams {
+    pub generator: TimedStream,
+    pub stylus: TimedStream,
+}
+
+impl OpticalStreams {
+    pub fn from_recording(recording: &Recording) -> Result<Self, HybridError> {
+        let generator = TimedStream::from_stream(&recording.stream(Tool::Generator));
+        let stylus = TimedStream::from_stream(&recording.stream(Tool::Stylus));
+        if generator.t_s.is_empty() {
+            return Err(HybridError::MissingTool("optical generator"));
+        }
+        if stylus.t_s.is_empty() {
+            return Err(HybridError::MissingTool("optical stylus"));
+        }
+        Ok(Self { generator, stylus })
+    }
+
+    /// Optical truth of the receiver (transmitter frame) at optical time `t_optical_s`.
+    pub fn receiver_in_transmitter_at(
+        &self,
+        setup: &Setup,
+        t_optical_s: f64,
+        max_bracket_s: f64,
+    ) -> Option<Pose> {
+        let g = self.generator.at(t_optical_s, max_bracket_s)?;
+        let s = self.stylus.at(t_optical_s, max_bracket_s)?;
+        Some(receiver_in_transmitter_from_optical(setup, &g, &s))
+    }
+}
+
+/// Build the calibration pairs of a recording.
+pub fn build_pairs(
+    recording: &Recording,
+    setup: &Setup,
+    clock: &ClockCorrection,
+    options: &HybridOptions,
+) -> Result<HybridPairs, HybridError> {
+    let optical = OpticalStreams::from_recording(recording)?;
+    let magnetic = TimedStream::from_stream(&recording.stream(Tool::Receiver));
+    if magnetic.t_s.is_empty() {
+        return Err(HybridError::MissingTool("magnetic receiver"));
+    }
+    let mut out = HybridPairs::default();
+    for i in 0..magnetic.t_s.len() {
+        if !magnetic.valid[i] {
+            out.invalid += 1;
+            continue;
+        }
+        let t_m = magnetic.t_s[i];
+        match optical.receiver_in_transmitter_at(
+            setup,
+            clock.magnetic_to_optical_s(t_m),
+            options.max_bracket_s,
+        ) {
+            Some(truth) => out.pairs.push(Pair {
+                t_s: t_m,
+                measured: magnetic.poses[i],
+                truth,
+            }),
+            None => out.dropped += 1,
+        }
+    }
+    if out.pairs.is_empty() {
+        return Err(HybridError::NoPairs(options.max_bracket_s));
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::pose::pose_from_parts;
+    use crate::core::sample::Sample;
+
+    fn sample(tool: Tool, t: f64, valid: bool, x: f64) -> Sample {
+        Sample {
+            device: tool.device(),
+            tool,
+            t_host_s: t,
+            valid,
+            tool_in_device: pose_from_parts([x, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]).unwrap(),
+            frame: None,
+        }
+    }
+
+    #[test]
+    fn pairs_interpolate_at_the_shifted_time_and_never_across_gaps() {
+        let id = Pose::identity();
+        let setup = Setup {
+            transmitter_in_generator_marker: id,
+            receiver_in_stylus_marker: id,
+        };
+        let mut samples = vec![];
+        // stylus moves x = 100 t (mm), sampled every 50 ms; reading at 0.30 s is invalid
+        for k in 0..10 {
+            let t = 0.05 * k as f64;
+            samples.push(sample(Tool::Stylus, t, k != 6, 100.0 * t));
+            samples.push(sample(Tool::Generator, t, true, 0.0));
+        }
+        // magnetic at 0.125 s (lag 25 ms -> optical 0.100), and 0.3 s (bracket invalid)
+        samples.push(sample(Tool::Receiver, 0.125, true, 0.0));
+        samples.push(sample(Tool::Receiver, 0.3 + 0.025, true, 0.0));
+        samples.push(sample(Tool::Receiver, 0.2, false, 0.0));
+        let rec = Recording { samples };
+        let pairs = build_pairs(
+            &rec,
+            &setup,
+            &ClockCorrection::from_latency_s(0.025),
+            &HybridOptions::default(),
+        )
+        .unwrap();
+        assert_eq!(pairs.pairs.len(), 1);
+        assert_eq!((pairs.dropped, pairs.invalid), (1, 1));
+        assert!((pairs.pairs[0].truth.translation.x - 10.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_missing_tool_is_named() {
+        let rec = Recording {
+            samples: vec![sample(Tool::Receiver, 0.0, true, 0.0)],
+        };
+        let id = Pose::identity();
+        let setup = Setup {
+            transmitter_in_generator_marker: id,
+            receiver_in_stylus_marker: id,
+        };
+        let err = build_pairs(&rec, &setup, &ClockCorrection::ZERO, &HybridOptions::default()).unwrap_err();
+        assert_eq!(err, HybridError::MissingTool("optical generator"));
+    }
+}

@@ -1,0 +1,5 @@
+//! OpenIGTLink: a client that receives transforms from a PLUS server as a
+//! tracker, and a server that streams corrected poses to 3D Slicer, both on
+//! top of the I/O-free [`codec`].
+
+pub mod codec;

@@ -1,0 +1,1 @@
+//! Model JSON (versioned; schema in `assets/model.schema.json`) and report JSON.
