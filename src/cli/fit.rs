@@ -1,8 +1,208 @@
-//! `emcal fit`.
+//! `emcal fit`: one or two calibration sweeps (+ optional latency recording
+//! or fixed latency) -> model JSON (and report JSON); a short human summary
+//! on stderr. Poor coverage fails with a plain message (exit 1).
+
+use crate::cli::progress;
+use crate::core::calibration::{CalibrationOptions, FitReport, LatencySource, calibrate};
+use crate::core::coverage::TargetVolume;
+use crate::core::sample::{Recording, Tool};
+use crate::io::model::{save_model, write_report};
+use crate::io::recording::read_recording;
+use crate::io::setup::read_setup;
+use anyhow::Context;
+use clap::ArgAction;
+use std::path::PathBuf;
 
 #[derive(Debug, clap::Args)]
-pub struct FitArgs {}
+pub struct FitArgs {
+    /// Setup JSON with the two fixed transforms.
+    #[arg(long)]
+    pub setup: PathBuf,
+    /// Calibration sweep recording; give it twice (V and V') for the paper's 2-fold scheme.
+    #[arg(long = "recording", value_name = "CSV", required = true, action = ArgAction::Append)]
+    pub recordings: Vec<PathBuf>,
+    /// Dedicated latency recording (metal-free or in-place strokes).
+    #[arg(long, value_name = "CSV", conflicts_with = "latency_ms")]
+    pub latency_recording: Option<PathBuf>,
+    /// Use this latency (ms) instead of estimating it.
+    #[arg(long, value_name = "MS")]
+    pub latency_ms: Option<f64>,
+    /// Highest polynomial degree tried (0..=N).
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(0..=8))]
+    pub max_degree: u32,
+    /// Centre of the target volume, `x,y,z` in mm (default: centroid of the sweeps).
+    #[arg(long, value_name = "X,Y,Z", value_parser = parse_triple, allow_hyphen_values = true)]
+    pub volume_centre: Option<[f64; 3]>,
+    /// Size of the target volume, `x,y,z` in mm (default 200,200,20).
+    #[arg(long, value_name = "X,Y,Z", value_parser = parse_size)]
+    pub volume_size: Option<[f64; 3]>,
+    /// Folds of single-sweep cross-validation.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(2..=50))]
+    pub k_folds: u64,
+    /// Model JSON to write.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Report JSON to write.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+}
 
-pub fn run(_args: FitArgs) -> anyhow::Result<()> {
-    anyhow::bail!("emcal fit is not implemented yet")
+/// Parse `x,y,z` (finite numbers).
+pub fn parse_triple(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<&str> = s.split(',').map(str::trim).collect();
+    let [a, b, c] = v.as_slice() else {
+        return Err(format!("expected x,y,z, found `{s}`"));
+    };
+    let mut out = [0.0; 3];
+    for (o, t) in out.iter_mut().zip([a, b, c]) {
+        *o = t.parse::<f64>().map_err(|_| format!("`{t}` is not a number"))?;
+        if !o.is_finite() {
+            return Err(format!("`{t}` is not finite"));
+        }
+    }
+    Ok(out)
+}
+
+fn parse_size(s: &str) -> Result<[f64; 3], String> {
+    let v = parse_triple(s)?;
+    if v.iter().any(|&x| x <= 0.0) {
+        return Err("sizes must be positive".into());
+    }
+    Ok(v)
+}
+
+/// Mean valid receiver position over the sweeps (mm), if any.
+fn receiver_centroid(sweeps: &[Recording]) -> Option<[f64; 3]> {
+    let mut sum = [0.0; 3];
+    let mut n = 0usize;
+    for s in sweeps.iter().flat_map(|r| &r.samples) {
+        if s.tool == Tool::Receiver && s.valid {
+            let t = s.tool_in_device.translation.vector;
+            for a in 0..3 {
+                sum[a] += t[a];
+            }
+            n += 1;
+        }
+    }
+    (n > 0).then(|| sum.map(|v| v / n as f64))
+}
+
+/// The short human summary printed to stderr.
+pub fn summary(report: &FitReport) -> String {
+    let mut s = String::new();
+    let l = &report.latency;
+    s.push_str(&format!(
+        "latency: {:.1} +/- {:.1} ms ({:?}{}), drift {:.1} ppm; implied position error {:.2} mm\n",
+        l.latency_ms,
+        l.sigma_ms,
+        l.method,
+        if l.identifiable { "" } else { ", not identifiable" },
+        l.drift_ppm,
+        l.implied_position_error_mm
+    ));
+    s.push_str(&format!(
+        "points: {} in the model ({} per sweep), {} dropped, {} invalid; coverage {:.0}% of {}x{}x{} mm\n",
+        report.points.total,
+        report
+            .points
+            .per_sweep
+            .iter()
+            .map(|n| n.to_string())
+            .collect::<Vec<_>>()
+            .join(" + "),
+        report.points.dropped,
+        report.points.invalid,
+        100.0 * report.coverage_fraction,
+        report.volume.size_mm[0],
+        report.volume.size_mm[1],
+        report.volume.size_mm[2]
+    ));
+    s.push_str("degree  CV position (mm)  CV orientation (deg)\n");
+    for r in &report.cv.rows {
+        let mark = |chosen: u32| if chosen == r.degree { "*" } else { " " };
+        s.push_str(&format!(
+            "{:>6}  {:>15.3}{} {:>19.3}{}\n",
+            r.degree,
+            r.position_mm,
+            mark(report.cv.chosen_position_degree),
+            r.orientation_deg,
+            mark(report.cv.chosen_orientation_degree)
+        ));
+    }
+    s.push_str(&format!(
+        "chosen degrees: position {}, orientation {}; estimated accuracy {:.2} mm, {:.2} deg \
+         (uncorrected mean {:.2} mm)\n",
+        report.cv.chosen_position_degree,
+        report.cv.chosen_orientation_degree,
+        report.cv.estimated_accuracy_mm,
+        report.cv.estimated_accuracy_deg,
+        report.uncorrected_mean_mm
+    ));
+    for w in &report.warnings {
+        s.push_str(&format!("warning: {w}\n"));
+    }
+    s
+}
+
+pub fn run(args: FitArgs) -> anyhow::Result<()> {
+    if args.recordings.len() > 2 {
+        anyhow::bail!(
+            "give one or two --recording sweeps, not {}",
+            args.recordings.len()
+        );
+    }
+    if let Some(ms) = args.latency_ms
+        && !ms.is_finite()
+    {
+        anyhow::bail!("--latency-ms must be a finite number");
+    }
+    let setup = read_setup(&args.setup)?;
+    let sweeps = args
+        .recordings
+        .iter()
+        .map(|p| read_recording(p))
+        .collect::<Result<Vec<_>, _>>()?;
+    let latency_recording = args
+        .latency_recording
+        .as_deref()
+        .map(read_recording)
+        .transpose()?;
+    let latency = match (&latency_recording, args.latency_ms) {
+        (Some(r), _) => LatencySource::Dedicated(r),
+        (None, Some(ms)) => LatencySource::FixedMs(ms),
+        (None, None) => LatencySource::FromSweeps,
+    };
+    let volume = match (args.volume_centre, args.volume_size) {
+        (None, None) => None,
+        (centre, size) => {
+            let centre_mm = match centre {
+                Some(c) => c,
+                None => receiver_centroid(&sweeps)
+                    .context("no valid receiver sample to centre the target volume on")?,
+            };
+            Some(TargetVolume {
+                centre_mm,
+                size_mm: size.unwrap_or(TargetVolume::DEFAULT_SIZE_MM),
+            })
+        }
+    };
+    let options = CalibrationOptions {
+        max_degree: args.max_degree,
+        volume,
+        k_folds: usize::try_from(args.k_folds).unwrap_or(5),
+        ..CalibrationOptions::default()
+    };
+    let refs: Vec<&Recording> = sweeps.iter().collect();
+    let pb = progress::spinner("fitting");
+    let result = calibrate(&refs, &setup, latency, &options);
+    pb.finish_and_clear();
+    let cal = result.map_err(|e| anyhow::anyhow!("{e}"))?;
+    save_model(&args.out, &cal.model, &cal.report)
+        .with_context(|| format!("cannot write {}", args.out.display()))?;
+    if let Some(rp) = &args.report {
+        write_report(rp, &cal.report).with_context(|| format!("cannot write {}", rp.display()))?;
+    }
+    eprint!("{}", summary(&cal.report));
+    eprintln!("model written to {}", args.out.display());
+    Ok(())
 }

@@ -10,6 +10,7 @@ pub mod evaluate;
 pub mod fit;
 pub mod latency;
 pub mod plus;
+pub mod progress;
 pub mod record;
 pub mod run;
 pub mod serve;

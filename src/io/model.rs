@@ -1,1 +1,353 @@
-//! Model JSON (versioned; schema in `assets/model.schema.json`) and report JSON.
+//! Model JSON (versioned; schema in `assets/model.schema.json`) and report
+//! JSON (schema in `assets/report.schema.json`).
+//!
+//! A model file holds everything needed to correct poses (the position and
+//! orientation fields with their coordinate normalisation and the sampled
+//! region that guards extrapolation) and everything needed to judge it (the
+//! fit report: CV table, latency, point counts, coverage, warnings), plus
+//! the frame convention in words, units, creation time and emcal version.
+//! Loading rejects other formats and versions, unknown fields, coefficient
+//! counts that do not match the degree and non-finite numbers, naming the
+//! file and, where it can, the line.
+
+use crate::core::basis::{Normalisation, n_terms};
+use crate::core::calibration::{FitReport, PointCounts};
+use crate::core::coverage::TargetVolume;
+use crate::core::model::{DistortionModel, FieldFamily, VectorField};
+use crate::core::selection::{CvReport, CvRow, CvScheme};
+use crate::core::temporal::LatencyReport;
+use crate::io::FormatError;
+use crate::io::setup::{json_error, line_of_key};
+use chrono::{DateTime, SecondsFormat, Utc};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// `format` field of a model file.
+pub const MODEL_FORMAT: &str = "emcal-model";
+/// `format` field of a report file.
+pub const REPORT_FORMAT: &str = "emcal-report";
+/// The version this emcal writes and reads.
+pub const VERSION: u32 = 1;
+/// Highest polynomial degree a model file may declare (guards allocation).
+pub const MAX_FILE_DEGREE: u32 = 16;
+
+/// The frame convention, in words, stored in every model file.
+pub const FRAME_CONVENTION: &str = "Poses are the receiver frame expressed in the EM transmitter frame \
+(receiver_in_transmitter, mapping receiver coordinates to transmitter coordinates), translation in mm, \
+rotation as a scalar-first unit quaternion. Both fields are evaluated at the MEASURED position p_meas, \
+normalised as u = (p_meas - centre_mm) / half_extent_mm. position: e_p(p_meas) = p_true - p_meas (mm), \
+corrected position p = p_meas + e_p. orientation: q_e(p_meas) = vector part of the unit quaternion of \
+R_true * R_meas^T (scalar part >= 0, recovered as sqrt(1 - |q_e|^2)); corrected rotation R = R(q_e) * R_meas. \
+Coefficients: one [x, y, z] row per monomial u_x^i u_y^j u_z^k of total degree <= degree, in the order of \
+emcal::core::basis.";
+
+/// Units of the quantities in the file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Units {
+    pub position: String,
+    pub orientation: String,
+    pub time: String,
+}
+
+impl Default for Units {
+    fn default() -> Self {
+        Self {
+            position: "mm".into(),
+            orientation: "quaternion vector part (dimensionless); errors in deg".into(),
+            time: "s (latency in ms)".into(),
+        }
+    }
+}
+
+/// The whole model file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelFile {
+    pub format: String,
+    pub version: u32,
+    pub emcal_version: String,
+    /// Creation time, RFC 3339.
+    pub created: DateTime<Utc>,
+    pub frame_convention: String,
+    pub units: Units,
+    /// The volume the operator meant to calibrate (mm, transmitter frame).
+    pub target_volume: TargetVolume,
+    /// Fields, normalisation, chosen degrees (in `family`) and the region.
+    pub model: DistortionModel,
+    /// The fit report: CV table, latency, point counts, coverage, warnings.
+    pub report: FitReport,
+}
+
+impl ModelFile {
+    /// A new file for a model and its report, stamped now.
+    pub fn new(model: &DistortionModel, report: &FitReport) -> Self {
+        Self {
+            format: MODEL_FORMAT.into(),
+            version: VERSION,
+            emcal_version: env!("CARGO_PKG_VERSION").into(),
+            created: now_seconds(),
+            frame_convention: FRAME_CONVENTION.into(),
+            units: Units::default(),
+            target_volume: report.volume,
+            model: model.clone(),
+            report: report.clone(),
+        }
+    }
+}
+
+fn now_seconds() -> DateTime<Utc> {
+    // whole seconds keep the RFC 3339 text short and exactly round-trippable
+    let now = Utc::now();
+    DateTime::from_timestamp(now.timestamp(), 0).unwrap_or(now)
+}
+
+#[derive(Deserialize)]
+struct Header {
+    format: Option<serde_json::Value>,
+    version: Option<serde_json::Value>,
+}
+
+/// Check `format` and `version` before anything else, so a newer file gets
+/// "unsupported version" rather than a confusing field error.
+fn check_header(text: &str, path: &Path, format: &str) -> Result<(), FormatError> {
+    let h: Header = serde_json::from_str(text).map_err(|e| json_error(path, &e))?;
+    let line = |k| line_of_key(text, k);
+    match h.format {
+        Some(serde_json::Value::String(f)) if f == format => {}
+        Some(other) => {
+            return Err(FormatError::new(
+                path,
+                line("format"),
+                format!("not an {format} file (format is {other})"),
+            ));
+        }
+        None => {
+            return Err(FormatError::new(
+                path,
+                None,
+                format!("not an {format} file (no `format` field)"),
+            ));
+        }
+    }
+    match h.version {
+        Some(serde_json::Value::Number(n)) if n.as_u64() == Some(u64::from(VERSION)) => Ok(()),
+        Some(v) => Err(FormatError::new(
+            path,
+            line("version"),
+            format!(
+                "unsupported {format} version {v}; this emcal ({}) reads version {VERSION}",
+                env!("CARGO_PKG_VERSION")
+            ),
+        )),
+        None => Err(FormatError::new(
+            path,
+            None,
+            format!("{format} file has no `version` field"),
+        )),
+    }
+}
+
+fn finite(v: f64) -> bool {
+    v.is_finite()
+}
+
+fn check_volume(v: &TargetVolume, what: &str) -> Result<(), String> {
+    if !v.centre_mm.iter().all(|&x| finite(x)) || !v.size_mm.iter().all(|&x| finite(x) && x > 0.0) {
+        return Err(format!("{what}: centre must be finite and sizes positive"));
+    }
+    Ok(())
+}
+
+fn check_normalisation(n: &Normalisation, what: &str) -> Result<(), String> {
+    if !n.centre_mm.iter().all(|&x| finite(x)) || !n.half_extent_mm.iter().all(|&x| finite(x) && x > 0.0) {
+        return Err(format!(
+            "{what}: normalisation centre must be finite and half extents positive"
+        ));
+    }
+    Ok(())
+}
+
+fn check_field(f: &VectorField, what: &str) -> Result<(), String> {
+    match f.family {
+        FieldFamily::Polynomial { degree } => {
+            if degree > MAX_FILE_DEGREE {
+                return Err(format!("{what}: degree {degree} exceeds {MAX_FILE_DEGREE}"));
+            }
+            let want = n_terms(degree);
+            if f.coefficients.len() != want {
+                return Err(format!(
+                    "{what}: degree {degree} needs {want} coefficient rows, found {}",
+                    f.coefficients.len()
+                ));
+            }
+        }
+    }
+    check_normalisation(&f.normalisation, what)?;
+    if let Some(i) = f.coefficients.iter().position(|c| !c.iter().all(|&x| finite(x))) {
+        return Err(format!("{what}: coefficient row {i} is not finite"));
+    }
+    Ok(())
+}
+
+/// Semantic checks of a parsed model file: (message, key to locate the line).
+fn check_model_file(m: &ModelFile) -> Result<(), (String, &'static str)> {
+    check_field(&m.model.position, "model.position").map_err(|e| (e, "position"))?;
+    check_field(&m.model.orientation, "model.orientation").map_err(|e| (e, "orientation"))?;
+    check_volume(&m.model.region.volume, "model.region.volume").map_err(|e| (e, "region"))?;
+    check_volume(&m.target_volume, "target_volume").map_err(|e| (e, "target_volume"))?;
+    if !(0.0..=1.0).contains(&m.report.coverage_fraction) {
+        return Err((
+            "report.coverage_fraction must lie in [0, 1]".into(),
+            "coverage_fraction",
+        ));
+    }
+    Ok(())
+}
+
+/// Parse model JSON text; `path` is only used in error messages.
+pub fn parse_model(text: &str, path: &Path) -> Result<ModelFile, FormatError> {
+    check_header(text, path, MODEL_FORMAT)?;
+    let m: ModelFile = serde_json::from_str(text).map_err(|e| json_error(path, &e))?;
+    check_model_file(&m).map_err(|(msg, key)| FormatError::new(path, line_of_key(text, key), msg))?;
+    Ok(m)
+}
+
+/// Load a model file.
+pub fn load_model(path: &Path) -> Result<ModelFile, FormatError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| FormatError::new(path, None, format!("cannot read: {e}")))?;
+    parse_model(&text, path)
+}
+
+/// The model file as pretty JSON text; fails (InvalidData) if the result
+/// would not load back (e.g. a non-finite number, which JSON cannot hold).
+pub fn model_to_json(file: &ModelFile) -> std::io::Result<String> {
+    let mut text = serde_json::to_string_pretty(file).map_err(std::io::Error::other)?;
+    text.push('\n');
+    parse_model(&text, Path::new("<model being saved>"))
+        .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()))?;
+    Ok(text)
+}
+
+/// Save a model and its report atomically.
+pub fn save_model(path: &Path, model: &DistortionModel, report: &FitReport) -> std::io::Result<()> {
+    save_model_file(path, &ModelFile::new(model, report))
+}
+
+/// Save a prepared model file atomically.
+pub fn save_model_file(path: &Path, file: &ModelFile) -> std::io::Result<()> {
+    let text = model_to_json(file)?;
+    crate::io::write_atomic(path, |w| w.write_all(text.as_bytes()))
+}
+
+/// The report JSON of a fit: the headline numbers at top level, the full
+/// latency report alongside.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReportFile {
+    pub format: String,
+    pub version: u32,
+    pub emcal_version: String,
+    pub created: DateTime<Utc>,
+    pub latency_ms: f64,
+    pub latency_sigma_ms: f64,
+    pub drift_ppm: f64,
+    /// Per-degree cross-validated error: position (mm), orientation (deg).
+    pub cv: Vec<CvRow>,
+    pub cv_scheme: CvScheme,
+    pub chosen_position_degree: u32,
+    pub chosen_orientation_degree: u32,
+    /// Eq. 18 (mm and deg).
+    pub estimated_accuracy_mm: f64,
+    pub estimated_accuracy_deg: f64,
+    pub points: PointCounts,
+    pub coverage_fraction: f64,
+    pub volume: TargetVolume,
+    pub uncorrected_mean_mm: f64,
+    pub corrected_residual_mean_mm: f64,
+    pub warnings: Vec<String>,
+    /// The whole temporal calibration (method, drift sigma, speed, notes).
+    pub latency: LatencyReport,
+}
+
+impl ReportFile {
+    pub fn from_fit(r: &FitReport) -> Self {
+        Self {
+            format: REPORT_FORMAT.into(),
+            version: VERSION,
+            emcal_version: env!("CARGO_PKG_VERSION").into(),
+            created: now_seconds(),
+            latency_ms: r.latency.latency_ms,
+            latency_sigma_ms: r.latency.sigma_ms,
+            drift_ppm: r.latency.drift_ppm,
+            cv: r.cv.rows.clone(),
+            cv_scheme: r.cv.scheme,
+            chosen_position_degree: r.cv.chosen_position_degree,
+            chosen_orientation_degree: r.cv.chosen_orientation_degree,
+            estimated_accuracy_mm: r.cv.estimated_accuracy_mm,
+            estimated_accuracy_deg: r.cv.estimated_accuracy_deg,
+            points: r.points.clone(),
+            coverage_fraction: r.coverage_fraction,
+            volume: r.volume,
+            uncorrected_mean_mm: r.uncorrected_mean_mm,
+            corrected_residual_mean_mm: r.corrected_residual_mean_mm,
+            warnings: r.warnings.clone(),
+            latency: r.latency.clone(),
+        }
+    }
+
+    /// Back to the engine's type (the full latency report wins over the
+    /// top-level copies, which are for readers).
+    pub fn to_fit_report(&self) -> FitReport {
+        FitReport {
+            latency: self.latency.clone(),
+            cv: CvReport {
+                scheme: self.cv_scheme,
+                rows: self.cv.clone(),
+                chosen_position_degree: self.chosen_position_degree,
+                chosen_orientation_degree: self.chosen_orientation_degree,
+                estimated_accuracy_mm: self.estimated_accuracy_mm,
+                estimated_accuracy_deg: self.estimated_accuracy_deg,
+            },
+            points: self.points.clone(),
+            volume: self.volume,
+            coverage_fraction: self.coverage_fraction,
+            uncorrected_mean_mm: self.uncorrected_mean_mm,
+            corrected_residual_mean_mm: self.corrected_residual_mean_mm,
+            warnings: self.warnings.clone(),
+        }
+    }
+}
+
+/// Report JSON text (pretty, newline-terminated).
+pub fn report_to_json(report: &FitReport) -> std::io::Result<String> {
+    let mut text =
+        serde_json::to_string_pretty(&ReportFile::from_fit(report)).map_err(std::io::Error::other)?;
+    text.push('\n');
+    Ok(text)
+}
+
+/// Write a fit report atomically.
+pub fn write_report(path: &Path, report: &FitReport) -> std::io::Result<()> {
+    let text = report_to_json(report)?;
+    crate::io::write_atomic(path, |w| w.write_all(text.as_bytes()))
+}
+
+/// Parse report JSON text.
+pub fn parse_report(text: &str, path: &Path) -> Result<ReportFile, FormatError> {
+    check_header(text, path, REPORT_FORMAT)?;
+    serde_json::from_str(text).map_err(|e| json_error(path, &e))
+}
+
+/// Read a report file.
+pub fn read_report(path: &Path) -> Result<ReportFile, FormatError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| FormatError::new(path, None, format!("cannot read: {e}")))?;
+    parse_report(&text, path)
+}
+
+/// RFC 3339 text of a creation time (as written in the files).
+pub fn rfc3339(t: &DateTime<Utc>) -> String {
+    t.to_rfc3339_opts(SecondsFormat::Secs, true)
+}

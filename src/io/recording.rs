@@ -1,35 +1,372 @@
-//! Recording CSV (`device,tool,t,valid,x,y,z,qw,qx,qy,qz`): read with file/line errors, write, and append sample by sample.
+//! Recording CSV (`device,tool,t,valid,x,y,z,qw,qx,qy,qz`, optional 12th
+//! column `frame`): read with file/line errors, write atomically, and append
+//! sample by sample (the crash-safe raw log of a live session).
+//!
+//! Rules of the format (see `docs/FORMATS.md`):
+//! - lines starting with `#` and blank lines are skipped anywhere;
+//! - the first other line is the header, exactly [`HEADER`] or
+//!   [`HEADER_WITH_FRAME`];
+//! - `device` is `magnetic` or `optical`, `tool` is `receiver` (magnetic) or
+//!   `generator` / `stylus` (optical); `t` is the host time in seconds,
+//!   `valid` is `1` or `0`, position in mm, unit quaternion scalar-first;
+//! - a valid row must hold finite numbers and a quaternion within 0.1 of unit
+//!   norm (it is renormalised); an invalid row may hold NaN or zeros, its
+//!   pose is then ignored and stored as the identity;
+//! - timestamps never go backwards within one tool's stream;
+//! - `frame` (device frame counter) may be empty on rows that have none.
+//!
+//! Numbers are written with Rust's shortest round-trip formatting, so a
+//! written file reads back to the very same `f64`s.
 
-use crate::core::sample::{Recording, Sample};
+use crate::core::pose::{Pose, PoseError, pose_to_parts};
+use crate::core::sample::{Device, Recording, Sample, Tool};
 use crate::io::FormatError;
-use std::path::Path;
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use std::fmt::Write as _;
+use std::io::Write;
+use std::path::{Path, PathBuf};
 
 /// The header line of a recording CSV.
 pub const HEADER: &str = "device,tool,t,valid,x,y,z,qw,qx,qy,qz";
+/// The header line of a recording CSV that carries device frame counters.
+pub const HEADER_WITH_FRAME: &str = "device,tool,t,valid,x,y,z,qw,qx,qy,qz,frame";
 
 /// Read a whole recording CSV (comments `#`, blank lines allowed).
-pub fn read_recording(_path: &Path) -> Result<Recording, FormatError> {
-    todo!("io::recording::read_recording")
+pub fn read_recording(path: &Path) -> Result<Recording, FormatError> {
+    let bytes = std::fs::read(path).map_err(|e| FormatError::new(path, None, format!("cannot read: {e}")))?;
+    let text = std::str::from_utf8(&bytes).map_err(|e| {
+        let line = bytes[..e.valid_up_to()].iter().filter(|&&b| b == b'\n').count() + 1;
+        FormatError::new(path, Some(line), "not valid UTF-8 text")
+    })?;
+    parse_recording(text, path)
+}
+
+/// Parse recording CSV text; `path` is only used in error messages.
+pub fn parse_recording(text: &str, path: &Path) -> Result<Recording, FormatError> {
+    let err = |line: usize, msg: String| FormatError::new(path, Some(line), msg);
+    let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l));
+    let mut with_frame = None;
+    for (n, line) in lines.by_ref() {
+        let l = line.trim();
+        if l.is_empty() || l.starts_with('#') {
+            continue;
+        }
+        let compact: String = l.split(',').map(str::trim).collect::<Vec<_>>().join(",");
+        with_frame = match compact.as_str() {
+            HEADER => Some(false),
+            HEADER_WITH_FRAME => Some(true),
+            _ => {
+                return Err(err(
+                    n,
+                    format!("expected the header `{HEADER}` (optionally `,frame`), found `{l}`"),
+                ));
+            }
+        };
+        break;
+    }
+    let Some(with_frame) = with_frame else {
+        return Err(FormatError::new(
+            path,
+            None,
+            format!("empty file: no header `{HEADER}`"),
+        ));
+    };
+    let n_fields = if with_frame { 12 } else { 11 };
+    // (upper bound on rows: one per line)
+    let mut samples = Vec::with_capacity(text.len() / 80);
+    let mut last_t = [f64::NEG_INFINITY; 3];
+    for (n, line) in lines {
+        let l = line.trim();
+        if l.is_empty() || l.starts_with('#') {
+            continue;
+        }
+        let mut f = [""; 12];
+        let mut count = 0;
+        for field in l.split(',') {
+            if count < 12 {
+                f[count] = field.trim();
+            }
+            count += 1;
+        }
+        if count != n_fields {
+            return Err(err(n, format!("expected {n_fields} fields, found {count}")));
+        }
+        let device = match f[0] {
+            "magnetic" => Device::Magnetic,
+            "optical" => Device::Optical,
+            other => return Err(err(n, format!("unknown device `{other}` (magnetic or optical)"))),
+        };
+        let tool = match f[1] {
+            "receiver" => Tool::Receiver,
+            "generator" => Tool::Generator,
+            "stylus" => Tool::Stylus,
+            other => {
+                return Err(err(
+                    n,
+                    format!("unknown tool `{other}` (receiver, generator or stylus)"),
+                ));
+            }
+        };
+        if tool.device() != device {
+            return Err(err(
+                n,
+                format!(
+                    "tool `{}` belongs to device `{}`, not `{}`",
+                    tool.as_str(),
+                    tool.device().as_str(),
+                    device.as_str()
+                ),
+            ));
+        }
+        let t = parse_f64(f[2]).map_err(|m| err(n, format!("column t: {m}")))?;
+        if !t.is_finite() {
+            return Err(err(n, format!("column t: timestamp `{}` is not finite", f[2])));
+        }
+        let valid = parse_valid(f[3]).map_err(|m| err(n, m))?;
+        let tool_in_device = parse_pose(&f[4..11], valid).map_err(|m| err(n, m))?;
+        let slot = tool as usize;
+        if t < last_t[slot] {
+            return Err(err(
+                n,
+                format!(
+                    "timestamp {t} s goes backwards in the {} stream (previous {} s)",
+                    tool.as_str(),
+                    last_t[slot]
+                ),
+            ));
+        }
+        last_t[slot] = t;
+        let frame = if with_frame && !f[11].is_empty() {
+            Some(
+                f[11]
+                    .parse::<u64>()
+                    .map_err(|_| err(n, format!("column frame: `{}` is not a frame counter", f[11])))?,
+            )
+        } else {
+            None
+        };
+        samples.push(Sample {
+            device,
+            tool,
+            t_host_s: t,
+            valid,
+            tool_in_device,
+            frame,
+        });
+    }
+    Ok(Recording { samples })
+}
+
+/// Parse a number; the message names the offending text.
+pub(crate) fn parse_f64(s: &str) -> Result<f64, String> {
+    s.parse::<f64>().map_err(|_| format!("`{s}` is not a number"))
+}
+
+/// Parse the `valid` column (`1` / `0`).
+pub(crate) fn parse_valid(s: &str) -> Result<bool, String> {
+    match s {
+        "1" => Ok(true),
+        "0" => Ok(false),
+        other => Err(format!("column valid: `{other}` is not 1 or 0")),
+    }
+}
+
+const POSE_COLUMNS: [&str; 7] = ["x", "y", "z", "qw", "qx", "qy", "qz"];
+
+/// Parse the seven pose columns `x,y,z,qw,qx,qy,qz`. A valid row must be
+/// finite with a near-unit quaternion; an invalid row may carry NaN, zeros
+/// or empty fields, and then gets the identity (or its pose, if well formed).
+pub(crate) fn parse_pose(f: &[&str], valid: bool) -> Result<Pose, String> {
+    let mut v = [0.0f64; 7];
+    for (i, s) in f.iter().enumerate().take(7) {
+        if !valid && s.is_empty() {
+            v[i] = f64::NAN;
+            continue;
+        }
+        v[i] = parse_f64(s).map_err(|m| format!("column {}: {m}", POSE_COLUMNS[i]))?;
+        if valid && !v[i].is_finite() {
+            return Err(format!(
+                "column {}: `{s}` is not finite in a valid row",
+                POSE_COLUMNS[i]
+            ));
+        }
+    }
+    match pose_from_values(&v) {
+        Ok(p) => Ok(p),
+        Err(_) if !valid => Ok(Pose::identity()),
+        Err(PoseError::NotUnit(n)) => Err(format!("quaternion norm {n:.4} is too far from 1 in a valid row")),
+        Err(PoseError::NonFinite) => Err("pose has a non-finite value".into()),
+    }
+}
+
+/// Like `pose_from_parts`, but a quaternion already unit to within rounding
+/// is kept bit for bit (so written files read back exactly).
+pub(crate) fn pose_from_values(v: &[f64; 7]) -> Result<Pose, PoseError> {
+    if v.iter().any(|x| !x.is_finite()) {
+        return Err(PoseError::NonFinite);
+    }
+    let q = Quaternion::new(v[3], v[4], v[5], v[6]);
+    let n = q.norm();
+    if (n - 1.0).abs() > 0.1 {
+        return Err(PoseError::NotUnit(n));
+    }
+    let rotation = if (n - 1.0).abs() <= 8.0 * f64::EPSILON {
+        UnitQuaternion::new_unchecked(q)
+    } else {
+        UnitQuaternion::from_quaternion(q)
+    };
+    Ok(Isometry3::from_parts(
+        Translation3::new(v[0], v[1], v[2]),
+        rotation,
+    ))
+}
+
+/// Append `x,y,z,qw,qx,qy,qz` of a pose (shortest round-trip digits).
+pub(crate) fn push_pose(out: &mut String, pose: &Pose) {
+    let (t, q) = pose_to_parts(pose);
+    for v in t.iter().chain(q.iter()) {
+        let _ = write!(out, ",{v}");
+    }
+}
+
+/// Append one recording row (no newline).
+fn push_row(out: &mut String, s: &Sample, with_frame: bool) {
+    out.push_str(s.device.as_str());
+    out.push(',');
+    out.push_str(s.tool.as_str());
+    let _ = write!(out, ",{},{}", s.t_host_s, u8::from(s.valid));
+    push_pose(out, &s.tool_in_device);
+    if with_frame {
+        out.push(',');
+        if let Some(f) = s.frame {
+            let _ = write!(out, "{f}");
+        }
+    }
+    out.push('\n');
+}
+
+/// Write a recording to any writer; the `frame` column is written when any
+/// sample has a frame counter.
+pub fn write_recording_to(w: &mut dyn Write, recording: &Recording) -> std::io::Result<()> {
+    let with_frame = recording.samples.iter().any(|s| s.frame.is_some());
+    let mut buf = String::with_capacity(64 * 1024);
+    buf.push_str(if with_frame { HEADER_WITH_FRAME } else { HEADER });
+    buf.push('\n');
+    for s in &recording.samples {
+        push_row(&mut buf, s, with_frame);
+        if buf.len() > 60 * 1024 {
+            w.write_all(buf.as_bytes())?;
+            buf.clear();
+        }
+    }
+    w.write_all(buf.as_bytes())
 }
 
 /// Write a whole recording atomically.
-pub fn write_recording(_path: &Path, _recording: &Recording) -> std::io::Result<()> {
-    todo!("io::recording::write_recording")
+pub fn write_recording(path: &Path, recording: &Recording) -> std::io::Result<()> {
+    crate::io::write_atomic(path, |w| write_recording_to(w, recording))
 }
 
 /// Appends samples to a recording file as they arrive (flushed on every
 /// `append`), so a crash or an unplugged device loses nothing received.
+///
+/// The file always carries the `frame` column (empty where a sample has no
+/// frame counter), since later samples may have one.
 pub struct RecordingWriter {
-    _private: (),
+    file: std::fs::File,
+    path: PathBuf,
+    buf: String,
+    rows: usize,
 }
 
 impl RecordingWriter {
     /// Create (truncate) `path` and write the header.
-    pub fn create(_path: &Path) -> std::io::Result<Self> {
-        todo!("io::recording::RecordingWriter::create")
+    pub fn create(path: &Path) -> std::io::Result<Self> {
+        let mut file = std::fs::File::create(path)?;
+        file.write_all(format!("{HEADER_WITH_FRAME}\n").as_bytes())?;
+        file.flush()?;
+        Ok(Self {
+            file,
+            path: path.to_path_buf(),
+            buf: String::with_capacity(4096),
+            rows: 0,
+        })
     }
-    /// Append and flush.
-    pub fn append(&mut self, _samples: &[Sample]) -> std::io::Result<()> {
-        todo!("io::recording::RecordingWriter::append")
+
+    /// Append and flush (one `write` system call per call: the rows are in
+    /// the operating system's hands when this returns).
+    pub fn append(&mut self, samples: &[Sample]) -> std::io::Result<()> {
+        if samples.is_empty() {
+            return Ok(());
+        }
+        self.buf.clear();
+        for s in samples {
+            push_row(&mut self.buf, s, true);
+        }
+        self.file.write_all(self.buf.as_bytes())?;
+        self.file.flush()?;
+        self.rows += samples.len();
+        Ok(())
+    }
+
+    /// Force the data onto the disk (survives a power cut, not just a crash).
+    pub fn sync(&mut self) -> std::io::Result<()> {
+        self.file.sync_data()
+    }
+
+    /// Rows appended so far.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::pose::pose_from_parts;
+
+    #[test]
+    fn parses_a_hand_written_file() {
+        let text = "# a comment\n\ndevice,tool,t,valid,x,y,z,qw,qx,qy,qz\n\
+                    magnetic,receiver,0.5,1,1,2,3,1,0,0,0\n\
+                    optical,stylus,0.25,0,nan,nan,nan,nan,nan,nan,nan\n\
+                    # mid comment\n\
+                    optical,generator,0.3,1,-1.5,0,10,0,0,0,1.02\n";
+        let rec = parse_recording(text, Path::new("x.csv")).unwrap();
+        assert_eq!(rec.samples.len(), 3);
+        assert_eq!(
+            rec.samples[0].tool_in_device.translation.vector.as_slice(),
+            &[1.0, 2.0, 3.0]
+        );
+        assert!(!rec.samples[1].valid);
+        assert_eq!(rec.samples[1].tool_in_device, Pose::identity());
+        // renormalised: 180 deg about z
+        let q = rec.samples[2].tool_in_device.rotation;
+        assert!((q.k - 1.0).abs() < 1e-12 && q.w.abs() < 1e-12);
+        assert_eq!(rec.samples[2].frame, None);
+    }
+
+    #[test]
+    fn append_writes_through_immediately() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("live.csv");
+        let mut w = RecordingWriter::create(&p).unwrap();
+        let s = Sample {
+            device: Device::Magnetic,
+            tool: Tool::Receiver,
+            t_host_s: 1.25,
+            valid: true,
+            tool_in_device: pose_from_parts([0.1, 0.2, 0.3], [1.0, 0.0, 0.0, 0.0]).unwrap(),
+            frame: Some(7),
+        };
+        w.append(std::slice::from_ref(&s)).unwrap();
+        // read while the writer is still open: nothing is held back in a buffer
+        let rec = read_recording(&p).unwrap();
+        assert_eq!(rec.samples, vec![s]);
+        assert_eq!(w.rows(), 1);
     }
 }

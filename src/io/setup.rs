@@ -1,14 +1,98 @@
-//! Setup JSON: the two fixed transforms of the rig.
+//! Setup JSON: the two fixed transforms of the rig,
+//! `{"transmitter_in_generator_marker": {"translation_mm": [x, y, z],
+//! "rotation_wxyz": [w, x, y, z]}, "receiver_in_stylus_marker": {...}}`.
+//! Unknown fields are rejected; errors name the file and line.
 
 use crate::core::hybrid::Setup;
+use crate::core::pose::{Pose, pose_to_parts};
 use crate::io::FormatError;
+use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-pub fn read_setup(_path: &Path) -> Result<Setup, FormatError> {
-    todo!("io::setup::read_setup")
+/// A pose as written in JSON files: translation (mm) and a scalar-first
+/// unit quaternion.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PoseJson {
+    pub translation_mm: [f64; 3],
+    pub rotation_wxyz: [f64; 4],
+}
+
+impl PoseJson {
+    pub fn from_pose(pose: &Pose) -> Self {
+        let (translation_mm, rotation_wxyz) = pose_to_parts(pose);
+        Self {
+            translation_mm,
+            rotation_wxyz,
+        }
+    }
+    /// The pose (quaternion renormalised within 0.1 of unit norm, like
+    /// `pose_from_parts`; one already unit to rounding is kept exactly).
+    pub fn to_pose(&self) -> Result<Pose, crate::core::pose::PoseError> {
+        let [x, y, z] = self.translation_mm;
+        let [w, i, j, k] = self.rotation_wxyz;
+        crate::io::recording::pose_from_values(&[x, y, z, w, i, j, k])
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SetupJson {
+    transmitter_in_generator_marker: PoseJson,
+    receiver_in_stylus_marker: PoseJson,
+}
+
+/// 1-based line of the first occurrence of `"key"` in `text`, if any.
+pub(crate) fn line_of_key(text: &str, key: &str) -> Option<usize> {
+    let quoted = format!("\"{key}\"");
+    text.find(&quoted).map(|at| text[..at].matches('\n').count() + 1)
+}
+
+/// Map a serde_json error to a FormatError at its line.
+pub(crate) fn json_error(path: &Path, e: &serde_json::Error) -> FormatError {
+    let line = (e.line() > 0).then_some(e.line());
+    // serde's message ends with " at line L column C"; the line is in the prefix already
+    let msg = e.to_string();
+    let msg = msg.split(" at line ").next().unwrap_or(&msg).to_string();
+    FormatError::new(path, line, msg)
+}
+
+/// Parse setup JSON text; `path` is only used in error messages.
+pub fn parse_setup(text: &str, path: &Path) -> Result<Setup, FormatError> {
+    let raw: SetupJson = serde_json::from_str(text).map_err(|e| json_error(path, &e))?;
+    let pose = |key: &str, p: &PoseJson| {
+        p.to_pose()
+            .map_err(|e| FormatError::new(path, line_of_key(text, key), format!("{key}: {e}")))
+    };
+    Ok(Setup {
+        transmitter_in_generator_marker: pose(
+            "transmitter_in_generator_marker",
+            &raw.transmitter_in_generator_marker,
+        )?,
+        receiver_in_stylus_marker: pose("receiver_in_stylus_marker", &raw.receiver_in_stylus_marker)?,
+    })
+}
+
+pub fn read_setup(path: &Path) -> Result<Setup, FormatError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| FormatError::new(path, None, format!("cannot read: {e}")))?;
+    parse_setup(&text, path)
+}
+
+/// The setup as pretty JSON text (ends with a newline).
+pub fn setup_to_json(setup: &Setup) -> String {
+    let raw = SetupJson {
+        transmitter_in_generator_marker: PoseJson::from_pose(&setup.transmitter_in_generator_marker),
+        receiver_in_stylus_marker: PoseJson::from_pose(&setup.receiver_in_stylus_marker),
+    };
+    // serialising plain arrays of finite floats cannot fail
+    let mut s = serde_json::to_string_pretty(&raw).unwrap_or_default();
+    s.push('\n');
+    s
 }
 
 /// Write atomically.
-pub fn write_setup(_path: &Path, _setup: &Setup) -> std::io::Result<()> {
-    todo!("io::setup::write_setup")
+pub fn write_setup(path: &Path, setup: &Setup) -> std::io::Result<()> {
+    let text = setup_to_json(setup);
+    crate::io::write_atomic(path, |w| w.write_all(text.as_bytes()))
 }

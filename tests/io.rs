@@ -1,0 +1,469 @@
+//! File formats: round trips (property tests for the CSVs), and every
+//! malformed case rejected with a FormatError naming the file and line.
+
+use emcal::core::hybrid::Setup;
+use emcal::core::pose::{Pose, pose_from_parts, pose_to_parts};
+use emcal::core::sample::{Device, Recording, Sample, Tool};
+use emcal::io::FormatError;
+use emcal::io::pose_csv::{self, PoseCsvReader, PoseCsvWriter, PoseRow};
+use emcal::io::recording::{self, RecordingWriter, read_recording, write_recording};
+use emcal::io::setup::{read_setup, write_setup};
+use proptest::prelude::*;
+use std::path::{Path, PathBuf};
+
+fn write_tmp(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// Read `body` (after a valid header on line 1) and return the error.
+fn recording_error(body: &str) -> FormatError {
+    let dir = tempfile::tempdir().unwrap();
+    let text = format!("{}\n{body}", recording::HEADER);
+    let p = write_tmp(dir.path(), "bad.csv", &text);
+    let e = read_recording(&p).expect_err("malformed file was accepted");
+    assert_eq!(e.path, p, "error names the file");
+    assert!(e.to_string().starts_with(&p.display().to_string()));
+    e
+}
+
+const GOOD: &str = "magnetic,receiver,0.0,1,1,2,3,1,0,0,0\n";
+
+#[test]
+fn every_malformed_recording_row_is_rejected_at_its_line() {
+    let cases: &[(&str, usize, &str)] = &[
+        // body, expected line (header is line 1), a word the message must hold
+        ("magnetic,receiver,0.0,1,1,2,3,1,0,0\n", 2, "fields"),
+        ("magnetic,receiver,0.0,1,1,2,3,1,0,0,0,5,6\n", 2, "fields"),
+        (
+            &format!("{GOOD}electric,receiver,0.1,1,1,2,3,1,0,0,0\n"),
+            3,
+            "device",
+        ),
+        (&format!("{GOOD}magnetic,wand,0.1,1,1,2,3,1,0,0,0\n"), 3, "tool"),
+        (
+            &format!("{GOOD}optical,receiver,0.1,1,1,2,3,1,0,0,0\n"),
+            3,
+            "belongs",
+        ),
+        (
+            &format!("{GOOD}magnetic,stylus,0.1,1,1,2,3,1,0,0,0\n"),
+            3,
+            "belongs",
+        ),
+        (
+            &format!("{GOOD}# c\n\nmagnetic,receiver,0.1,1,1,abc,3,1,0,0,0\n"),
+            5,
+            "not a number",
+        ),
+        (
+            &format!("{GOOD}magnetic,receiver,0.1,1,1,NaN,3,1,0,0,0\n"),
+            3,
+            "not finite",
+        ),
+        (
+            &format!("{GOOD}magnetic,receiver,0.1,1,1,2,inf,1,0,0,0\n"),
+            3,
+            "not finite",
+        ),
+        (
+            &format!("{GOOD}magnetic,receiver,0.1,1,1,2,3,1.5,0,0,0\n"),
+            3,
+            "norm",
+        ),
+        (
+            &format!("{GOOD}magnetic,receiver,0.1,2,1,2,3,1,0,0,0\n"),
+            3,
+            "valid",
+        ),
+        (
+            &format!("{GOOD}magnetic,receiver,x,1,1,2,3,1,0,0,0\n"),
+            3,
+            "column t",
+        ),
+        (
+            &format!("{GOOD}magnetic,receiver,nan,0,1,2,3,1,0,0,0\n"),
+            3,
+            "not finite",
+        ),
+        // backwards within the receiver stream, after an optical row with an earlier stamp
+        (
+            "magnetic,receiver,1.0,1,1,2,3,1,0,0,0\noptical,stylus,0.5,1,0,0,0,1,0,0,0\n\
+             magnetic,receiver,0.9,1,1,2,3,1,0,0,0\n",
+            4,
+            "backwards",
+        ),
+    ];
+    for (body, line, word) in cases {
+        let e = recording_error(body);
+        assert_eq!(e.line, Some(*line), "case {body:?}: {e}");
+        assert!(
+            e.message.contains(word),
+            "case {body:?}: message `{}` lacks `{word}`",
+            e.message
+        );
+    }
+}
+
+#[test]
+fn recording_header_errors_and_frame_column() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write_tmp(
+        dir.path(),
+        "h.csv",
+        "# comment\ndevice,tool,t,valid,x,y,z,qw,qx,qy\n",
+    );
+    let e = read_recording(&p).unwrap_err();
+    assert_eq!(e.line, Some(2));
+    assert!(e.message.contains("header"));
+    let p = write_tmp(dir.path(), "e.csv", "# only a comment\n\n");
+    assert!(read_recording(&p).unwrap_err().message.contains("header"));
+    // frame column: values, empty allowed, garbage rejected
+    let p = write_tmp(
+        dir.path(),
+        "f.csv",
+        &format!(
+            "{}\nmagnetic,receiver,0.0,1,1,2,3,1,0,0,0,17\noptical,stylus,0.0,1,1,2,3,1,0,0,0,\n",
+            recording::HEADER_WITH_FRAME
+        ),
+    );
+    let r = read_recording(&p).unwrap();
+    assert_eq!(r.samples[0].frame, Some(17));
+    assert_eq!(r.samples[1].frame, None);
+    let p = write_tmp(
+        dir.path(),
+        "g.csv",
+        &format!(
+            "{}\nmagnetic,receiver,0.0,1,1,2,3,1,0,0,0,-3\n",
+            recording::HEADER_WITH_FRAME
+        ),
+    );
+    let e = read_recording(&p).unwrap_err();
+    assert_eq!(e.line, Some(2));
+    assert!(e.message.contains("frame"));
+    // a missing file names its path
+    let missing = dir.path().join("nope.csv");
+    assert!(
+        read_recording(&missing)
+            .unwrap_err()
+            .to_string()
+            .contains("nope.csv")
+    );
+}
+
+#[test]
+fn invalid_rows_may_carry_nan_and_a_file_without_a_tool_is_not_an_error_here() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write_tmp(
+        dir.path(),
+        "i.csv",
+        &format!(
+            "{}\r\noptical,stylus,0.0,0,NaN,NaN,NaN,NaN,NaN,NaN,NaN\r\noptical,stylus,0.1,0,0,0,0,0,0,0,0\r\n\
+             optical,generator,0.1,0,,,,,,,\r\n",
+            recording::HEADER
+        ),
+    );
+    let r = read_recording(&p).unwrap();
+    assert_eq!(r.samples.len(), 3);
+    assert!(
+        r.samples
+            .iter()
+            .all(|s| !s.valid && s.tool_in_device == Pose::identity())
+    );
+    assert_eq!(r.count(Tool::Receiver), (0, 0));
+}
+
+#[test]
+fn identical_timestamps_in_one_stream_and_backwards_across_streams_are_fine() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write_tmp(
+        dir.path(),
+        "ok.csv",
+        &format!(
+            "{}\nmagnetic,receiver,1.0,1,0,0,0,1,0,0,0\nmagnetic,receiver,1.0,1,0,0,0,1,0,0,0\n\
+             optical,stylus,0.5,1,0,0,0,1,0,0,0\noptical,generator,0.4,1,0,0,0,1,0,0,0\n",
+            recording::HEADER
+        ),
+    );
+    assert_eq!(read_recording(&p).unwrap().samples.len(), 4);
+}
+
+fn arb_pose() -> impl Strategy<Value = Pose> {
+    (
+        prop::array::uniform3(-1.0e3..1.0e3f64),
+        prop::array::uniform4(-1.0..1.0f64),
+    )
+        .prop_filter_map("degenerate quaternion", |(t, q)| {
+            let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+            (n > 1e-3).then(|| {
+                let s = if q[0] < 0.0 { -1.0 } else { 1.0 } / n;
+                pose_from_parts(t, [q[0] * s, q[1] * s, q[2] * s, q[3] * s]).unwrap()
+            })
+        })
+}
+
+fn arb_recording() -> impl Strategy<Value = Recording> {
+    let row = (
+        0usize..3,
+        0.0..0.5f64,
+        any::<bool>(),
+        arb_pose(),
+        prop::option::of(any::<u64>()),
+    );
+    (prop::collection::vec(row, 0..40), any::<bool>()).prop_map(|(rows, frames)| {
+        let mut t = [0.0f64; 3];
+        let samples = rows
+            .into_iter()
+            .map(|(k, dt, valid, pose, frame)| {
+                let tool = [Tool::Receiver, Tool::Generator, Tool::Stylus][k];
+                t[k] += dt; // never backwards within a tool's stream
+                Sample {
+                    device: tool.device(),
+                    tool,
+                    t_host_s: t[k],
+                    valid,
+                    tool_in_device: pose,
+                    frame: if frames { frame } else { None },
+                }
+            })
+            .collect();
+        Recording { samples }
+    })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+
+    #[test]
+    fn recording_round_trips_exactly(rec in arb_recording()) {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("r.csv");
+        write_recording(&p, &rec).unwrap();
+        let back = read_recording(&p).unwrap();
+        prop_assert_eq!(&back, &rec);
+        // the frame column is written only when a sample has a frame counter
+        let first = std::fs::read_to_string(&p).unwrap().lines().next().unwrap().to_string();
+        let has_frames = rec.samples.iter().any(|s| s.frame.is_some());
+        prop_assert_eq!(first.ends_with(",frame"), has_frames);
+        // the appending writer produces a file that reads back the same
+        let q = dir.path().join("live.csv");
+        let mut w = RecordingWriter::create(&q).unwrap();
+        for chunk in rec.samples.chunks(7) {
+            w.append(chunk).unwrap();
+        }
+        prop_assert_eq!(read_recording(&q).unwrap(), rec);
+    }
+
+    #[test]
+    fn pose_csv_round_trips_exactly(
+        rows in prop::collection::vec((-1.0e6..1.0e6f64, any::<bool>(), arb_pose(), any::<bool>()), 0..40),
+        with_inside in any::<bool>(),
+    ) {
+        let rows: Vec<PoseRow> = rows
+            .into_iter()
+            .map(|(t_s, valid, pose, inside)| PoseRow {
+                t_s,
+                valid,
+                receiver_in_transmitter: pose,
+                inside: with_inside.then_some(inside),
+            })
+            .collect();
+        let mut bytes = Vec::new();
+        let mut w = PoseCsvWriter::new(&mut bytes, with_inside).unwrap();
+        for r in &rows {
+            w.write(r).unwrap();
+        }
+        w.finish().unwrap();
+        let reader = PoseCsvReader::new(&bytes[..], Path::new("mem.csv")).unwrap();
+        prop_assert_eq!(reader.has_inside(), with_inside);
+        let back: Vec<PoseRow> = reader.collect::<Result<_, _>>().unwrap();
+        prop_assert_eq!(back, rows);
+    }
+}
+
+#[test]
+fn recording_values_survive_with_the_digits_written() {
+    // an awkward value: 0.1 + 0.2 is not 0.3 in binary; the file must keep it
+    let t = 0.1 + 0.2;
+    let rec = Recording {
+        samples: vec![Sample {
+            device: Device::Magnetic,
+            tool: Tool::Receiver,
+            t_host_s: t,
+            valid: true,
+            tool_in_device: pose_from_parts([1.0 / 3.0, -2e-300, 1e300], [1.0, 0.0, 0.0, 0.0]).unwrap(),
+            frame: None,
+        }],
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("r.csv");
+    write_recording(&p, &rec).unwrap();
+    let text = std::fs::read_to_string(&p).unwrap();
+    assert!(text.contains("0.30000000000000004"), "{text}");
+    assert_eq!(read_recording(&p).unwrap(), rec);
+}
+
+#[test]
+fn malformed_pose_csv_rows_are_rejected_at_their_line() {
+    let cases: &[(&str, usize, &str)] = &[
+        ("t,valid,x,y,z,qw,qx,qy\n", 1, "header"),
+        ("t,valid,x,y,z,qw,qx,qy,qz\n0,1,0,0,0,1,0,0\n", 2, "fields"),
+        (
+            "t,valid,x,y,z,qw,qx,qy,qz\n0,1,0,0,0,1,0,0,0\n#c\n1,1,0,0,q,1,0,0,0\n",
+            4,
+            "not a number",
+        ),
+        (
+            "t,valid,x,y,z,qw,qx,qy,qz\n0,1,0,0,0,NaN,0,0,0\n",
+            2,
+            "not finite",
+        ),
+        ("t,valid,x,y,z,qw,qx,qy,qz\n0,1,0,0,0,0.5,0,0,0\n", 2, "norm"),
+        (
+            "t,valid,x,y,z,qw,qx,qy,qz,inside\n0,1,0,0,0,1,0,0,0,yes\n",
+            2,
+            "inside",
+        ),
+    ];
+    let dir = tempfile::tempdir().unwrap();
+    for (text, line, word) in cases {
+        let p = write_tmp(dir.path(), "p.csv", text);
+        let e = match PoseCsvReader::open(&p) {
+            Err(e) => e,
+            Ok(r) => r
+                .collect::<Result<Vec<_>, _>>()
+                .expect_err("malformed file was accepted"),
+        };
+        assert_eq!(e.path, p);
+        assert_eq!(e.line, Some(*line), "case {text:?}: {e}");
+        assert!(
+            e.message.contains(word),
+            "case {text:?}: `{}` lacks `{word}`",
+            e.message
+        );
+    }
+    // invalid rows may carry NaN and stay invalid
+    let p = write_tmp(
+        dir.path(),
+        "ok.csv",
+        "t,valid,x,y,z,qw,qx,qy,qz\n0,0,NaN,NaN,NaN,NaN,NaN,NaN,NaN\n",
+    );
+    let rows = pose_csv::read_poses(&p).unwrap();
+    assert!(!rows[0].valid && rows[0].receiver_in_transmitter == Pose::identity());
+}
+
+fn setup_a() -> Setup {
+    let h = 0.3f64;
+    Setup {
+        transmitter_in_generator_marker: pose_from_parts([10.0, -20.5, 300.25], [h.cos(), 0.0, h.sin(), 0.0])
+            .unwrap(),
+        receiver_in_stylus_marker: pose_from_parts([0.0, 0.0, -123.4], [0.5, 0.5, 0.5, 0.5]).unwrap(),
+    }
+}
+
+#[test]
+fn setup_round_trips_and_reads_the_documented_shape() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("setup.json");
+    let s = setup_a();
+    write_setup(&p, &s).unwrap();
+    let back = read_setup(&p).unwrap();
+    assert_eq!(
+        pose_to_parts(&back.transmitter_in_generator_marker),
+        pose_to_parts(&s.transmitter_in_generator_marker)
+    );
+    assert_eq!(
+        pose_to_parts(&back.receiver_in_stylus_marker),
+        pose_to_parts(&s.receiver_in_stylus_marker)
+    );
+    // hand-written file in the documented shape
+    let p = write_tmp(
+        dir.path(),
+        "hand.json",
+        r#"{"transmitter_in_generator_marker": {"translation_mm": [1, 2, 3], "rotation_wxyz": [1, 0, 0, 0]},
+            "receiver_in_stylus_marker": {"translation_mm": [0, 0, -100], "rotation_wxyz": [0, 0, 0, 1]}}"#,
+    );
+    let s = read_setup(&p).unwrap();
+    assert_eq!(
+        s.transmitter_in_generator_marker.translation.vector.as_slice(),
+        &[1.0, 2.0, 3.0]
+    );
+    let p_stylus = s.receiver_in_stylus_marker * nalgebra::Point3::new(1.0, 0.0, 0.0);
+    assert!((p_stylus - nalgebra::Point3::new(-1.0, 0.0, -100.0)).norm() < 1e-12);
+}
+
+#[test]
+fn malformed_setup_files_name_file_and_line() {
+    let good_pose = r#"{"translation_mm": [0, 0, 0], "rotation_wxyz": [1, 0, 0, 0]}"#;
+    let cases: Vec<(String, usize, &str)> = vec![
+        (
+            format!(
+                "{{\n\"transmitter_in_generator_marker\": {good_pose},\n\"receiver_in_stylus_marker\": {good_pose},\n\"colour\": 1\n}}"
+            ),
+            4,
+            "unknown field",
+        ),
+        (
+            format!("{{\n\"transmitter_in_generator_marker\": {good_pose}\n}}"),
+            3,
+            "missing field",
+        ),
+        (
+            format!(
+                "{{\n\"transmitter_in_generator_marker\": {good_pose},\n\"receiver_in_stylus_marker\": {{\"translation_mm\": [0, 0], \"rotation_wxyz\": [1, 0, 0, 0]}}\n}}"
+            ),
+            3,
+            "",
+        ),
+        (
+            format!(
+                "{{\n\"transmitter_in_generator_marker\": {good_pose},\n\n\"receiver_in_stylus_marker\": {{\"translation_mm\": [0, 0, 0], \"rotation_wxyz\": [2, 0, 0, 0]}}\n}}"
+            ),
+            4,
+            "receiver_in_stylus_marker",
+        ),
+        ("{\n\"transmitter_in_generator_marker\": \n".to_string(), 3, "EOF"),
+    ];
+    let dir = tempfile::tempdir().unwrap();
+    for (text, line, word) in cases {
+        let p = write_tmp(dir.path(), "s.json", &text);
+        let e = read_setup(&p).unwrap_err();
+        assert_eq!(e.path, p);
+        assert_eq!(e.line, Some(line), "case {text}: {e}");
+        assert!(
+            e.message.contains(word),
+            "case {text}: `{}` lacks `{word}`",
+            e.message
+        );
+    }
+}
+
+#[test]
+fn reading_a_recording_is_fast() {
+    // ~200k rows; the target is ~1 M rows/s in release. This is an upper
+    // bound loose enough for the test profile on a busy 2-core machine.
+    let n = 200_000;
+    let mut text = String::from(recording::HEADER);
+    text.push('\n');
+    for i in 0..n {
+        let t = i as f64 * 0.01;
+        text.push_str(&format!(
+            "magnetic,receiver,{t},1,{},{},{},0.9238795325112867,0,0.3826834323650898,0\n",
+            t * 1.5,
+            -t,
+            0.25 * t
+        ));
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let p = write_tmp(dir.path(), "big.csv", &text);
+    let start = std::time::Instant::now();
+    let rec = read_recording(&p).unwrap();
+    let secs = start.elapsed().as_secs_f64();
+    assert_eq!(rec.samples.len(), n);
+    eprintln!(
+        "read {n} rows in {secs:.3} s ({:.2} M rows/s)",
+        n as f64 / secs / 1e6
+    );
+    assert!(secs < 5.0, "reading {n} rows took {secs} s");
+}
