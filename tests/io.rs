@@ -467,3 +467,294 @@ fn reading_a_recording_is_fast() {
     );
     assert!(secs < 5.0, "reading {n} rows took {secs} s");
 }
+
+// ---------------------------------------------------------------- model JSON
+
+use emcal::core::basis::{Normalisation, n_terms};
+use emcal::core::calibration::{FitReport, PointCounts};
+use emcal::core::coverage::{SampledRegion, TargetVolume};
+use emcal::core::model::{DistortionModel, FieldFamily, VectorField};
+use emcal::core::selection::{CvReport, CvRow, CvScheme};
+use emcal::core::temporal::{LatencyMethod, LatencyReport};
+use emcal::io::model::{self as model_io, load_model, read_report, save_model, write_report};
+
+fn field(degree: u32, scale: f64) -> VectorField {
+    VectorField {
+        family: FieldFamily::Polynomial { degree },
+        normalisation: Normalisation {
+            centre_mm: [10.0, -5.0, 150.0],
+            half_extent_mm: [100.0, 100.0, 10.0],
+        },
+        coefficients: (0..n_terms(degree))
+            .map(|i| [scale * i as f64 + 0.1, -0.2 * scale, 1.0 / (i as f64 + 3.0)])
+            .collect(),
+    }
+}
+
+fn volume() -> TargetVolume {
+    TargetVolume {
+        centre_mm: [10.0, -5.0, 150.0],
+        size_mm: [200.0, 200.0, 20.0],
+    }
+}
+
+fn sample_model() -> (DistortionModel, FitReport) {
+    let model = DistortionModel {
+        position: field(3, 1.5),
+        orientation: field(1, 0.01),
+        region: SampledRegion { volume: volume() },
+    };
+    let report = FitReport {
+        latency: LatencyReport {
+            method: LatencyMethod::InPlace,
+            latency_ms: 28.3,
+            sigma_ms: 0.21,
+            drift_ppm: -3.5,
+            drift_sigma_ppm: 2.0,
+            t_ref_s: 12.5,
+            identifiable: true,
+            speed_mm_s: 180.0,
+            implied_position_error_mm: 0.0378,
+            points: 812,
+            notes: vec!["in-place strokes".into()],
+        },
+        cv: CvReport {
+            scheme: CvScheme::TwoFold,
+            rows: (0..=4)
+                .map(|d| CvRow {
+                    degree: d,
+                    position_mm: 20.0 / (d as f64 + 1.0),
+                    orientation_deg: 2.0 / (d as f64 + 1.0),
+                })
+                .collect(),
+            chosen_position_degree: 3,
+            chosen_orientation_degree: 1,
+            estimated_accuracy_mm: 0.93,
+            estimated_accuracy_deg: 0.4,
+        },
+        points: PointCounts {
+            per_sweep: vec![1600, 1580],
+            total: 3180,
+            dropped: 12,
+            invalid: 3,
+        },
+        volume: volume(),
+        coverage_fraction: 0.85,
+        uncorrected_mean_mm: 21.7,
+        corrected_residual_mean_mm: 0.61,
+        warnings: vec!["a warning, with \"quotes\"".into()],
+    };
+    (model, report)
+}
+
+/// Validate a JSON file against a schema in assets/ with the third-party
+/// `jsonschema` Python package. Returns None when the peer is missing and
+/// not required (the caller skips), Some(Ok) if valid, Some(Err(msg)) if not.
+fn validate_with_jsonschema(schema: &str, doc: &Path) -> Option<Result<(), String>> {
+    const SCRIPT: &str = r#"
+import json, sys, pathlib
+try:
+    import jsonschema
+    from referencing import Registry, Resource
+except ImportError as e:
+    print("MISSING", e); sys.exit(3)
+assets, schema_name, doc = pathlib.Path(sys.argv[1]), sys.argv[2], sys.argv[3]
+resources = []
+for p in assets.glob("*.schema.json"):
+    s = json.loads(p.read_text())
+    resources.append((s["$id"], Resource.from_contents(s)))
+registry = Registry().with_resources(resources)
+schema = json.loads((assets / schema_name).read_text())
+jsonschema.Draft202012Validator.check_schema(schema)
+v = jsonschema.Draft202012Validator(schema, registry=registry,
+    format_checker=jsonschema.Draft202012Validator.FORMAT_CHECKER)
+errors = sorted(v.iter_errors(json.loads(pathlib.Path(doc).read_text())), key=str)
+for e in errors:
+    print("INVALID", list(e.absolute_path), e.message)
+sys.exit(1 if errors else 0)
+"#;
+    let required = std::env::var("EMCAL_REQUIRE_PEERS").is_ok_and(|v| v == "1");
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets");
+    let out = std::process::Command::new("python3")
+        .arg("-c")
+        .arg(SCRIPT)
+        .arg(&assets)
+        .arg(schema)
+        .arg(doc)
+        .output();
+    let out = match out {
+        Ok(o) => o,
+        Err(e) => {
+            assert!(!required, "EMCAL_REQUIRE_PEERS=1 but python3 cannot run: {e}");
+            eprintln!("note: python3 not available ({e}); schema check skipped");
+            return None;
+        }
+    };
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    match out.status.code() {
+        Some(0) => Some(Ok(())),
+        Some(3) => {
+            assert!(
+                !required,
+                "EMCAL_REQUIRE_PEERS=1 but the jsonschema package is missing: {text}"
+            );
+            eprintln!("note: python jsonschema not installed; schema check skipped");
+            None
+        }
+        Some(1) if text.contains("INVALID") => Some(Err(text)),
+        _ => panic!("schema validator failed to run: {text}"),
+    }
+}
+
+#[test]
+fn model_round_trips_with_all_its_parts() {
+    let (model, report) = sample_model();
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("model.json");
+    let before = chrono::Utc::now();
+    save_model(&p, &model, &report).unwrap();
+    let f = load_model(&p).unwrap();
+    assert_eq!(f.model, model);
+    assert_eq!(f.report, report);
+    assert_eq!(f.target_volume, report.volume);
+    assert_eq!((f.format.as_str(), f.version), ("emcal-model", 1));
+    assert_eq!(f.emcal_version, env!("CARGO_PKG_VERSION"));
+    let age = (chrono::Utc::now() - f.created).num_seconds();
+    assert!(f.created <= chrono::Utc::now() && (f.created - before).num_seconds() >= -1 && age < 60);
+    // the documented top-level keys are there, the creation time as RFC 3339
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    for key in [
+        "format",
+        "version",
+        "emcal_version",
+        "created",
+        "frame_convention",
+        "units",
+        "target_volume",
+    ] {
+        assert!(v.get(key).is_some(), "missing {key}");
+    }
+    assert!(chrono::DateTime::parse_from_rfc3339(v["created"].as_str().unwrap()).is_ok());
+    assert_eq!(v["model"]["position"]["family"]["degree"], 3);
+    assert_eq!(
+        v["model"]["position"]["coefficients"].as_array().unwrap().len(),
+        20
+    );
+}
+
+#[test]
+fn saved_model_and_report_validate_against_their_json_schemas() {
+    let (model, report) = sample_model();
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("model.json");
+    save_model(&p, &model, &report).unwrap();
+    let Some(result) = validate_with_jsonschema("model.schema.json", &p) else {
+        return;
+    };
+    result.unwrap();
+    let r = dir.path().join("report.json");
+    write_report(&r, &report).unwrap();
+    validate_with_jsonschema("report.schema.json", &r)
+        .unwrap()
+        .unwrap();
+    // the schema is not vacuous: a wrong version and a missing field fail it
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    v["version"] = 2.into();
+    v["model"]["position"]
+        .as_object_mut()
+        .unwrap()
+        .remove("coefficients");
+    let bad = dir.path().join("bad.json");
+    std::fs::write(&bad, v.to_string()).unwrap();
+    let err = validate_with_jsonschema("model.schema.json", &bad)
+        .unwrap()
+        .unwrap_err();
+    assert!(err.contains("version") && err.contains("coefficients"), "{err}");
+}
+
+#[test]
+fn report_json_has_the_headline_numbers_and_round_trips() {
+    let (_, report) = sample_model();
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("report.json");
+    write_report(&p, &report).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    assert_eq!(v["latency_ms"], 28.3);
+    assert_eq!(v["latency_sigma_ms"], 0.21);
+    assert_eq!(v["drift_ppm"], -3.5);
+    assert_eq!(v["cv"][2]["position_mm"], 20.0 / 3.0);
+    assert_eq!(v["chosen_position_degree"], 3);
+    assert_eq!(v["estimated_accuracy_mm"], 0.93);
+    assert_eq!(v["points"]["total"], 3180);
+    assert_eq!(v["coverage_fraction"], 0.85);
+    assert_eq!(v["warnings"][0], "a warning, with \"quotes\"");
+    assert_eq!(read_report(&p).unwrap().to_fit_report(), report);
+}
+
+#[test]
+fn model_loading_rejects_other_formats_versions_and_malformed_content() {
+    let (model, report) = sample_model();
+    let good = model_io::model_to_json(&model_io::ModelFile::new(&model, &report)).unwrap();
+    let line_of = |text: &str, needle: &str| text[..text.find(needle).unwrap()].matches('\n').count() + 1;
+    let dir = tempfile::tempdir().unwrap();
+    let check = |text: &str, line: Option<usize>, word: &str| {
+        let p = write_tmp(dir.path(), "m.json", text);
+        let e = load_model(&p).expect_err("malformed model accepted");
+        assert_eq!(e.path, p);
+        assert_eq!(e.line, line, "`{}`", e.message);
+        assert!(e.message.contains(word), "`{}` lacks `{word}`", e.message);
+    };
+    // another format; a newer version; no version
+    let t = good.replacen("\"emcal-model\"", "\"emcal-report\"", 1);
+    check(&t, Some(line_of(&t, "\"format\"")), "not an emcal-model");
+    let t = good.replacen("\"version\": 1", "\"version\": 2", 1);
+    check(
+        &t,
+        Some(line_of(&t, "\"version\"")),
+        "unsupported emcal-model version 2",
+    );
+    check(&good.replacen("\"version\": 1,", "", 1), None, "no `version`");
+    // an unknown top-level field
+    let t = good.replacen("{", "{\n  \"extra\": true,", 1);
+    check(&t, Some(2), "unknown field `extra`");
+    // coefficient count not matching the degree (position: degree 3 needs 20)
+    let mut v: serde_json::Value = serde_json::from_str(&good).unwrap();
+    v["model"]["position"]["coefficients"]
+        .as_array_mut()
+        .unwrap()
+        .pop();
+    let t = serde_json::to_string_pretty(&v).unwrap();
+    check(
+        &t,
+        Some(line_of(&t, "\"position\"")),
+        "needs 20 coefficient rows, found 19",
+    );
+    // a number JSON cannot hold as f64
+    let t = good.replacen("\"coverage_fraction\": 0.85", "\"coverage_fraction\": 1e999", 1);
+    check(&t, Some(line_of(&t, "1e999")), "out of range");
+    // a non-positive normalisation
+    let mut v: serde_json::Value = serde_json::from_str(&good).unwrap();
+    v["model"]["orientation"]["normalisation"]["half_extent_mm"][1] = 0.0.into();
+    let t = serde_json::to_string_pretty(&v).unwrap();
+    check(&t, Some(line_of(&t, "\"orientation\"")), "half extents positive");
+    // truncated file
+    // truncated file: the error is at its end
+    let t = &good[..good.len() / 2];
+    check(t, Some(t.matches('\n').count() + 1), "EOF");
+}
+
+#[test]
+fn a_model_that_could_not_be_loaded_back_is_never_written() {
+    let (mut model, report) = sample_model();
+    model.position.coefficients[4][1] = f64::NAN;
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("model.json");
+    let e = save_model(&p, &model, &report).unwrap_err();
+    assert_eq!(e.kind(), std::io::ErrorKind::InvalidData);
+    assert!(!p.exists());
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+}
