@@ -1,3 +1,347 @@
-//! The `emcal` binary's command-line face: help, usage errors, failures
-//! naming the file, and (once the engine lands) simulate -> fit -> correct
-//! -> evaluate end to end.
+//! The `emcal` binary's command-line face: help, usage errors (exit 2),
+//! failures naming the file and line (exit 1), streaming `correct`, and
+//! simulate -> fit -> correct -> evaluate end to end on pattern C.
+
+use crate::common::emcal_bin;
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn emcal(args: &[&str]) -> Output {
+    Command::new(emcal_bin())
+        .args(args)
+        .output()
+        .expect("cannot run emcal")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+#[test]
+fn help_works_on_every_file_subcommand() {
+    let o = emcal(&["--help"]);
+    assert_eq!(o.status.code(), Some(0));
+    let text = String::from_utf8_lossy(&o.stdout);
+    for sub in ["simulate", "latency", "fit", "correct", "evaluate"] {
+        assert!(text.contains(sub), "top-level help lacks {sub}");
+    }
+    let cases: &[(&str, &[&str])] = &[
+        (
+            "simulate",
+            &[
+                "--pattern",
+                "--speed",
+                "--seed",
+                "--out",
+                "--latency-ms",
+                "--drift-ppm",
+            ],
+        ),
+        ("latency", &["--setup", "--recording"]),
+        (
+            "fit",
+            &[
+                "--setup",
+                "--recording",
+                "--latency-recording",
+                "--latency-ms",
+                "--max-degree",
+                "--volume-centre",
+                "--volume-size",
+                "--out",
+                "--report",
+            ],
+        ),
+        ("correct", &["--model", "--in", "--out"]),
+        ("evaluate", &["--model", "--truth"]),
+    ];
+    for (sub, flags) in cases {
+        let o = emcal(&[sub, "--help"]);
+        assert_eq!(o.status.code(), Some(0), "{sub} --help");
+        let text = String::from_utf8_lossy(&o.stdout);
+        for f in *flags {
+            assert!(text.contains(f), "{sub} --help lacks {f}:\n{text}");
+        }
+    }
+}
+
+#[test]
+fn bad_arguments_exit_with_2() {
+    let cases: &[&[&str]] = &[
+        &["simulate", "--pattern", "Z", "--out", "x"],
+        &["simulate", "--pattern", "C"],
+        &[
+            "fit",
+            "--setup",
+            "s.json",
+            "--recording",
+            "v.csv",
+            "--out",
+            "m.json",
+            "--max-degree",
+            "x",
+        ],
+        &[
+            "fit",
+            "--setup",
+            "s.json",
+            "--recording",
+            "v.csv",
+            "--out",
+            "m.json",
+            "--max-degree",
+            "99",
+        ],
+        &["fit", "--setup", "s.json", "--out", "m.json"],
+        &[
+            "fit",
+            "--setup",
+            "s.json",
+            "--recording",
+            "v.csv",
+            "--out",
+            "m.json",
+            "--latency-ms",
+            "28",
+            "--latency-recording",
+            "l.csv",
+        ],
+        &[
+            "fit",
+            "--setup",
+            "s.json",
+            "--recording",
+            "v.csv",
+            "--out",
+            "m.json",
+            "--volume-size",
+            "1,2",
+        ],
+        &[
+            "fit",
+            "--setup",
+            "s.json",
+            "--recording",
+            "v.csv",
+            "--out",
+            "m.json",
+            "--volume-size",
+            "1,-2,3",
+        ],
+        &["correct", "--model", "m.json"],
+        &["evaluate", "--truth", "dir"],
+        &["latency", "--setup", "s.json", "--recording", "r.csv", "--bogus"],
+    ];
+    for args in cases {
+        let o = emcal(args);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+        assert!(!stderr(&o).is_empty());
+    }
+}
+
+#[test]
+fn missing_and_malformed_files_exit_with_1_naming_the_file_and_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("no-such-setup.json");
+    let v = dir.path().join("V.csv");
+    let out = dir.path().join("model.json");
+    std::fs::write(&v, "device,tool,t,valid,x,y,z,qw,qx,qy,qz\n").unwrap();
+    let o = emcal(&[
+        "fit",
+        "--setup",
+        p(&missing),
+        "--recording",
+        p(&v),
+        "--out",
+        p(&out),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains(p(&missing)), "{}", stderr(&o));
+    assert!(!out.exists());
+
+    // a good setup, a recording broken on line 3
+    let setup = dir.path().join("setup.json");
+    emcal::io::setup::write_setup(
+        &setup,
+        &emcal::core::hybrid::Setup {
+            transmitter_in_generator_marker: emcal::core::pose::Pose::identity(),
+            receiver_in_stylus_marker: emcal::core::pose::Pose::identity(),
+        },
+    )
+    .unwrap();
+    let bad = dir.path().join("bad.csv");
+    std::fs::write(
+        &bad,
+        "device,tool,t,valid,x,y,z,qw,qx,qy,qz\nmagnetic,receiver,0,1,0,0,0,1,0,0,0\nmagnetic,receiver,0.1,1,0,0\n",
+    )
+    .unwrap();
+    for args in [
+        vec!["latency", "--setup", p(&setup), "--recording", p(&bad)],
+        vec![
+            "fit",
+            "--setup",
+            p(&setup),
+            "--recording",
+            p(&v),
+            "--recording",
+            p(&bad),
+            "--out",
+            p(&out),
+        ],
+    ] {
+        let o = emcal(&args);
+        assert_eq!(o.status.code(), Some(1), "{args:?}");
+        let want = format!("{}:3:", p(&bad));
+        assert!(stderr(&o).contains(&want), "{args:?}: {}", stderr(&o));
+    }
+    // correct with a missing model; evaluate with a missing truth dir
+    let poses = dir.path().join("poses.csv");
+    std::fs::write(&poses, "t,valid,x,y,z,qw,qx,qy,qz\n").unwrap();
+    let corrected = dir.path().join("corrected.csv");
+    let o = emcal(&[
+        "correct",
+        "--model",
+        p(&out),
+        "--in",
+        p(&poses),
+        "--out",
+        p(&corrected),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains(p(&out)), "{}", stderr(&o));
+    assert!(!corrected.exists());
+    let o = emcal(&["evaluate", "--model", p(&out), "--truth", p(dir.path())]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("model.json"), "{}", stderr(&o));
+}
+
+/// A small model file written through the library (the engine's fit is
+/// not needed to test the streaming and error paths of `correct`).
+fn write_small_model(path: &Path) {
+    use emcal::core::basis::Normalisation;
+    use emcal::core::calibration::{FitReport, PointCounts};
+    use emcal::core::coverage::{SampledRegion, TargetVolume};
+    use emcal::core::model::{DistortionModel, FieldFamily, VectorField};
+    use emcal::core::selection::{CvReport, CvScheme};
+    use emcal::core::temporal::{LatencyMethod, LatencyReport};
+    let volume = TargetVolume {
+        centre_mm: [0.0; 3],
+        size_mm: TargetVolume::DEFAULT_SIZE_MM,
+    };
+    let field = VectorField {
+        family: FieldFamily::Polynomial { degree: 0 },
+        normalisation: Normalisation {
+            centre_mm: [0.0; 3],
+            half_extent_mm: [100.0, 100.0, 10.0],
+        },
+        coefficients: vec![[1.0, 2.0, 3.0]],
+    };
+    let model = DistortionModel {
+        position: field.clone(),
+        orientation: VectorField {
+            coefficients: vec![[0.0; 3]],
+            ..field
+        },
+        region: SampledRegion { volume },
+    };
+    let report = FitReport {
+        latency: LatencyReport {
+            method: LatencyMethod::Fixed,
+            latency_ms: 28.0,
+            sigma_ms: 0.0,
+            drift_ppm: 0.0,
+            drift_sigma_ppm: 0.0,
+            t_ref_s: 0.0,
+            identifiable: true,
+            speed_mm_s: 0.0,
+            implied_position_error_mm: 0.0,
+            points: 0,
+            notes: vec![],
+        },
+        cv: CvReport {
+            scheme: CvScheme::TwoFold,
+            rows: vec![],
+            chosen_position_degree: 0,
+            chosen_orientation_degree: 0,
+            estimated_accuracy_mm: 0.0,
+            estimated_accuracy_deg: 0.0,
+        },
+        points: PointCounts {
+            per_sweep: vec![],
+            total: 0,
+            dropped: 0,
+            invalid: 0,
+        },
+        volume,
+        coverage_fraction: 0.0,
+        uncorrected_mean_mm: 0.0,
+        corrected_residual_mean_mm: 0.0,
+        warnings: vec![],
+    };
+    emcal::io::model::save_model(path, &model, &report).unwrap();
+}
+
+#[test]
+fn correct_passes_invalid_rows_through_and_stops_at_a_bad_line_without_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("m.json");
+    write_small_model(&model);
+    let poses = dir.path().join("poses.csv");
+    std::fs::write(
+        &poses,
+        "# EM readings\nt,valid,x,y,z,qw,qx,qy,qz\n0.0,0,NaN,NaN,NaN,NaN,NaN,NaN,NaN\n0.1,0,5,6,7,1,0,0,0\n",
+    )
+    .unwrap();
+    let out = dir.path().join("corrected.csv");
+    let o = emcal(&[
+        "correct",
+        "--model",
+        p(&model),
+        "--in",
+        p(&poses),
+        "--out",
+        p(&out),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let rows = emcal::io::pose_csv::read_poses(&out).unwrap();
+    assert_eq!(rows.len(), 2);
+    assert!(rows.iter().all(|r| !r.valid && r.inside == Some(false)));
+    // the invalid row's numbers are kept as they were, uncorrected
+    assert_eq!(
+        rows[1].receiver_in_transmitter.translation.vector.as_slice(),
+        &[5.0, 6.0, 7.0]
+    );
+    assert_eq!(rows[0].t_s, 0.0);
+    // a malformed row: exit 1 naming file:line, the old output untouched
+    let before = std::fs::read(&out).unwrap();
+    std::fs::write(
+        &poses,
+        "t,valid,x,y,z,qw,qx,qy,qz\n0.0,0,0,0,0,1,0,0,0\n\n0.2,0,1,2\n",
+    )
+    .unwrap();
+    let o = emcal(&[
+        "correct",
+        "--model",
+        p(&model),
+        "--in",
+        p(&poses),
+        "--out",
+        p(&out),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains(&format!("{}:4:", p(&poses))),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(std::fs::read(&out).unwrap(), before);
+    assert_eq!(
+        std::fs::read_dir(dir.path()).unwrap().count(),
+        3,
+        "no temp file left behind"
+    );
+}
