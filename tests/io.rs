@@ -758,3 +758,47 @@ fn a_model_that_could_not_be_loaded_back_is_never_written() {
     assert!(!p.exists());
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
 }
+
+/// The fenced code blocks of docs/FORMATS.md, in order.
+fn doc_blocks() -> Vec<String> {
+    let doc = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/FORMATS.md")).unwrap();
+    let mut blocks = vec![];
+    let mut cur: Option<String> = None;
+    for line in doc.lines() {
+        if line.starts_with("```") {
+            match cur.take() {
+                Some(b) => blocks.push(b),
+                None => cur = Some(String::new()),
+            }
+        } else if let Some(b) = cur.as_mut() {
+            b.push_str(line);
+            b.push('\n');
+        }
+    }
+    blocks
+}
+
+#[test]
+fn the_examples_in_formats_md_read_as_documented() {
+    let blocks = doc_blocks();
+    let dir = tempfile::tempdir().unwrap();
+    let rec_text = blocks
+        .iter()
+        .find(|b| b.starts_with("# emcal recording"))
+        .unwrap();
+    let rec = read_recording(&write_tmp(dir.path(), "r.csv", rec_text)).unwrap();
+    assert_eq!(rec.samples.len(), 4);
+    assert_eq!(rec.count(Tool::Stylus), (2, 1));
+    assert_eq!(rec.samples[2].frame, Some(88));
+    let setup_text = blocks
+        .iter()
+        .find(|b| b.contains("\"receiver_in_stylus_marker\""))
+        .unwrap();
+    let s = read_setup(&write_tmp(dir.path(), "s.json", setup_text)).unwrap();
+    assert_eq!(s.receiver_in_stylus_marker.translation.vector.z, -150.0);
+    for b in blocks.iter().filter(|b| b.starts_with("t,valid")) {
+        let rows = pose_csv::read_poses(&write_tmp(dir.path(), "p.csv", b)).unwrap();
+        assert_eq!(rows.len(), 2);
+        assert!(rows[0].valid && !rows[1].valid);
+    }
+}
