@@ -350,3 +350,149 @@ fn correct_passes_invalid_rows_through_and_stops_at_a_bad_line_without_output() 
         "no temp file left behind"
     );
 }
+
+fn mean_position_error(a: &[emcal::io::pose_csv::PoseRow], b: &[emcal::io::pose_csv::PoseRow]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let e: Vec<f64> = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| {
+            (x.receiver_in_transmitter.translation.vector - y.receiver_in_transmitter.translation.vector)
+                .norm()
+        })
+        .collect();
+    e.iter().sum::<f64>() / e.len() as f64
+}
+
+#[test]
+#[ignore = "needs devices::sim and core::calibration, which are not on main yet"]
+fn simulate_fit_correct_evaluate_end_to_end_on_pattern_c() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("session");
+    let o = emcal(&[
+        "simulate",
+        "--pattern",
+        "C",
+        "--speed",
+        "40",
+        "--seed",
+        "1",
+        "--out",
+        p(&s),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    for f in [
+        "V.csv",
+        "W.csv",
+        "latency_metal_free.csv",
+        "latency_in_place.csv",
+        "setup.json",
+        "truth/grid_measured.csv",
+        "truth/grid_true.csv",
+    ] {
+        assert!(s.join(f).is_file(), "simulate did not write {f}");
+    }
+    // the recordings read back and hold all three tools
+    let v = emcal::io::recording::read_recording(&s.join("V.csv")).unwrap();
+    for tool in [
+        emcal::core::sample::Tool::Receiver,
+        emcal::core::sample::Tool::Generator,
+        emcal::core::sample::Tool::Stylus,
+    ] {
+        assert!(v.count(tool).1 > 100, "{tool:?}");
+    }
+    // the same seed gives the same files
+    let s2 = dir.path().join("again");
+    let o = emcal(&[
+        "simulate",
+        "--pattern",
+        "C",
+        "--speed",
+        "40",
+        "--seed",
+        "1",
+        "--out",
+        p(&s2),
+    ]);
+    assert_eq!(o.status.code(), Some(0));
+    assert_eq!(
+        std::fs::read(s.join("V.csv")).unwrap(),
+        std::fs::read(s2.join("V.csv")).unwrap()
+    );
+
+    // latency from the metal-free recording: 28 ms within 0.5 ms (issue 2)
+    let o = emcal(&[
+        "latency",
+        "--setup",
+        p(&s.join("setup.json")),
+        "--recording",
+        p(&s.join("latency_metal_free.csv")),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let lat: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let ms = lat["latency_ms"].as_f64().unwrap();
+    assert!((ms - 28.0).abs() < 0.5, "latency {ms} ms");
+
+    let model = dir.path().join("model.json");
+    let report = dir.path().join("report.json");
+    let o = emcal(&[
+        "fit",
+        "--setup",
+        p(&s.join("setup.json")),
+        "--recording",
+        p(&s.join("V.csv")),
+        "--recording",
+        p(&s.join("W.csv")),
+        "--latency-recording",
+        p(&s.join("latency_in_place.csv")),
+        "--out",
+        p(&model),
+        "--report",
+        p(&report),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(stderr(&o).contains("chosen degrees"), "{}", stderr(&o));
+    let r = emcal::io::model::read_report(&report).unwrap();
+    assert_eq!(r.points.per_sweep.len(), 2);
+    assert_eq!(
+        emcal::io::model::load_model(&model).unwrap().report,
+        r.to_fit_report()
+    );
+
+    // correct the grid and judge it against the truth, independently of `evaluate`
+    let corrected = dir.path().join("corrected.csv");
+    let o = emcal(&[
+        "correct",
+        "--model",
+        p(&model),
+        "--in",
+        p(&s.join("truth/grid_measured.csv")),
+        "--out",
+        p(&corrected),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let measured = emcal::io::pose_csv::read_poses(&s.join("truth/grid_measured.csv")).unwrap();
+    let truth = emcal::io::pose_csv::read_poses(&s.join("truth/grid_true.csv")).unwrap();
+    let after_rows = emcal::io::pose_csv::read_poses(&corrected).unwrap();
+    let before = mean_position_error(&measured, &truth);
+    let after = mean_position_error(&after_rows, &truth);
+    eprintln!(
+        "grid: uncorrected mean {before:.2} mm, corrected {after:.3} mm ({:.1}x)",
+        before / after
+    );
+    assert!((15.0..=30.0).contains(&before), "uncorrected {before} mm");
+    assert!(after <= 1.2, "corrected mean error {after} mm");
+    assert!(before / after >= 15.0, "only {:.1}x better", before / after);
+
+    // evaluate agrees with what correct wrote
+    let o = emcal(&["evaluate", "--model", p(&model), "--truth", p(&s.join("truth"))]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let e: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let e_after = e["position_mm"]["after"]["mean"].as_f64().unwrap();
+    let e_before = e["position_mm"]["before"]["mean"].as_f64().unwrap();
+    assert!(
+        (e_after - after).abs() < 1e-9 && (e_before - before).abs() < 1e-9,
+        "{e}"
+    );
+    assert!(e["inside_fraction"].as_f64().unwrap() > 0.0);
+}
