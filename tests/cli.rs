@@ -203,6 +203,35 @@ fn missing_and_malformed_files_exit_with_1_naming_the_file_and_line() {
         let want = format!("{}:3:", p(&bad));
         assert!(stderr(&o).contains(&want), "{args:?}: {}", stderr(&o));
     }
+    // a well-formed recording without optical data: the fit names file and tools
+    let only_em = dir.path().join("only_em.csv");
+    std::fs::write(
+        &only_em,
+        "device,tool,t,valid,x,y,z,qw,qx,qy,qz\nmagnetic,receiver,0,1,0,0,0,1,0,0,0\noptical,stylus,0,0,0,0,0,0,0,0,0\n",
+    )
+    .unwrap();
+    for args in [
+        vec!["latency", "--setup", p(&setup), "--recording", p(&only_em)],
+        vec![
+            "fit",
+            "--setup",
+            p(&setup),
+            "--recording",
+            p(&only_em),
+            "--out",
+            p(&out),
+        ],
+    ] {
+        let o = emcal(&args);
+        assert_eq!(o.status.code(), Some(1), "{args:?}");
+        let e = stderr(&o);
+        assert!(
+            e.contains(p(&only_em)) && e.contains("generator, stylus"),
+            "{args:?}: {e}"
+        );
+        assert!(!e.contains("receiver,"), "{e}");
+    }
+    assert!(!out.exists());
     // correct with a missing model; evaluate with a missing truth dir
     let poses = dir.path().join("poses.csv");
     std::fs::write(&poses, "t,valid,x,y,z,qw,qx,qy,qz\n").unwrap();

@@ -87,6 +87,25 @@ fn receiver_centroid(sweeps: &[Recording]) -> Option<[f64; 3]> {
     (n > 0).then(|| sum.map(|v| v / n as f64))
 }
 
+/// Fail, naming the file, when a recording lacks valid samples of a tool
+/// the hybrid needs (the reader accepts such files; the fit cannot use them).
+pub fn require_all_tools(path: &std::path::Path, recording: &Recording) -> anyhow::Result<()> {
+    let missing: Vec<&str> = [Tool::Receiver, Tool::Generator, Tool::Stylus]
+        .into_iter()
+        .filter(|&t| recording.count(t).1 == 0)
+        .map(|t| t.as_str())
+        .collect();
+    if !missing.is_empty() {
+        anyhow::bail!(
+            "{}: no valid {} samples (the hybrid needs the magnetic receiver and the optical generator \
+             and stylus markers)",
+            path.display(),
+            missing.join(", ")
+        );
+    }
+    Ok(())
+}
+
 /// The short human summary printed to stderr.
 pub fn summary(report: &FitReport) -> String {
     let mut s = String::new();
@@ -162,11 +181,17 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
         .iter()
         .map(|p| read_recording(p))
         .collect::<Result<Vec<_>, _>>()?;
+    for (p, r) in args.recordings.iter().zip(&sweeps) {
+        require_all_tools(p, r)?;
+    }
     let latency_recording = args
         .latency_recording
         .as_deref()
         .map(read_recording)
         .transpose()?;
+    if let (Some(p), Some(r)) = (&args.latency_recording, &latency_recording) {
+        require_all_tools(p, r)?;
+    }
     let latency = match (&latency_recording, args.latency_ms) {
         (Some(r), _) => LatencySource::Dedicated(r),
         (None, Some(ms)) => LatencySource::FixedMs(ms),

@@ -30,6 +30,7 @@ pub fn run(args: LatencyArgs) -> anyhow::Result<()> {
     }
     let setup = read_setup(&args.setup)?;
     let recording = read_recording(&args.recording)?;
+    crate::cli::fit::require_all_tools(&args.recording, &recording)?;
     let options = LatencyOptions {
         max_abs_latency_ms: args.max_latency_ms,
         estimate_drift: !args.no_drift,
