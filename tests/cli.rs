@@ -2,12 +2,7 @@
 //! failures naming the file and line (exit 1), streaming `correct`, and
 //! simulate -> fit -> correct -> evaluate end to end on pattern C.
 
-// `#[path]` so this file also builds as its own test target (cargo
-// auto-discovers tests/*.rs) as well as a module of tests/main.rs.
-#[path = "common/mod.rs"]
-#[allow(clippy::duplicate_mod)]
-mod common;
-use common::emcal_bin;
+use crate::common::emcal_bin;
 use std::path::Path;
 use std::process::{Command, Output};
 
