@@ -1,8 +1,427 @@
-//! `emcal serve`.
+//! `emcal serve`: read EM receiver poses from a tracker, correct them with a
+//! distortion model and stream them over OpenIGTLink (TRANSFORM messages
+//! that 3D Slicer accepts, with the `inside` flag as v3 metadata and STATUS
+//! messages). See `devices::igtl::server` for the wire behaviour.
+//!
+//! Magnetic sources: `replay:FILE.csv` (the receiver rows of a recording CSV,
+//! paced by their time stamps, `--replay-speed 0` = as fast as possible),
+//! `sim` (the simulated rig, live) and `igtl:HOST[:PORT]` (the receiver of
+//! an OpenIGTLink server such as PLUS, mapped with `--igtl-map`).
+
+use crate::core::model::DistortionModel;
+use crate::core::pose::pose_from_parts;
+use crate::core::sample::{Device, Sample, Tool};
+use crate::devices::igtl::client::{IgtlOptions, IgtlTracker, parse_tool_map};
+use crate::devices::igtl::server::{CorrectedPose, IgtlServer, ServerOptions, VersionPolicy};
+use crate::devices::{DeviceError, DeviceEvent, DeviceStatus, Tracker, spawn_stream};
+use anyhow::{Context, bail};
+use std::io::BufRead;
+use std::net::{IpAddr, SocketAddr};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 #[derive(Debug, clap::Args)]
-pub struct ServeArgs {}
+pub struct ServeArgs {
+    /// Distortion model JSON (from `emcal fit`).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// EM source: `replay:FILE.csv`, `sim` or `igtl:HOST[:PORT]`.
+    #[arg(long)]
+    pub magnetic: String,
+    /// TCP port to serve on (0 = any free port; the chosen one is logged).
+    #[arg(long, default_value_t = crate::devices::igtl::server::DEFAULT_SERVE_PORT)]
+    pub port: u16,
+    /// Address to bind; loopback unless told otherwise.
+    #[arg(long, default_value = "127.0.0.1")]
+    pub bind: IpAddr,
+    /// DEVICE_NAME of the streamed transform (at most 20 characters).
+    #[arg(long, default_value = "ReceiverToTransmitterCorrected")]
+    pub device_name: String,
+    /// Header version sent: auto (v1 until the client speaks v3, like PLUS), 1 or 2.
+    #[arg(long, default_value = "auto", value_parser = ["auto", "1", "2"])]
+    pub header_version: String,
+    /// Messages queued per client before its oldest are dropped.
+    #[arg(long, default_value_t = 256)]
+    pub queue: usize,
+    #[arg(long, default_value_t = 16)]
+    pub max_clients: usize,
+    /// Wait for this many clients before starting the EM source.
+    #[arg(long, default_value_t = 0)]
+    pub wait_clients: usize,
+    /// Upper bound on the wait for `--wait-clients` (seconds).
+    #[arg(long, default_value_t = 60.0)]
+    pub wait_timeout_s: f64,
+    /// Replay pacing: 1 = real time, 2 = twice as fast, 0 = as fast as possible.
+    #[arg(long, default_value_t = 1.0)]
+    pub replay_speed: f64,
+    /// For `igtl:` sources: `Name=tool,...` (default ReceiverToTransmitter=receiver).
+    #[arg(long)]
+    pub igtl_map: Option<String>,
+}
 
-pub fn run(_args: ServeArgs) -> anyhow::Result<()> {
-    anyhow::bail!("emcal serve is not implemented yet")
+/// Load a model file. TODO(io): switch to `io::model::load_model` once the
+/// versioned model file lands; until then the JSON is the model itself.
+fn load_model(path: &Path) -> anyhow::Result<DistortionModel> {
+    let f = std::fs::File::open(path).with_context(|| format!("cannot open model {}", path.display()))?;
+    serde_json::from_reader(std::io::BufReader::new(f))
+        .map_err(|e| anyhow::anyhow!("{}:{}: invalid model: {e}", path.display(), e.line()))
+}
+
+pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+    let model = load_model(&args.model)?;
+    if !(args.replay_speed.is_finite() && args.replay_speed >= 0.0) {
+        bail!("--replay-speed must be >= 0");
+    }
+    let tracker = open_source(&args)?;
+    let options = ServerOptions {
+        bind: SocketAddr::new(args.bind, args.port),
+        device_name: args.device_name.clone(),
+        version: match args.header_version.as_str() {
+            "1" => VersionPolicy::V1,
+            "2" => VersionPolicy::V2,
+            _ => VersionPolicy::Auto,
+        },
+        queue_capacity: args.queue.max(1),
+        max_clients: args.max_clients.max(1),
+        log: Arc::new(|line: &str| eprintln!("emcal serve: {line}")),
+        ..ServerOptions::default()
+    };
+    let server =
+        IgtlServer::bind(options).with_context(|| format!("cannot listen on {}:{}", args.bind, args.port))?;
+    eprintln!(
+        "emcal serve: listening on {} (device '{}', source {})",
+        server.local_addr(),
+        args.device_name,
+        tracker.describe()
+    );
+    if args.wait_clients > 0 {
+        let timeout = Duration::from_secs_f64(args.wait_timeout_s.clamp(0.0, 1e6));
+        if !server.wait_for_clients(args.wait_clients, timeout) {
+            bail!(
+                "no {} client(s) connected within {:.0} s",
+                args.wait_clients,
+                args.wait_timeout_s
+            );
+        }
+        eprintln!(
+            "emcal serve: {} client(s) connected, streaming",
+            args.wait_clients
+        );
+    }
+    let handle = spawn_stream(tracker, 64, Arc::new(|| {}));
+    let mut served = 0u64;
+    let mut outside = 0u64;
+    loop {
+        let Ok(ev) = handle.events.recv() else { break };
+        match ev {
+            DeviceEvent::Samples(samples) => {
+                for s in samples.iter().filter(|s| s.tool == Tool::Receiver) {
+                    let pose = if s.valid {
+                        let c = model.correct(&s.tool_in_device);
+                        outside += u64::from(!c.inside);
+                        CorrectedPose {
+                            t_s: s.t_host_s,
+                            valid: true,
+                            receiver_in_transmitter: c.receiver_in_transmitter,
+                            inside: c.inside,
+                        }
+                    } else {
+                        CorrectedPose {
+                            t_s: s.t_host_s,
+                            valid: false,
+                            receiver_in_transmitter: s.tool_in_device,
+                            inside: false,
+                        }
+                    };
+                    server.publish(&pose);
+                    served += 1;
+                }
+            }
+            DeviceEvent::Warning(w) => eprintln!("emcal serve: {w}"),
+            DeviceEvent::Status(_) => {}
+            DeviceEvent::Closed(why) => {
+                eprintln!(
+                    "emcal serve: source stopped: {}",
+                    why.unwrap_or_else(|| "closed".into())
+                );
+                break;
+            }
+        }
+    }
+    let flushed = server.flush(Duration::from_secs(5));
+    eprintln!(
+        "emcal serve: served {served} pose(s) ({outside} outside the fitted region){}",
+        if flushed {
+            ""
+        } else {
+            "; some clients were not flushed"
+        }
+    );
+    Ok(())
+}
+
+fn open_source(args: &ServeArgs) -> anyhow::Result<Box<dyn Tracker>> {
+    let spec = args.magnetic.trim();
+    if let Some(path) = spec.strip_prefix("replay:") {
+        return Ok(Box::new(ReplayReceiver::open(
+            Path::new(path),
+            args.replay_speed,
+        )?));
+    }
+    if let Some(addr) = spec.strip_prefix("igtl:") {
+        let mut options = IgtlOptions::default();
+        options.tools = match &args.igtl_map {
+            Some(m) => parse_tool_map(m).map_err(anyhow::Error::msg)?,
+            None => vec![("ReceiverToTransmitter".into(), Tool::Receiver)],
+        };
+        return Ok(Box::new(IgtlTracker::connect(addr, &options)?));
+    }
+    if spec == "sim" {
+        return Ok(Box::new(SimReceiver::new()));
+    }
+    bail!("unknown --magnetic source '{spec}' (replay:FILE.csv, sim or igtl:HOST[:PORT])")
+}
+
+/// The receiver rows of a recording CSV, paced by their time stamps.
+/// TODO(io): use `io::recording` / `devices::replay` once they land; this
+/// reads just the columns it needs, with file:line errors.
+struct ReplayReceiver {
+    path: PathBuf,
+    lines: std::io::Lines<std::io::BufReader<std::fs::File>>,
+    line_no: usize,
+    speed: f64,
+    start: Option<(Instant, f64)>,
+    pending: Option<Sample>,
+    done: bool,
+}
+
+impl ReplayReceiver {
+    fn open(path: &Path, speed: f64) -> anyhow::Result<Self> {
+        let f =
+            std::fs::File::open(path).with_context(|| format!("cannot open recording {}", path.display()))?;
+        let mut r = ReplayReceiver {
+            path: path.to_path_buf(),
+            lines: std::io::BufReader::new(f).lines(),
+            line_no: 0,
+            speed,
+            start: None,
+            pending: None,
+            done: false,
+        };
+        // header
+        loop {
+            let Some(line) = r.next_line()? else {
+                bail!("{}: empty recording", path.display());
+            };
+            let l = line.trim();
+            if l.is_empty() || l.starts_with('#') {
+                continue;
+            }
+            if !l.starts_with("device,tool,t,valid,x,y,z,qw,qx,qy,qz") {
+                bail!(
+                    "{}:{}: not a recording CSV header: '{l}'",
+                    path.display(),
+                    r.line_no
+                );
+            }
+            break;
+        }
+        Ok(r)
+    }
+
+    fn next_line(&mut self) -> anyhow::Result<Option<String>> {
+        match self.lines.next() {
+            None => Ok(None),
+            Some(l) => {
+                self.line_no += 1;
+                Ok(Some(l.with_context(|| {
+                    format!("{}:{}: read error", self.path.display(), self.line_no)
+                })?))
+            }
+        }
+    }
+
+    fn err(&self, msg: impl std::fmt::Display) -> DeviceError {
+        DeviceError::Protocol(format!("{}:{}: {msg}", self.path.display(), self.line_no))
+    }
+
+    /// Next receiver sample in the file, or None at the end.
+    fn next_receiver(&mut self) -> Result<Option<Sample>, DeviceError> {
+        loop {
+            let line = self
+                .next_line()
+                .map_err(|e| DeviceError::Protocol(format!("{e:#}")))?;
+            let Some(line) = line else { return Ok(None) };
+            let l = line.trim();
+            if l.is_empty() || l.starts_with('#') {
+                continue;
+            }
+            let f: Vec<&str> = l.split(',').map(str::trim).collect();
+            if f.len() < 11 {
+                return Err(self.err(format!("expected 11 columns, found {}", f.len())));
+            }
+            if f[0] != "magnetic" || f[1] != "receiver" {
+                continue;
+            }
+            let num = |i: usize| -> Result<f64, DeviceError> {
+                f[i].parse::<f64>()
+                    .map_err(|_| self.err(format!("bad number '{}'", f[i])))
+            };
+            let t = num(2)?;
+            if !t.is_finite() {
+                return Err(self.err("time stamp is not finite"));
+            }
+            let valid = match f[3] {
+                "1" => true,
+                "0" => false,
+                other => return Err(self.err(format!("valid must be 0 or 1, found '{other}'"))),
+            };
+            let parts = (|| {
+                Ok::<_, DeviceError>(([num(4)?, num(5)?, num(6)?], [num(7)?, num(8)?, num(9)?, num(10)?]))
+            })();
+            let (valid, pose) = match parts.map(|(p, q)| pose_from_parts(p, q)) {
+                Ok(Ok(p)) => (valid, p),
+                // an invalid row's pose is meaningless, whatever it holds
+                _ if !valid => (false, crate::core::pose::Pose::identity()),
+                Ok(Err(e)) => return Err(self.err(e)),
+                Err(e) => return Err(e),
+            };
+            let frame = match f.get(11) {
+                Some(s) if !s.is_empty() => {
+                    Some(s.parse().map_err(|_| self.err(format!("bad frame '{s}'")))?)
+                }
+                _ => None,
+            };
+            return Ok(Some(Sample {
+                device: Device::Magnetic,
+                tool: Tool::Receiver,
+                t_host_s: t,
+                valid,
+                tool_in_device: pose,
+                frame,
+            }));
+        }
+    }
+}
+
+impl Tracker for ReplayReceiver {
+    fn describe(&self) -> String {
+        format!("replay of {}", self.path.display())
+    }
+
+    fn read(&mut self) -> Result<Vec<Sample>, DeviceError> {
+        if self.done {
+            return Err(DeviceError::Closed("end of replay".into()));
+        }
+        let mut out = Vec::new();
+        let batch_until = Instant::now() + Duration::from_millis(100);
+        loop {
+            let s = match self.pending.take() {
+                Some(s) => s,
+                None => match self.next_receiver()? {
+                    Some(s) => s,
+                    None => {
+                        self.done = true;
+                        return Ok(out);
+                    }
+                },
+            };
+            if self.speed > 0.0 {
+                let (t0_wall, t0_s) = *self.start.get_or_insert((Instant::now(), s.t_host_s));
+                let due = t0_wall + Duration::from_secs_f64(((s.t_host_s - t0_s) / self.speed).max(0.0));
+                let now = Instant::now();
+                if due > now {
+                    if !out.is_empty() || due > batch_until {
+                        // deliver what is due, come back for this one
+                        self.pending = Some(s);
+                        if out.is_empty() {
+                            std::thread::sleep((batch_until - now).min(due - now));
+                        }
+                        return Ok(out);
+                    }
+                    // pacing a live replay, not timing a test
+                    std::thread::sleep(due - now);
+                }
+                out.push(s);
+                return Ok(out);
+            }
+            out.push(s);
+            if out.len() >= 256 {
+                return Ok(out);
+            }
+        }
+    }
+
+    fn status(&self) -> DeviceStatus {
+        DeviceStatus {
+            connected: !self.done,
+            rate_hz: 0.0,
+            tools_visible: vec![(Tool::Receiver, true)],
+            message: if self.done {
+                "end of replay".into()
+            } else {
+                "replaying".into()
+            },
+        }
+    }
+}
+
+/// The simulated rig's receiver, live.
+struct SimReceiver {
+    samples: Box<dyn Iterator<Item = Sample> + Send>,
+    start: Instant,
+    t0_s: f64,
+}
+
+impl SimReceiver {
+    fn new() -> Self {
+        use crate::devices::sim::{Pattern, Rig, SimOptions};
+        let options = SimOptions {
+            seed: 1,
+            latency_s: 0.028,
+            drift_ppm: 0.0,
+            em_rate_hz: 40.0,
+            optical_rate_hz: 20.0,
+            volume: crate::core::coverage::TargetVolume {
+                centre_mm: [0.0, 0.0, 250.0],
+                size_mm: crate::core::coverage::TargetVolume::DEFAULT_SIZE_MM,
+            },
+        };
+        let rig = Rig::new(&options);
+        let t0_s = crate::devices::igtl::client::host_now_s();
+        SimReceiver {
+            samples: Box::new(
+                rig.live(Pattern::C, 40.0, 1, t0_s)
+                    .filter(|s| s.tool == Tool::Receiver),
+            ),
+            start: Instant::now(),
+            t0_s,
+        }
+    }
+}
+
+impl Tracker for SimReceiver {
+    fn describe(&self) -> String {
+        "simulated EM tracker".into()
+    }
+    fn read(&mut self) -> Result<Vec<Sample>, DeviceError> {
+        let Some(s) = self.samples.next() else {
+            return Err(DeviceError::Closed("simulation ended".into()));
+        };
+        let due = self.start + Duration::from_secs_f64((s.t_host_s - self.t0_s).max(0.0));
+        let now = Instant::now();
+        if due > now {
+            std::thread::sleep(due - now);
+        }
+        Ok(vec![s])
+    }
+    fn status(&self) -> DeviceStatus {
+        DeviceStatus {
+            connected: true,
+            rate_hz: 40.0,
+            tools_visible: vec![(Tool::Receiver, true)],
+            message: "simulating".into(),
+        }
+    }
 }
