@@ -35,8 +35,9 @@ pub struct ServeArgs {
     /// Address to bind; loopback unless told otherwise.
     #[arg(long, default_value = "127.0.0.1")]
     pub bind: IpAddr,
-    /// DEVICE_NAME of the streamed transform (at most 20 characters).
-    #[arg(long, default_value = "ReceiverToTransmitterCorrected")]
+    /// Name of the streamed transform (DEVICE_NAME keeps the first 20
+    /// characters; v3 clients also get the whole name as IGTL_DEVICE_NAME).
+    #[arg(long, default_value = "CorrectedReceiver")]
     pub device_name: String,
     /// Header version sent: auto (v1 until the client speaks v3, like PLUS), 1 or 2.
     #[arg(long, default_value = "auto", value_parser = ["auto", "1", "2"])]

@@ -303,7 +303,18 @@ impl IgtlTracker {
     }
 
     fn tool_of(&mut self, name: &str) -> Option<Tool> {
-        let t = self.map.get(name).copied();
+        // DEVICE_NAME holds 20 bytes: senders (PLUS) truncate longer names,
+        // e.g. "ReceiverToTransmitter" arrives as "ReceiverToTransmitte".
+        let t = self.map.get(name).copied().or_else(|| {
+            (name.len() == 20)
+                .then(|| {
+                    self.map
+                        .iter()
+                        .find(|(k, _)| k.len() > 20 && k.as_bytes().starts_with(name.as_bytes()))
+                })
+                .flatten()
+                .map(|(_, &t)| t)
+        });
         if t.is_none() && self.unmapped.insert(name.to_string()) {
             self.warnings.push(format!(
                 "OpenIGTLink {}: ignoring transform '{name}' (not mapped to a tool)",

@@ -51,7 +51,9 @@ pub enum VersionPolicy {
 #[derive(Clone)]
 pub struct ServerOptions {
     pub bind: SocketAddr,
-    /// DEVICE_NAME of the TRANSFORM (and STATUS) messages, at most 20 bytes.
+    /// Name of the TRANSFORM (and STATUS) messages. DEVICE_NAME holds 20
+    /// bytes: a longer name is truncated there and sent whole as v3
+    /// metadata `IGTL_DEVICE_NAME`, as PLUS does.
     pub device_name: String,
     pub version: VersionPolicy,
     /// Messages queued per client before the oldest are dropped.
@@ -68,7 +70,7 @@ impl Default for ServerOptions {
     fn default() -> Self {
         ServerOptions {
             bind: SocketAddr::from(([127, 0, 0, 1], DEFAULT_SERVE_PORT)),
-            device_name: "ReceiverToTransmitterCorrected".into(),
+            device_name: "CorrectedReceiver".into(),
             version: VersionPolicy::Auto,
             queue_capacity: 256,
             max_incoming_body: 64 * 1024,
@@ -267,13 +269,17 @@ impl IgtlServer {
         let ts = Timestamp::from_secs_f64(pose.t_s);
         let transform = pose.valid.then(|| {
             let tr = Transform::from_pose(&pose.receiver_in_transmitter);
-            let v1 = Message::v1(&opts.device_name, ts, Body::Transform(tr));
+            let v1 = Message::v1(header_name(&opts.device_name), ts, Body::Transform(tr));
             let mut v2 = v1.clone();
             v2.version = HeaderVersion::V2;
             v2.metadata = vec![
                 ("TransformStatus".into(), "OK".into()),
                 ("CorrectionStatus".into(), state_name(state).into()),
             ];
+            if opts.device_name.len() > 20 {
+                v2.metadata
+                    .push(("IGTL_DEVICE_NAME".into(), opts.device_name.clone()));
+            }
             (encode(&v1), encode(&v2))
         });
         let status = status_messages(&opts.device_name, ts, state);
@@ -313,6 +319,11 @@ impl Drop for IgtlServer {
     }
 }
 
+/// The DEVICE_NAME field: the first 20 bytes of the name (ASCII, checked at bind).
+fn header_name(name: &str) -> &str {
+    name.get(..20).unwrap_or(name)
+}
+
 fn state_name(s: State) -> &'static str {
     match s {
         State::Inside => "INSIDE",
@@ -335,7 +346,7 @@ fn status_messages(device: &str, ts: Timestamp, state: State) -> (Bytes, Bytes) 
         State::Invalid => (13, 0, "EM sample invalid: no corrected pose"),
     };
     let v1 = Message::v1(
-        device,
+        header_name(device),
         ts,
         Body::Status(Status {
             code,
@@ -347,6 +358,9 @@ fn status_messages(device: &str, ts: Timestamp, state: State) -> (Bytes, Bytes) 
     let mut v2 = v1.clone();
     v2.version = HeaderVersion::V2;
     v2.metadata = vec![("CorrectionStatus".into(), state_name(state).into())];
+    if device.len() > 20 {
+        v2.metadata.push(("IGTL_DEVICE_NAME".into(), device.to_string()));
+    }
     (encode(&v1), encode(&v2))
 }
 
@@ -553,7 +567,7 @@ fn handle_request(shared: &Shared, c: &Client, msg: &Message) {
                 None => {
                     // no data yet: an empty-bodied TRANSFORM is not valid, answer with a STATUS
                     let m = Message::v1(
-                        &shared.options.device_name,
+                        header_name(&shared.options.device_name),
                         Timestamp(0),
                         Body::Status(Status {
                             code: 4,
