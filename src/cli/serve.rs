@@ -113,8 +113,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let handle = spawn_stream(tracker, 64, Arc::new(|| {}));
     let mut served = 0u64;
     let mut outside = 0u64;
-    loop {
-        let Ok(ev) = handle.events.recv() else { break };
+    while let Ok(ev) = handle.events.recv() {
         match ev {
             DeviceEvent::Samples(samples) => {
                 for s in samples.iter().filter(|s| s.tool == Tool::Receiver) {
@@ -171,10 +170,12 @@ fn open_source(args: &ServeArgs) -> anyhow::Result<Box<dyn Tracker>> {
         )?));
     }
     if let Some(addr) = spec.strip_prefix("igtl:") {
-        let mut options = IgtlOptions::default();
-        options.tools = match &args.igtl_map {
-            Some(m) => parse_tool_map(m).map_err(anyhow::Error::msg)?,
-            None => vec![("ReceiverToTransmitter".into(), Tool::Receiver)],
+        let options = IgtlOptions {
+            tools: match &args.igtl_map {
+                Some(m) => parse_tool_map(m).map_err(anyhow::Error::msg)?,
+                None => vec![("ReceiverToTransmitter".into(), Tool::Receiver)],
+            },
+            ..IgtlOptions::default()
         };
         return Ok(Box::new(IgtlTracker::connect(addr, &options)?));
     }

@@ -386,17 +386,15 @@ impl IgtlTracker {
                     }
                 }
             }
-            Body::Status(st) => {
-                if st.code != STATUS_OK {
-                    if let Some(&tool) = self.map.get(&msg.device_name) {
-                        let s = self.sample(tool, false, Pose::identity(), &msg, arrival_s);
-                        out.push(s);
-                    } else {
-                        self.warnings.push(format!(
-                            "OpenIGTLink {}: status {} from '{}': {} {}",
-                            self.addr, st.code, msg.device_name, st.error_name, st.message
-                        ));
-                    }
+            Body::Status(st) if st.code != STATUS_OK => {
+                if let Some(&tool) = self.map.get(&msg.device_name) {
+                    let s = self.sample(tool, false, Pose::identity(), &msg, arrival_s);
+                    out.push(s);
+                } else {
+                    self.warnings.push(format!(
+                        "OpenIGTLink {}: status {} from '{}': {} {}",
+                        self.addr, st.code, msg.device_name, st.error_name, st.message
+                    ));
                 }
             }
             Body::RtsTrackingData { status } if *status != 0 => {
