@@ -1,6 +1,8 @@
 //! NDI Combined API: the codec against the spec's worked examples and
 //! property tests, the serial driver against the pty emulator (including its
 //! failure modes), and the emulator against NDI's own C API (ndicapi).
+// 0.7071 is the spec's literal value; index loops compare parallel arrays.
+#![allow(clippy::approx_constant, clippy::needless_range_loop)]
 
 use emcal::core::pose::{Pose, pose_from_parts, pose_to_parts};
 use emcal::core::sample::{Device, Sample, Tool};
