@@ -10,6 +10,7 @@
 pub mod fob;
 pub mod igtl;
 pub mod ndi;
+pub mod open;
 pub mod replay;
 pub mod sim;
 

@@ -1,0 +1,200 @@
+//! Device spec strings (`ndi:/dev/ttyUSB1`, `fob:/dev/ttyUSB0`,
+//! `igtl:host:port`) parsed and opened as [`Tracker`]s, for `emcal record`
+//! and the wizard's set-up step.
+//!
+//! Syntax: `KIND:ADDRESS[?key=value&...]`. NDI keys: `baud` (rate after
+//! `COMM`, default 115200) and `reply` (`bx`, the default, or `tx`).
+
+use crate::core::sample::{Device, Tool};
+use crate::devices::ndi::codec::Baud;
+use crate::devices::ndi::{NdiConfig, NdiTracker, ReplyMode};
+use crate::devices::{DeviceError, Tracker};
+
+/// A parsed device spec.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum DeviceSpec {
+    /// NDI Combined API (Polaris, Vega, Aurora) on a serial port.
+    Ndi {
+        path: String,
+        baud: Baud,
+        mode: ReplyMode,
+    },
+    /// Ascension Flock of Birds / miniBIRD on a serial port.
+    Fob { path: String },
+    /// OpenIGTLink server (e.g. PLUS) at host:port.
+    Igtl { host: String, port: u16 },
+}
+
+/// Why a spec string is not understood.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("device spec {spec:?}: {message} (expected ndi:PORT, fob:PORT or igtl:HOST:PORT)")]
+pub struct SpecError {
+    pub spec: String,
+    pub message: String,
+}
+
+/// Parse `ndi:/dev/ttyUSB1?baud=115200&reply=tx`, `fob:/dev/ttyUSB0`, `igtl:localhost:18944`.
+pub fn parse_spec(spec: &str) -> Result<DeviceSpec, SpecError> {
+    let fail = |m: &str| SpecError {
+        spec: spec.to_string(),
+        message: m.to_string(),
+    };
+    let (kind, rest) = spec.split_once(':').ok_or_else(|| fail("no device kind"))?;
+    let (address, query) = match rest.split_once('?') {
+        Some((a, q)) => (a, q),
+        None => (rest, ""),
+    };
+    if address.is_empty() {
+        return Err(fail("no port or address"));
+    }
+    let mut params = Vec::new();
+    for kv in query.split('&').filter(|s| !s.is_empty()) {
+        let (k, v) = kv
+            .split_once('=')
+            .ok_or_else(|| fail(&format!("option {kv:?} is not key=value")))?;
+        params.push((k, v));
+    }
+    match kind.to_ascii_lowercase().as_str() {
+        "ndi" => {
+            let mut baud = Baud::B115200;
+            let mut mode = ReplyMode::Binary;
+            for (k, v) in params {
+                match k {
+                    "baud" => {
+                        baud = v
+                            .parse::<u32>()
+                            .ok()
+                            .and_then(Baud::from_rate)
+                            .ok_or_else(|| fail(&format!("baud {v:?} is not one COMM can set")))?;
+                    }
+                    "reply" => {
+                        mode = match v.to_ascii_lowercase().as_str() {
+                            "bx" => ReplyMode::Binary,
+                            "tx" => ReplyMode::Text,
+                            _ => return Err(fail(&format!("reply {v:?} must be bx or tx"))),
+                        }
+                    }
+                    _ => return Err(fail(&format!("unknown NDI option {k:?}"))),
+                }
+            }
+            Ok(DeviceSpec::Ndi {
+                path: address.to_string(),
+                baud,
+                mode,
+            })
+        }
+        "fob" => {
+            if let Some((k, _)) = params.first() {
+                return Err(fail(&format!("unknown Flock of Birds option {k:?}")));
+            }
+            Ok(DeviceSpec::Fob {
+                path: address.to_string(),
+            })
+        }
+        "igtl" => {
+            let (host, port) = address
+                .rsplit_once(':')
+                .ok_or_else(|| fail("OpenIGTLink needs HOST:PORT"))?;
+            let port = port
+                .parse::<u16>()
+                .map_err(|_| fail(&format!("port {port:?} is not a number")))?;
+            if host.is_empty() {
+                return Err(fail("OpenIGTLink needs HOST:PORT"));
+            }
+            Ok(DeviceSpec::Igtl {
+                host: host.to_string(),
+                port,
+            })
+        }
+        other => Err(fail(&format!("unknown device kind {other:?}"))),
+    }
+}
+
+/// Open the tracker for `spec` in the role `device`. `roms` are the passive
+/// tool definitions (tool, file bytes) for an optical NDI tracker, in the
+/// order they are loaded; an optical NDI tracker without them tracks wired
+/// (active) tools as stylus then generator; a magnetic NDI tracker (Aurora)
+/// tracks its first sensor as the receiver.
+pub fn open_tracker(
+    spec: &DeviceSpec,
+    device: Device,
+    roms: &[(Tool, Vec<u8>)],
+) -> Result<Box<dyn Tracker>, DeviceError> {
+    match spec {
+        DeviceSpec::Ndi { path, baud, mode } => {
+            let mut config = NdiConfig::new(path.clone(), device);
+            config.baud = *baud;
+            config.mode = *mode;
+            match device {
+                Device::Optical if roms.is_empty() => {
+                    config.wired_tools = vec![Tool::Stylus, Tool::Generator]
+                }
+                Device::Optical => config.passive_tools = roms.to_vec(),
+                Device::Magnetic => {
+                    if !roms.is_empty() {
+                        return Err(DeviceError::Protocol(
+                            ".rom files are for the optical tracker, not for the magnetic one".into(),
+                        ));
+                    }
+                    config.wired_tools = vec![Tool::Receiver];
+                }
+            }
+            Ok(Box::new(NdiTracker::open(config)?))
+        }
+        DeviceSpec::Fob { path } => Err(DeviceError::Device(format!(
+            "Flock of Birds driver is not available in this build yet (asked for {path})"
+        ))),
+        DeviceSpec::Igtl { host, port } => Err(DeviceError::Device(format!(
+            "OpenIGTLink tracker client is not available in this build yet (asked for {host}:{port})"
+        ))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn specs_parse_and_bad_ones_say_why() {
+        assert_eq!(
+            parse_spec("ndi:/dev/ttyUSB1").unwrap(),
+            DeviceSpec::Ndi {
+                path: "/dev/ttyUSB1".into(),
+                baud: Baud::B115200,
+                mode: ReplyMode::Binary
+            }
+        );
+        assert_eq!(
+            parse_spec("ndi:/dev/ttyS0?baud=57600&reply=tx").unwrap(),
+            DeviceSpec::Ndi {
+                path: "/dev/ttyS0".into(),
+                baud: Baud::B57600,
+                mode: ReplyMode::Text
+            }
+        );
+        assert_eq!(
+            parse_spec("fob:/dev/ttyUSB0").unwrap(),
+            DeviceSpec::Fob {
+                path: "/dev/ttyUSB0".into()
+            }
+        );
+        assert_eq!(
+            parse_spec("igtl:localhost:18944").unwrap(),
+            DeviceSpec::Igtl {
+                host: "localhost".into(),
+                port: 18944
+            }
+        );
+        let e = parse_spec("ndi:/dev/x?baud=12345").unwrap_err().to_string();
+        assert!(e.contains("baud \"12345\""), "{e}");
+        assert!(
+            parse_spec("usb:/dev/x")
+                .unwrap_err()
+                .to_string()
+                .contains("unknown device kind")
+        );
+        assert!(parse_spec("/dev/ttyUSB0").is_err());
+        assert!(parse_spec("igtl:localhost").is_err());
+        assert!(parse_spec("ndi:").is_err());
+    }
+}
