@@ -1,4 +1,6 @@
 //! All integration tests in one binary (one link, shared helpers).
 
+mod cli;
 mod common;
+mod io;
 mod ndi;
