@@ -5,3 +5,4 @@ mod common;
 mod io;
 mod temporal;
 mod igtl;
+mod ndi;
