@@ -1,0 +1,416 @@
+//! The free-hand operator: sweep paths of the paper's patterns A-E (Fig. 8)
+//! over the target volume, a hand that follows them with a varying speed,
+//! slow wander, physiological tremor and slow tilts of the rod, and the
+//! motions of the dedicated latency recordings (fast varied motion; quick
+//! in-place strokes). Everything is a deterministic function of time once
+//! drawn from a seeded generator.
+
+use crate::core::coverage::TargetVolume;
+use crate::core::pose::Pose;
+use nalgebra::{Translation3, UnitQuaternion, Vector3};
+use rand::Rng;
+use std::f64::consts::TAU;
+
+/// `amp * sin(omega * t + phase)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Harmonic {
+    pub amp: f64,
+    pub omega: f64,
+    pub phase: f64,
+}
+
+impl Harmonic {
+    fn random<R: Rng>(rng: &mut R, amp: (f64, f64), freq_hz: (f64, f64)) -> Self {
+        Self {
+            amp: rng.random_range(amp.0..=amp.1),
+            omega: TAU * rng.random_range(freq_hz.0..=freq_hz.1),
+            phase: rng.random_range(0.0..TAU),
+        }
+    }
+    fn at(&self, t: f64) -> f64 {
+        self.amp * (self.omega * t + self.phase).sin()
+    }
+}
+
+fn sum(hs: &[Harmonic], t: f64) -> f64 {
+    hs.iter().map(|h| h.at(t)).sum()
+}
+
+/// The operator's hand: everything but the path itself, as functions of
+/// absolute time (s), so consecutive motions join without jumps.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Hand {
+    /// Relative speed modulation `1 + sum a cos(omega t + phase)`, |sum a| <= 0.3.
+    speed: Vec<Harmonic>,
+    wander_mm: [Vec<Harmonic>; 3],
+    tremor_mm: [Vec<Harmonic>; 3],
+    /// Rotation vector of the rod's tilt (rad, transmitter frame).
+    tilt_rad: [Vec<Harmonic>; 3],
+    base: UnitQuaternion<f64>,
+}
+
+impl Hand {
+    /// A hand drawn at random; `tilt_deg` and `roll_deg` bound the rod's tilts,
+    /// `tilt_hz` their frequency band.
+    pub fn random<R: Rng>(
+        rng: &mut R,
+        base: UnitQuaternion<f64>,
+        tilt_deg: f64,
+        roll_deg: f64,
+        tilt_hz: (f64, f64),
+    ) -> Self {
+        let split = rng.random_range(0.35..0.65);
+        let speed = vec![
+            Harmonic::random(rng, (0.3 * split, 0.3 * split), (0.08, 0.25)),
+            Harmonic::random(rng, (0.3 * (1.0 - split), 0.3 * (1.0 - split)), (0.3, 0.7)),
+        ];
+        let wander = |rng: &mut R, a: f64| {
+            vec![
+                Harmonic::random(rng, (0.6 * a, a), (0.04, 0.12)),
+                Harmonic::random(rng, (0.3 * a, 0.5 * a), (0.15, 0.35)),
+            ]
+        };
+        let wander_mm = [wander(rng, 3.0), wander(rng, 3.0), wander(rng, 1.2)];
+        let tremor = |rng: &mut R| {
+            vec![
+                Harmonic::random(rng, (0.08, 0.2), (8.0, 12.0)),
+                Harmonic::random(rng, (0.03, 0.08), (8.0, 12.0)),
+            ]
+        };
+        let tremor_mm = [tremor(rng), tremor(rng), tremor(rng)];
+        let tilt = |rng: &mut R, deg: f64| {
+            let a = deg.to_radians();
+            vec![
+                Harmonic::random(rng, (0.45 * a, 0.65 * a), tilt_hz),
+                Harmonic::random(rng, (0.2 * a, 0.35 * a), (tilt_hz.0 * 2.0, tilt_hz.1 * 2.0)),
+            ]
+        };
+        let tilt_rad = [tilt(rng, tilt_deg), tilt(rng, tilt_deg), tilt(rng, roll_deg)];
+        Self {
+            speed,
+            wander_mm,
+            tremor_mm,
+            tilt_rad,
+            base,
+        }
+    }
+
+    /// Path length covered between `t_start` and `t` at nominal speed `v0`.
+    fn distance(&self, v0: f64, t_start: f64, t: f64) -> f64 {
+        let extra: f64 = self
+            .speed
+            .iter()
+            .map(|h| h.amp / h.omega * ((h.omega * t + h.phase).sin() - (h.omega * t_start + h.phase).sin()))
+            .sum();
+        v0 * (t - t_start + extra)
+    }
+
+    fn offset_mm(&self, t: f64) -> Vector3<f64> {
+        Vector3::from_fn(|a, _| sum(&self.wander_mm[a], t) + sum(&self.tremor_mm[a], t))
+    }
+
+    fn rotation(&self, t: f64) -> UnitQuaternion<f64> {
+        let v = Vector3::from_fn(|a, _| sum(&self.tilt_rad[a], t));
+        UnitQuaternion::from_scaled_axis(v) * self.base
+    }
+}
+
+/// A polyline with rounded corners, parameterised by arc length.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Path {
+    points: Vec<Vector3<f64>>,
+    cumulative_mm: Vec<f64>,
+}
+
+impl Path {
+    /// Through `corners`, each interior corner replaced by a quadratic Bezier
+    /// blend of up to `radius_mm` on either side (a hand turns smoothly).
+    pub fn rounded(corners: &[Vector3<f64>], radius_mm: f64) -> Self {
+        // repeated corners would have no direction
+        let mut distinct: Vec<Vector3<f64>> = Vec::with_capacity(corners.len());
+        for c in corners {
+            if distinct.last().is_none_or(|l| (c - l).norm() > 1e-6) {
+                distinct.push(*c);
+            }
+        }
+        let corners = &distinct[..];
+        let mut points = Vec::new();
+        if let Some(first) = corners.first() {
+            points.push(*first);
+        }
+        for i in 1..corners.len() {
+            let b = corners[i];
+            if i + 1 < corners.len() {
+                let (a, c) = (corners[i - 1], corners[i + 1]);
+                let ra = radius_mm.min(0.5 * (b - a).norm());
+                let rc = radius_mm.min(0.5 * (c - b).norm());
+                let p0 = b + (a - b).normalize() * ra;
+                let p2 = b + (c - b).normalize() * rc;
+                for k in 0..=12 {
+                    let s = k as f64 / 12.0;
+                    points.push(p0 * (1.0 - s) * (1.0 - s) + b * (2.0 * s * (1.0 - s)) + p2 * (s * s));
+                }
+            } else {
+                points.push(b);
+            }
+        }
+        let mut cumulative_mm = Vec::with_capacity(points.len());
+        let mut acc = 0.0;
+        for (i, p) in points.iter().enumerate() {
+            if i > 0 {
+                acc += (p - points[i - 1]).norm();
+            }
+            cumulative_mm.push(acc);
+        }
+        Self {
+            points,
+            cumulative_mm,
+        }
+    }
+
+    pub fn length_mm(&self) -> f64 {
+        self.cumulative_mm.last().copied().unwrap_or(0.0)
+    }
+
+    pub fn at(&self, s_mm: f64) -> Vector3<f64> {
+        let n = self.points.len();
+        if n == 0 {
+            return Vector3::zeros();
+        }
+        let s = s_mm.clamp(0.0, self.length_mm());
+        let j = self
+            .cumulative_mm
+            .partition_point(|&c| c < s)
+            .clamp(1, n.max(2) - 1);
+        if n == 1 {
+            return self.points[0];
+        }
+        let (c0, c1) = (self.cumulative_mm[j - 1], self.cumulative_mm[j]);
+        let f = if c1 > c0 { (s - c0) / (c1 - c0) } else { 0.0 };
+        self.points[j - 1] * (1.0 - f) + self.points[j] * f
+    }
+
+    pub fn end(&self) -> Vector3<f64> {
+        self.points.last().copied().unwrap_or_else(Vector3::zeros)
+    }
+}
+
+/// Which of the two sweeps of a pattern.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum SweepPath {
+    /// The first sweep (rows along x for the rasters).
+    V,
+    /// The second sweep: the same volume along another path (rows along y).
+    VPrime,
+}
+
+/// Corner points of a pattern's path over `volume` (mm, transmitter frame).
+/// `flip` mirrors the start corner, `shift_mm` offsets the rows slightly, so
+/// repeated sweeps of one variant are not identical.
+pub(crate) fn pattern_corners(
+    pattern: super::Pattern,
+    path: SweepPath,
+    volume: &TargetVolume,
+    flip: [bool; 2],
+    shift_mm: f64,
+) -> Vec<Vector3<f64>> {
+    use super::Pattern;
+    let h = [
+        0.5 * volume.size_mm[0],
+        0.5 * volume.size_mm[1],
+        0.5 * volume.size_mm[2],
+    ];
+    // (a, b, z) with a along the sweep's row direction, b across, both in -1..1.
+    let rows = |n: usize| -> Vec<[f64; 3]> {
+        let mut v = Vec::new();
+        for i in 0..n {
+            let b = -0.95 + 1.9 * i as f64 / (n - 1) as f64;
+            let z = if i % 2 == 0 { -0.7 } else { 0.7 };
+            let (a0, a1) = if i % 2 == 0 { (-0.95, 0.95) } else { (0.95, -0.95) };
+            v.push([a0, b, z]);
+            v.push([a1, b, z]);
+        }
+        v
+    };
+    let local: Vec<[f64; 3]> = match pattern {
+        Pattern::A => vec![[-0.7, 0.0, 0.0], [0.7, 0.0, 0.0]],
+        Pattern::B => vec![[-0.9, -0.9, -0.5], [0.9, 0.0, 0.0], [-0.9, 0.9, 0.5]],
+        Pattern::C => rows(3),
+        Pattern::D => rows(5),
+        Pattern::E => rows(9),
+    };
+    let reversed = path == SweepPath::VPrime && pattern == Pattern::A;
+    let mut out: Vec<Vector3<f64>> = local
+        .iter()
+        .map(|&[a, b, z]| {
+            let (mut x, mut y) = match (path, pattern) {
+                (SweepPath::V, _) | (SweepPath::VPrime, Pattern::A) => (a, b),
+                (SweepPath::VPrime, _) => (b, a),
+            };
+            let z = if path == SweepPath::VPrime { -z } else { z };
+            if flip[0] {
+                x = -x;
+            }
+            if flip[1] {
+                y = -y;
+            }
+            let shift = if pattern == Pattern::A { 0.0 } else { shift_mm };
+            Vector3::new(
+                volume.centre_mm[0] + x * h[0] + shift,
+                volume.centre_mm[1] + y * h[1] + shift,
+                volume.centre_mm[2] + z * h[2],
+            )
+        })
+        .collect();
+    if reversed {
+        out.reverse();
+    }
+    out
+}
+
+/// Where the receiver is, as a function of physical time (s).
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) enum Motion {
+    /// Following `path` at nominal speed `speed_mm_s` from `t_start_s`.
+    Sweep {
+        path: Path,
+        speed_mm_s: f64,
+        t_start_s: f64,
+        hand: Hand,
+    },
+    /// Fast varied motion: sums of sinusoids on a warped time axis, so the
+    /// speed ranges from a near stop to several hundred mm/s.
+    Varied {
+        centre_mm: Vector3<f64>,
+        axes: [Vec<Harmonic>; 3],
+        /// Warp `tau(t) = w0 t + sum a/omega (1 - cos(omega t + phase))`.
+        warp: (f64, Harmonic),
+        hand: Hand,
+    },
+    /// Back-and-forth strokes of `amp` mm at `freq` Hz along a slowly
+    /// turning direction, about a slowly moving centre.
+    Strokes {
+        centre_mm: Vector3<f64>,
+        stroke: Harmonic,
+        heading: Harmonic,
+        heading0: f64,
+        drift_mm: [Harmonic; 2],
+        hand: Hand,
+    },
+    /// Held still (clamped rod): no wander, no tremor.
+    Still { receiver_in_transmitter: Pose },
+}
+
+impl Motion {
+    pub fn receiver_in_transmitter(&self, t: f64) -> Pose {
+        let (p, q) = match self {
+            Motion::Sweep {
+                path,
+                speed_mm_s,
+                t_start_s,
+                hand,
+            } => {
+                let s = if t <= *t_start_s {
+                    0.0
+                } else {
+                    hand.distance(*speed_mm_s, *t_start_s, t)
+                };
+                (path.at(s) + hand.offset_mm(t), hand.rotation(t))
+            }
+            Motion::Varied {
+                centre_mm,
+                axes,
+                warp,
+                hand,
+            } => {
+                let (w0, h) = warp;
+                let tau = w0 * t + h.amp / h.omega * (h.phase.cos() - (h.omega * t + h.phase).cos());
+                let p = centre_mm + Vector3::from_fn(|a, _| sum(&axes[a], tau));
+                (p + hand.offset_mm(t), hand.rotation(t))
+            }
+            Motion::Strokes {
+                centre_mm,
+                stroke,
+                heading,
+                heading0,
+                drift_mm,
+                hand,
+            } => {
+                let th = heading0 + heading.at(t);
+                let d = Vector3::new(th.cos(), th.sin(), 0.0);
+                let c = centre_mm + Vector3::new(drift_mm[0].at(t), drift_mm[1].at(t), 0.0);
+                (c + d * stroke.at(t) + hand.offset_mm(t), hand.rotation(t))
+            }
+            Motion::Still {
+                receiver_in_transmitter,
+            } => return *receiver_in_transmitter,
+        };
+        Pose::from_parts(Translation3::from(p), q)
+    }
+
+    /// Time (s) at which a sweep reaches the end of its path.
+    pub fn sweep_end_s(&self) -> Option<f64> {
+        let Motion::Sweep {
+            path,
+            speed_mm_s,
+            t_start_s,
+            hand,
+        } = self
+        else {
+            return None;
+        };
+        let length = path.length_mm();
+        let (mut lo, mut hi) = (
+            *t_start_s + length / (1.4 * speed_mm_s),
+            *t_start_s + length / (0.6 * speed_mm_s),
+        );
+        for _ in 0..60 {
+            let mid = 0.5 * (lo + hi);
+            if hand.distance(*speed_mm_s, *t_start_s, mid) < length {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        Some(hi)
+    }
+}
+
+/// Fast varied motion about `centre_mm` for a metal-free latency recording.
+pub(crate) fn varied<R: Rng>(rng: &mut R, centre_mm: Vector3<f64>, size_mm: [f64; 3], hand: Hand) -> Motion {
+    let axis = |rng: &mut R, half: f64| {
+        vec![
+            Harmonic::random(rng, (0.3 * half, 0.4 * half), (0.25, 0.45)),
+            Harmonic::random(rng, (0.15 * half, 0.22 * half), (0.6, 0.9)),
+            Harmonic::random(rng, (0.05 * half, 0.08 * half), (1.1, 1.6)),
+        ]
+    };
+    let axes = [
+        axis(rng, 0.5 * size_mm[0]),
+        axis(rng, 0.5 * size_mm[1]),
+        axis(rng, 0.5 * size_mm[2].max(20.0)),
+    ];
+    let warp = (1.0, Harmonic::random(rng, (0.92, 0.92), (0.06, 0.09)));
+    Motion::Varied {
+        centre_mm,
+        axes,
+        warp,
+        hand,
+    }
+}
+
+/// Quick back-and-forth strokes about `centre_mm` for an in-place latency recording.
+pub(crate) fn strokes<R: Rng>(rng: &mut R, centre_mm: Vector3<f64>, size_mm: [f64; 3], hand: Hand) -> Motion {
+    let amp = rng.random_range(30.0..38.0);
+    let stroke = Harmonic::random(rng, (amp, amp), (1.05, 1.3));
+    let heading = Harmonic::random(rng, (0.6, 0.9), (0.05, 0.09));
+    let drift = |rng: &mut R, half: f64| Harmonic::random(rng, (0.25 * half, 0.35 * half), (0.04, 0.08));
+    Motion::Strokes {
+        centre_mm,
+        stroke,
+        heading,
+        heading0: rng.random_range(0.0..TAU),
+        drift_mm: [drift(rng, 0.5 * size_mm[0]), drift(rng, 0.5 * size_mm[1])],
+        hand,
+    }
+}
