@@ -6,3 +6,4 @@ mod io;
 mod temporal;
 mod igtl;
 mod ndi;
+mod sim;
