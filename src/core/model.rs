@@ -4,10 +4,22 @@
 //! quaternion of `R_true * R_meas^T`, scalar part >= 0). Fitting (stable
 //! least squares on a normalised basis), prediction and correction
 //! (METHOD.md eqs. 12-17). The family enum leaves room for RBFs.
+//!
+//! Fitting goes through [`LeastSquares`]: a Householder QR of the normalised
+//! design matrix at the highest candidate degree, reduced to its triangular
+//! factor `R` and `Q^T b`. Because the basis order is nested (see
+//! [`crate::core::basis`]), the leading `k x k` block of `R` solves every
+//! lower degree too, for all right-hand sides at once (the three position
+//! and three orientation components). Reduced systems of disjoint point sets
+//! (cross-validation folds) combine by stacking their factors and one small
+//! QR, which is as stable as factorising all the rows again, so
+//! cross-validation and the final fit touch each data row once.
 
-use crate::core::basis::Normalisation;
+use crate::core::basis::{self, MAX_DEGREE, Normalisation, n_terms};
 use crate::core::coverage::SampledRegion;
+use crate::core::hybrid::Pair;
 use crate::core::pose::Pose;
+use nalgebra::{DMatrix, Quaternion, Translation3, UnitQuaternion};
 use serde::{Deserialize, Serialize};
 
 /// The function family of a field. Only polynomials so far; RBFs would be
@@ -46,9 +58,633 @@ pub struct Correction {
     pub inside: bool,
 }
 
+/// Why a field could not be fitted.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FitError {
+    #[error("{points} points but {values} values")]
+    LengthMismatch { points: usize, values: usize },
+    #[error("degree {degree} needs at least {terms} points, got {points}")]
+    TooFewPoints {
+        degree: u32,
+        terms: usize,
+        points: usize,
+    },
+    #[error("degree {0} is above the supported maximum {MAX_DEGREE}")]
+    DegreeTooHigh(u32),
+    #[error("non-finite value in the fit data")]
+    NonFinite,
+    #[error("invalid coordinate normalisation")]
+    BadNormalisation,
+}
+
+/// Position error of a pair: `p_true - p_meas` (mm, transmitter frame).
+pub fn position_error(pair: &Pair) -> [f64; 3] {
+    let d = pair.truth.translation.vector - pair.measured.translation.vector;
+    [d.x, d.y, d.z]
+}
+
+/// Orientation error of a pair: the vector part of the unit quaternion of
+/// `R_true * R_meas^T`, with its scalar part made >= 0.
+pub fn orientation_error(pair: &Pair) -> [f64; 3] {
+    let q = (pair.truth.rotation * pair.measured.rotation.inverse()).into_inner();
+    let s = if q.w < 0.0 { -1.0 } else { 1.0 };
+    [s * q.i, s * q.j, s * q.k]
+}
+
+/// Both errors of a pair as one row: `[e_p (mm); q_e]`.
+pub fn pair_targets(pair: &Pair) -> [f64; 6] {
+    let e = position_error(pair);
+    let q = orientation_error(pair);
+    [e[0], e[1], e[2], q[0], q[1], q[2]]
+}
+
+/// Measured receiver position of a pair (mm).
+pub fn measured_position(pair: &Pair) -> [f64; 3] {
+    let t = pair.measured.translation.vector;
+    [t.x, t.y, t.z]
+}
+
+/// The unit quaternion whose vector part is `v`, scalar part
+/// `w = sqrt(1 - |v|^2) >= 0` (eq. 16); `|v|` is clamped to 1 first.
+#[inline]
+pub fn rotation_from_vector(v: [f64; 3]) -> UnitQuaternion<f64> {
+    let n2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2];
+    if !n2.is_finite() {
+        return UnitQuaternion::identity();
+    }
+    if n2 > 1.0 {
+        let s = 1.0 / n2.sqrt();
+        return UnitQuaternion::new_unchecked(Quaternion::new(0.0, v[0] * s, v[1] * s, v[2] * s));
+    }
+    UnitQuaternion::new_unchecked(Quaternion::new((1.0 - n2).sqrt(), v[0], v[1], v[2]))
+}
+
+/// Angle between the rotations whose quaternion vector parts are `a` and
+/// `b` (both rebuilt with [`rotation_from_vector`]), in degrees.
+pub fn vector_rotation_angle_deg(a: [f64; 3], b: [f64; 3]) -> f64 {
+    let qa = rotation_from_vector(a);
+    let qb = rotation_from_vector(b);
+    qa.angle_to(&qb).to_degrees()
+}
+
+/// Relative size below which a diagonal entry of `R` marks a design column
+/// as (numerically) dependent on the previous ones.
+const RANK_TOLERANCE: f64 = 1e-9;
+
+/// A least-squares problem `A c ~ B` reduced by Householder QR to
+/// `R c ~ Q^T B`, where `A` is the normalised monomial design matrix at
+/// `max_degree` and `B` has one column per fitted component. Solves every
+/// degree <= `max_degree` (nested basis), and combines with the systems of
+/// other point sets (see the module docs).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LeastSquares {
+    max_degree: u32,
+    /// Upper-trapezoidal factor, `min(points, terms)` x `terms`.
+    r: DMatrix<f64>,
+    /// `Q^T B`, `min(points, terms)` x columns.
+    qtb: DMatrix<f64>,
+    /// Euclidean norm of each column of `A`.
+    col_norms: Vec<f64>,
+    points: usize,
+}
+
+/// Coefficients solved for one degree.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Solution {
+    pub degree: u32,
+    /// `n_terms(degree)` x columns.
+    pub coefficients: DMatrix<f64>,
+    /// True when the points did not determine every term (e.g. all on a
+    /// line or a plane); the minimum-norm solution was taken.
+    pub rank_deficient: bool,
+}
+
+impl LeastSquares {
+    /// Factorise the design matrix of `points_mm` (normalised by
+    /// `normalisation`) at `max_degree` against `values`. The caller makes
+    /// sure the inputs are finite and of equal length.
+    pub fn new<const C: usize>(
+        max_degree: u32,
+        normalisation: &Normalisation,
+        points_mm: &[[f64; 3]],
+        values: &[[f64; C]],
+    ) -> Self {
+        let max_degree = max_degree.min(MAX_DEGREE);
+        let n = n_terms(max_degree);
+        let m = points_mm.len().min(values.len());
+        let mut a = DMatrix::<f64>::zeros(m, n);
+        let mut b = DMatrix::<f64>::zeros(m, C);
+        for (i, (p, v)) in points_mm.iter().zip(values).enumerate() {
+            let u = normalisation.apply(*p);
+            basis::for_each_monomial(u, max_degree, |t, x| a[(i, t)] = x);
+            for (c, x) in v.iter().enumerate() {
+                b[(i, c)] = *x;
+            }
+        }
+        Self::factorise(max_degree, a, b, m)
+    }
+
+    fn factorise(max_degree: u32, a: DMatrix<f64>, mut b: DMatrix<f64>, points: usize) -> Self {
+        let n = a.ncols();
+        let col_norms = (0..n).map(|j| a.column(j).norm()).collect();
+        let p = a.nrows().min(n);
+        if a.nrows() == 0 {
+            return Self {
+                max_degree,
+                r: DMatrix::zeros(0, n),
+                qtb: DMatrix::zeros(0, b.ncols()),
+                col_norms,
+                points,
+            };
+        }
+        let qr = a.qr();
+        qr.q_tr_mul(&mut b);
+        let r = qr.unpack_r();
+        let qtb = b.rows(0, p).into_owned();
+        Self {
+            max_degree,
+            r,
+            qtb,
+            col_norms,
+            points,
+        }
+    }
+
+    /// The system of the union of the point sets of `parts` (all built with
+    /// the same degree, normalisation and number of columns).
+    pub fn combine(parts: &[&LeastSquares]) -> Option<Self> {
+        let first = parts.first()?;
+        let n = first.r.ncols();
+        let c = first.qtb.ncols();
+        if parts.iter().any(|s| s.r.ncols() != n || s.qtb.ncols() != c) {
+            return None;
+        }
+        let rows: usize = parts.iter().map(|s| s.r.nrows()).sum();
+        let mut a = DMatrix::zeros(rows, n);
+        let mut b = DMatrix::zeros(rows, c);
+        let mut at = 0;
+        for s in parts {
+            let k = s.r.nrows();
+            a.view_mut((at, 0), (k, n)).copy_from(&s.r);
+            b.view_mut((at, 0), (k, c)).copy_from(&s.qtb);
+            at += k;
+        }
+        let points = parts.iter().map(|s| s.points).sum();
+        let mut out = Self::factorise(first.max_degree, a, b, points);
+        // column norms of the stacked R's equal those of the original rows
+        out.col_norms = (0..n)
+            .map(|j| parts.iter().map(|s| s.col_norms[j].powi(2)).sum::<f64>().sqrt())
+            .collect();
+        Some(out)
+    }
+
+    /// Number of data rows behind this system.
+    pub fn points(&self) -> usize {
+        self.points
+    }
+
+    pub fn max_degree(&self) -> u32 {
+        self.max_degree
+    }
+
+    /// Least-squares coefficients of degree `degree`; None when the degree
+    /// is above `max_degree` or there are fewer points than terms.
+    pub fn solve(&self, degree: u32) -> Option<Solution> {
+        if degree > self.max_degree {
+            return None;
+        }
+        let k = n_terms(degree);
+        if self.points < k || self.r.nrows() < k {
+            return None;
+        }
+        let rk = self.r.view((0, 0), (k, k));
+        let bk = self.qtb.rows(0, k);
+        let well_posed = (0..k).all(|j| rk[(j, j)].abs() > RANK_TOLERANCE * self.col_norms[j]);
+        if well_posed
+            && let Some(c) = rk.solve_upper_triangular(&bk)
+            && c.iter().all(|v| v.is_finite())
+        {
+            return Some(Solution {
+                degree,
+                coefficients: c,
+                rank_deficient: false,
+            });
+        }
+        // minimum-norm solution of the (numerically) rank-deficient system
+        let svd = nalgebra::SVD::try_new(rk.clone_owned(), true, true, 1e-15, 0)?;
+        let smax = svd.singular_values.iter().cloned().fold(0.0, f64::max);
+        let c = svd.solve(&bk, smax * 1e-10).ok()?;
+        c.iter().all(|v| v.is_finite()).then_some(Solution {
+            degree,
+            coefficients: c,
+            rank_deficient: true,
+        })
+    }
+}
+
+impl VectorField {
+    /// The zero field (degree 0, no correction).
+    pub fn zero(normalisation: Normalisation) -> Self {
+        Self {
+            family: FieldFamily::Polynomial { degree: 0 },
+            normalisation,
+            coefficients: vec![[0.0; 3]],
+        }
+    }
+
+    pub fn degree(&self) -> u32 {
+        match self.family {
+            FieldFamily::Polynomial { degree } => degree,
+        }
+    }
+
+    /// Least-squares fit of a polynomial field of total degree `degree` to
+    /// `values` at `points_mm` (QR on the normalised design matrix). Point
+    /// sets that do not determine every term (all on a line, say) get the
+    /// minimum-norm solution.
+    pub fn fit(
+        points_mm: &[[f64; 3]],
+        values: &[[f64; 3]],
+        degree: u32,
+        normalisation: Normalisation,
+    ) -> Result<Self, FitError> {
+        if points_mm.len() != values.len() {
+            return Err(FitError::LengthMismatch {
+                points: points_mm.len(),
+                values: values.len(),
+            });
+        }
+        if degree > MAX_DEGREE {
+            return Err(FitError::DegreeTooHigh(degree));
+        }
+        if !normalisation.is_valid() {
+            return Err(FitError::BadNormalisation);
+        }
+        let finite = |v: &[f64; 3]| v.iter().all(|x| x.is_finite());
+        if !points_mm.iter().all(finite) || !values.iter().all(finite) {
+            return Err(FitError::NonFinite);
+        }
+        let too_few = FitError::TooFewPoints {
+            degree,
+            terms: n_terms(degree),
+            points: points_mm.len(),
+        };
+        let sol = LeastSquares::new(degree, &normalisation, points_mm, values)
+            .solve(degree)
+            .ok_or(too_few)?;
+        Ok(Self::from_solution(&sol, 0, normalisation))
+    }
+
+    /// The field made of columns `first_col..first_col + 3` of a solution.
+    pub fn from_solution(solution: &Solution, first_col: usize, normalisation: Normalisation) -> Self {
+        let c = &solution.coefficients;
+        Self {
+            family: FieldFamily::Polynomial {
+                degree: solution.degree,
+            },
+            normalisation,
+            coefficients: (0..c.nrows())
+                .map(|t| std::array::from_fn(|a| c[(t, first_col + a)]))
+                .collect(),
+        }
+    }
+
+    /// The field's value at `p_mm`. Does not allocate.
+    #[inline]
+    pub fn eval(&self, p_mm: [f64; 3]) -> [f64; 3] {
+        let u = self.normalisation.apply(p_mm);
+        let mut acc = [0.0; 3];
+        let coef = &self.coefficients;
+        basis::for_each_monomial(u, self.degree(), |t, m| {
+            if let Some(c) = coef.get(t) {
+                acc[0] += m * c[0];
+                acc[1] += m * c[1];
+                acc[2] += m * c[2];
+            }
+        });
+        acc
+    }
+
+    /// Check a field read from a file: coefficient count matches the
+    /// degree, everything finite, the normalisation usable.
+    pub fn validate(&self) -> Result<(), String> {
+        let d = self.degree();
+        if d > MAX_DEGREE {
+            return Err(format!("degree {d} is above the supported maximum {MAX_DEGREE}"));
+        }
+        if self.coefficients.len() != n_terms(d) {
+            return Err(format!(
+                "degree {d} needs {} coefficient rows, found {}",
+                n_terms(d),
+                self.coefficients.len()
+            ));
+        }
+        if !self.coefficients.iter().flatten().all(|v| v.is_finite()) {
+            return Err("non-finite coefficient".into());
+        }
+        if !self.normalisation.is_valid() {
+            return Err("normalisation must be finite with positive half extents".into());
+        }
+        Ok(())
+    }
+}
+
 impl DistortionModel {
-    /// Correct one measured receiver pose (eqs. 15-17).
-    pub fn correct(&self, _receiver_in_transmitter: &Pose) -> Correction {
-        todo!("core::model::DistortionModel::correct")
+    /// Correct one measured receiver pose (eqs. 15-17): `p = p_meas +
+    /// e_p(p_meas)`, `R = R_err * R_meas` with `R_err` rebuilt from
+    /// `q_e(p_meas)`. Outside the sampled region the fields are evaluated
+    /// at the nearest sampled point instead (the limiter) and `inside` is
+    /// false. Non-finite input comes back unchanged with `inside = false`.
+    /// Does not allocate.
+    #[inline]
+    pub fn correct(&self, receiver_in_transmitter: &Pose) -> Correction {
+        self.correct_with(receiver_in_transmitter, true)
+    }
+
+    /// Like [`Self::correct`] but evaluating the fields at the measured
+    /// position even outside the sampled region (raw polynomial
+    /// extrapolation; `inside` still tells where the pose lies).
+    pub fn correct_unlimited(&self, receiver_in_transmitter: &Pose) -> Correction {
+        self.correct_with(receiver_in_transmitter, false)
+    }
+
+    #[inline]
+    fn correct_with(&self, pose: &Pose, limit: bool) -> Correction {
+        let t = pose.translation.vector;
+        let p = [t.x, t.y, t.z];
+        let q = pose.rotation.quaternion();
+        if !(p.iter().all(|v| v.is_finite()) && q.coords.iter().all(|v| v.is_finite())) {
+            return Correction {
+                receiver_in_transmitter: *pose,
+                inside: false,
+            };
+        }
+        let (inside, at) = if limit {
+            self.region.limit(p)
+        } else {
+            (self.region.inside(p), p)
+        };
+        let (e, v) = self.predict(at);
+        Correction {
+            receiver_in_transmitter: Pose::from_parts(
+                Translation3::new(p[0] + e[0], p[1] + e[1], p[2] + e[2]),
+                rotation_from_vector(v) * pose.rotation,
+            ),
+            inside,
+        }
+    }
+
+    /// `(e_p, q_e)` at a measured position, without the limiter. Shares one
+    /// pass over the monomials when both fields use the same normalisation.
+    #[inline]
+    pub fn predict(&self, p_mm: [f64; 3]) -> ([f64; 3], [f64; 3]) {
+        let (pf, of) = (&self.position, &self.orientation);
+        if pf.normalisation != of.normalisation {
+            return (pf.eval(p_mm), of.eval(p_mm));
+        }
+        let u = pf.normalisation.apply(p_mm);
+        let (cp, co) = (&pf.coefficients, &of.coefficients);
+        let degree = pf.degree().max(of.degree());
+        let mut e = [0.0; 3];
+        let mut q = [0.0; 3];
+        basis::for_each_monomial(u, degree, |t, m| {
+            if let Some(c) = cp.get(t) {
+                e[0] += m * c[0];
+                e[1] += m * c[1];
+                e[2] += m * c[2];
+            }
+            if let Some(c) = co.get(t) {
+                q[0] += m * c[0];
+                q[1] += m * c[1];
+                q[2] += m * c[2];
+            }
+        });
+        (e, q)
+    }
+
+    /// Check a model read from a file.
+    pub fn validate(&self) -> Result<(), String> {
+        self.position
+            .validate()
+            .map_err(|e| format!("position field: {e}"))?;
+        self.orientation
+            .validate()
+            .map_err(|e| format!("orientation field: {e}"))?;
+        self.region.validate().map_err(|e| format!("sampled region: {e}"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::basis::exponents;
+    use crate::core::coverage::{RegionOptions, TargetVolume};
+    use crate::core::pose::pose_from_parts;
+    use nalgebra::Vector3;
+
+    fn grid_points() -> Vec<[f64; 3]> {
+        let mut v = vec![];
+        for i in 0..9 {
+            for j in 0..9 {
+                for k in 0..4 {
+                    v.push([
+                        -80.0 + 20.0 * i as f64,
+                        30.0 + 20.0 * j as f64,
+                        -210.0 + 7.0 * k as f64,
+                    ]);
+                }
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn pair_errors_follow_the_conventions() {
+        let measured = pose_from_parts([10.0, 20.0, 30.0], [1.0, 0.0, 0.0, 0.0]).unwrap();
+        let a = 0.1f64; // 0.2 rad about z
+        let truth = pose_from_parts([11.0, 18.0, 30.5], [a.cos(), 0.0, 0.0, a.sin()]).unwrap();
+        let pair = Pair {
+            t_s: 0.0,
+            measured,
+            truth,
+        };
+        assert_eq!(position_error(&pair), [1.0, -2.0, 0.5]);
+        let q = orientation_error(&pair);
+        assert!((q[2] - a.sin()).abs() < 1e-12 && q[0].abs() < 1e-15);
+        // R_err * R_meas gives back R_true
+        let r = rotation_from_vector(q) * measured.rotation;
+        assert!(r.angle_to(&truth.rotation) < 1e-12);
+        // the sign convention: w >= 0 even when the quaternion came negated
+        let neg = Pose::from_parts(
+            truth.translation,
+            UnitQuaternion::new_unchecked(-truth.rotation.into_inner()),
+        );
+        let q2 = orientation_error(&Pair { truth: neg, ..pair });
+        assert!((q2[2] - q[2]).abs() < 1e-15);
+    }
+
+    #[test]
+    fn rotation_from_vector_clamps_and_is_unit() {
+        let q = rotation_from_vector([3.0, 4.0, 0.0]);
+        assert!((q.into_inner().norm() - 1.0).abs() < 1e-15 && q.w == 0.0);
+        let q = rotation_from_vector([0.1, 0.2, -0.3]);
+        assert!((q.into_inner().norm() - 1.0).abs() < 1e-15 && q.w > 0.0);
+        assert_eq!(
+            rotation_from_vector([f64::NAN, 0.0, 0.0]),
+            UnitQuaternion::identity()
+        );
+    }
+
+    #[test]
+    fn fit_recovers_a_known_quadratic_in_mm() {
+        let pts = grid_points();
+        // e(p) = (1 + 0.01 x, -0.002 x y, 0.0003 z^2), in mm
+        let f = |p: [f64; 3]| [1.0 + 0.01 * p[0], -0.002 * p[0] * p[1], 0.0003 * p[2] * p[2]];
+        let vals: Vec<_> = pts.iter().map(|p| f(*p)).collect();
+        let norm = Normalisation::from_points(&pts).unwrap();
+        let field = VectorField::fit(&pts, &vals, 2, norm).unwrap();
+        for p in [[0.0, 50.0, -200.0], [-75.0, 190.0, -189.0]] {
+            let (a, b) = (field.eval(p), f(p));
+            for c in 0..3 {
+                assert!((a[c] - b[c]).abs() < 1e-9, "{a:?} vs {b:?}");
+            }
+        }
+        // the identity normalisation gives the monomial coefficients directly
+        let small: Vec<_> = pts
+            .iter()
+            .map(|p| [p[0] / 100.0, p[1] / 100.0, p[2] / 100.0])
+            .collect();
+        let vals: Vec<_> = small.iter().map(|p| f(*p)).collect();
+        let raw = VectorField::fit(&small, &vals, 2, Normalisation::IDENTITY).unwrap();
+        let e = exponents(2);
+        let idx = |x: [u32; 3]| e.iter().position(|y| *y == x).unwrap();
+        assert!((raw.coefficients[idx([0, 0, 0])][0] - 1.0).abs() < 1e-9);
+        assert!((raw.coefficients[idx([1, 0, 0])][0] - 0.01).abs() < 1e-9);
+        assert!((raw.coefficients[idx([1, 1, 0])][1] + 0.002).abs() < 1e-9);
+        assert!((raw.coefficients[idx([0, 0, 2])][2] - 0.0003).abs() < 1e-9);
+    }
+
+    #[test]
+    fn fit_rejects_bad_input_and_handles_degenerate_points() {
+        let norm = Normalisation::IDENTITY;
+        assert!(matches!(
+            VectorField::fit(&[[0.0; 3]], &[], 0, norm),
+            Err(FitError::LengthMismatch { .. })
+        ));
+        assert!(matches!(
+            VectorField::fit(&[[0.0; 3]; 3], &[[1.0; 3]; 3], 1, norm),
+            Err(FitError::TooFewPoints { terms: 4, .. })
+        ));
+        assert_eq!(
+            VectorField::fit(&[[f64::NAN, 0.0, 0.0]], &[[1.0; 3]], 0, norm),
+            Err(FitError::NonFinite)
+        );
+        // all points on the x axis: y and z terms are undetermined, the
+        // minimum-norm solution still reproduces the data on the line
+        let pts: Vec<_> = (0..50).map(|i| [i as f64 - 25.0, 0.0, 0.0]).collect();
+        let vals: Vec<_> = pts.iter().map(|p| [2.0 + 0.5 * p[0], 0.0, 1.0]).collect();
+        let n = Normalisation::from_points(&pts).unwrap();
+        let sys = LeastSquares::new(2, &n, &pts, &vals);
+        let sol = sys.solve(2).unwrap();
+        assert!(sol.rank_deficient);
+        let f = VectorField::from_solution(&sol, 0, n);
+        assert!(f.coefficients.iter().flatten().all(|v| v.is_finite()));
+        assert!((f.eval([10.0, 0.0, 0.0])[0] - 7.0).abs() < 1e-8);
+        assert!(sys.solve(1).unwrap().rank_deficient);
+        assert!(!sys.solve(0).unwrap().rank_deficient);
+    }
+
+    #[test]
+    fn combined_systems_equal_the_system_of_all_rows() {
+        let pts = grid_points();
+        let vals: Vec<[f64; 6]> = pts
+            .iter()
+            .map(|p| {
+                let s = (p[0] * 0.02).sin() + (p[1] * 0.03).cos() * p[2] * 0.01;
+                [s, -s, 0.5 * s, 0.001 * s, 0.0, 1e-4 * p[0]]
+            })
+            .collect();
+        let n = Normalisation::from_points(&pts).unwrap();
+        let all = LeastSquares::new(4, &n, &pts, &vals);
+        let (a, b) = pts.split_at(100);
+        let (va, vb) = vals.split_at(100);
+        let sa = LeastSquares::new(4, &n, a, va);
+        let sb = LeastSquares::new(4, &n, b, vb);
+        let comb = LeastSquares::combine(&[&sa, &sb]).unwrap();
+        assert_eq!(comb.points(), pts.len());
+        for d in 0..=4 {
+            let x = all.solve(d).unwrap().coefficients;
+            let y = comb.solve(d).unwrap().coefficients;
+            assert!((x - y).abs().max() < 1e-9, "degree {d}");
+        }
+        assert!(all.solve(5).is_none());
+    }
+
+    fn model_of(position: VectorField, orientation: VectorField, pts: &[[f64; 3]]) -> DistortionModel {
+        let volume = TargetVolume {
+            centre_mm: [0.0, 110.0, -200.0],
+            size_mm: [200.0, 200.0, 20.0],
+        };
+        DistortionModel {
+            position,
+            orientation,
+            region: SampledRegion::from_points(pts, volume, &RegionOptions::default()),
+        }
+    }
+
+    #[test]
+    fn correct_applies_eqs_15_to_17_and_flags_outside() {
+        let pts = grid_points();
+        let n = Normalisation::from_points(&pts).unwrap();
+        let mut pos = VectorField::zero(n);
+        pos.coefficients[0] = [1.0, -2.0, 3.0];
+        let mut ori = VectorField::zero(n);
+        let h = 0.05f64;
+        ori.coefficients[0] = [h.sin(), 0.0, 0.0];
+        let model = model_of(pos, ori, &pts);
+        let meas = pose_from_parts([0.0, 50.0, -205.0], [0.0, 0.0, 1.0, 0.0]).unwrap();
+        let c = model.correct(&meas);
+        assert!(c.inside);
+        assert!(
+            (c.receiver_in_transmitter.translation.vector - Vector3::new(1.0, 48.0, -202.0)).norm() < 1e-12
+        );
+        let want = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 2.0 * h) * meas.rotation;
+        assert!(c.receiver_in_transmitter.rotation.angle_to(&want) < 1e-12);
+        let far = pose_from_parts([900.0, 50.0, -200.0], [1.0, 0.0, 0.0, 0.0]).unwrap();
+        assert!(!model.correct(&far).inside);
+        let bad = Pose::from_parts(Translation3::new(f64::NAN, 0.0, 0.0), UnitQuaternion::identity());
+        let c = model.correct(&bad);
+        assert!(!c.inside && c.receiver_in_transmitter.translation.x.is_nan());
+    }
+
+    #[test]
+    fn the_limiter_evaluates_at_the_region_instead_of_extrapolating() {
+        let pts = grid_points();
+        let n = Normalisation::from_points(&pts).unwrap();
+        let vals: Vec<_> = pts.iter().map(|p| [0.001 * p[0] * p[0], 0.0, 0.0]).collect();
+        let pos = VectorField::fit(&pts, &vals, 2, n).unwrap();
+        let model = model_of(pos.clone(), VectorField::zero(n), &pts);
+        let far = pose_from_parts([1000.0, 100.0, -200.0], [1.0, 0.0, 0.0, 0.0]).unwrap();
+        let limited = model.correct(&far);
+        let raw = model.correct_unlimited(&far);
+        assert!(!limited.inside && !raw.inside);
+        let d_lim = limited.receiver_in_transmitter.translation.x - 1000.0;
+        let d_raw = raw.receiver_in_transmitter.translation.x - 1000.0;
+        assert!((d_raw - 1000.0).abs() < 1e-6, "raw extrapolation is 0.001 x^2");
+        // the region ends near x = 85 mm: the limited correction is the model's there
+        let edge_max = 0.001 * 90.0f64.powi(2);
+        assert!(
+            d_lim <= edge_max + 1e-9 && d_lim >= 0.001 * 75.0f64.powi(2),
+            "{d_lim}"
+        );
+    }
+
+    #[test]
+    fn validate_catches_a_bad_coefficient_count() {
+        let mut f = VectorField::zero(Normalisation::IDENTITY);
+        f.family = FieldFamily::Polynomial { degree: 1 };
+        assert!(f.validate().unwrap_err().contains("needs 4"));
+        // and eval does not panic on it
+        assert_eq!(f.eval([1.0, 2.0, 3.0]), [0.0; 3]);
     }
 }
