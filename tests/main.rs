@@ -7,3 +7,4 @@ mod temporal;
 mod igtl;
 mod ndi;
 mod sim;
+mod core_fit;
