@@ -452,6 +452,7 @@ struct Scratch {
     gc: Vec<[f64; 2]>,
     speed: Vec<f64>,
     beta: Vec<f64>,
+    beta_all: Vec<f64>,
     offset: Vec<f64>,
 }
 
@@ -476,8 +477,6 @@ impl Fit {
         self.var_naive[1].max(self.var_sandwich[1]).max(0.0).sqrt()
     }
 }
-
-const NQ: usize = 5; // a, zL, zD, jL, jD
 
 impl Problem {
     fn new(
@@ -708,7 +707,8 @@ impl Problem {
         Scratch {
             g: vec![0.0; nb * k * k],
             fac: vec![0.0; k * k],
-            b: vec![0.0; nb * k * 3 * NQ],
+            b: vec![0.0; nb * k * 15],
+            beta_all: vec![0.0; nb * k * 9],
             s: vec![0.0; nb],
             n: vec![0; nb],
             sm: vec![0.0; nb * 3],
@@ -829,13 +829,31 @@ impl Problem {
     }
 
     /// One pass of the estimating equations at `(latency_s, drift_ppm)`:
-    /// the Newton step and the statistics. `p` = 1 (lag) or 2 (lag, drift).
-    fn iv_pass(&self, latency_s: f64, drift_ppm: f64, p: usize, sc: &mut Scratch) -> Option<([f64; 2], Fit)> {
+    /// the Newton step, and with `stats` the statistics. `p` = 1 (lag) or
+    /// 2 (lag, drift).
+    ///
+    /// The residuals are `r = P (m - o(tau))` with `P` the projection off
+    /// the distortion model; the equations are `sum z~ . r = 0` with the
+    /// instrument `z` the optical velocity from the samples outside the
+    /// interpolation bracket (and `z w` for the drift). Sums of projected
+    /// products come from block sums: `z~ . y = z . y - (X^T z)^T G^-1 (X^T y)`.
+    fn iv_pass(
+        &self,
+        latency_s: f64,
+        drift_ppm: f64,
+        p: usize,
+        stats: bool,
+        sc: &mut Scratch,
+    ) -> Option<([f64; 2], Option<Fit>)> {
         let k = self.k;
-        let nrhs = 3 * NQ;
+        let nq = 1 + 2 * p; // a, z_0..z_p, j_0..j_p
+        let nrhs = 3 * nq;
+        let nsol = 3 * (1 + p); // a and z columns are solved
         sc.g.copy_from_slice(&self.g_full);
-        sc.b.fill(0.0);
+        sc.b[..self.nblocks * k * nrhs].fill(0.0);
         sc.n.fill(0);
+        let mut zy = [[0.0; 5]; 2]; // z_u . q for q in (a, z_0, z_1, j_0, j_1)
+        let mut aa = 0.0;
         for i in 0..self.t.len() {
             let tau = self.tau(i, latency_s, drift_ppm);
             let track = &self.tracks[self.rec[i]];
@@ -853,77 +871,82 @@ impl Problem {
             sc.jl[i] = slope;
             sc.zl[i] = z;
             let w = 1e-6 * (self.t[i] - self.t_ref);
-            let q: [V3; NQ] = [a, z, scale(z, w), slope, scale(slope, w)];
+            let mut q = [[0.0; 3]; 5];
+            q[0] = a;
+            q[1] = z;
+            if p == 2 {
+                q[2] = scale(z, w);
+                q[3] = slope;
+                q[4] = scale(slope, w);
+            } else {
+                q[2] = slope;
+            }
+            for (u, zu) in q[1..=p].iter().enumerate() {
+                for (c, qc) in q[..nq].iter().enumerate() {
+                    zy[u][c] += dot(*zu, *qc);
+                }
+            }
+            aa += dot(a, a);
             let bl = self.block[i];
             sc.n[bl] += 1;
             let xi = &self.x[i * k..(i + 1) * k];
             let bb = &mut sc.b[bl * k * nrhs..(bl + 1) * k * nrhs];
-            for j in 0..k {
-                for (qi, qv) in q.iter().enumerate() {
-                    for ax in 0..3 {
-                        bb[j * nrhs + qi * 3 + ax] += xi[j] * qv[ax];
-                    }
+            for (j, xj) in xi.iter().enumerate() {
+                let row = &mut bb[j * nrhs..(j + 1) * nrhs];
+                for (c, qc) in q[..nq].iter().enumerate() {
+                    row[c * 3] += xj * qc[0];
+                    row[c * 3 + 1] += xj * qc[1];
+                    row[c * 3 + 2] += xj * qc[2];
                 }
             }
         }
         let mut blocks_used = 0usize;
-        for bl in 0..self.nblocks {
-            sc.used[bl] = sc.n[bl] >= 2 * k && self.factor(sc, bl);
-            if sc.used[bl] {
-                blocks_used += 1;
-                let off = bl * k * nrhs;
-                chol_solve(&sc.fac, k, &mut sc.b[off..off + k * nrhs], nrhs);
-            }
-        }
-        // second pass: projected quantities
         let mut g = [0.0; 2];
         let mut mm = [[0.0; 2]; 2];
         let mut qq = [[0.0; 2]; 2];
-        let mut rr = 0.0;
-        let mut n = 0usize;
-        sc.gc.fill([0.0; 2]);
-        sc.speed.clear();
-        sc.offset.clear();
-        for i in 0..self.t.len() {
-            let bl = self.block[i];
-            if !sc.inset[i] || !sc.used[bl] {
+        for u in 0..p {
+            g[u] = zy[u][0];
+            for v in 0..p {
+                qq[u][v] = zy[u][1 + v];
+                mm[u][v] = zy[u][1 + p + v];
+            }
+        }
+        let mut rr = aa;
+        for bl in 0..self.nblocks {
+            sc.used[bl] = sc.n[bl] >= 2 * k && self.factor(sc, bl);
+            if !sc.used[bl] {
                 continue;
             }
-            let xi = &self.x[i * k..(i + 1) * k];
-            let beta = &sc.b[bl * k * nrhs..(bl + 1) * k * nrhs];
-            let mut fit = [0.0; 3 * NQ];
+            blocks_used += 1;
+            let off = bl * k * nrhs;
+            let boff = bl * k * 9;
             for j in 0..k {
-                for c in 0..nrhs {
-                    fit[c] += xi[j] * beta[j * nrhs + c];
-                }
+                sc.beta_all[boff + j * nsol..boff + (j + 1) * nsol]
+                    .copy_from_slice(&sc.b[off + j * nrhs..off + j * nrhs + nsol]);
             }
-            let w = 1e-6 * (self.t[i] - self.t_ref);
-            let raw: [V3; NQ] = [
-                sc.a[i],
-                sc.zl[i],
-                scale(sc.zl[i], w),
-                sc.jl[i],
-                scale(sc.jl[i], w),
-            ];
-            let pr: [V3; NQ] =
-                std::array::from_fn(|q| std::array::from_fn(|ax| raw[q][ax] - fit[q * 3 + ax]));
-            let r = pr[0];
-            let (z, j) = ([pr[1], pr[2]], [pr[3], pr[4]]);
+            chol_solve(&sc.fac, k, &mut sc.beta_all[boff..boff + k * nsol], nsol);
+            let bz = &sc.beta_all[boff..boff + k * nsol];
+            let bb = &sc.b[off..off + k * nrhs];
+            // contract G^-1 X^T y with X^T y'
+            let contract = |sol: usize, col: usize| -> f64 {
+                (0..k)
+                    .map(|j| {
+                        (0..3)
+                            .map(|ax| bz[j * nsol + sol * 3 + ax] * bb[j * nrhs + col * 3 + ax])
+                            .sum::<f64>()
+                    })
+                    .sum()
+            };
+            rr -= contract(0, 0);
             for u in 0..p {
-                let zr = dot(z[u], r);
-                g[u] += zr;
-                sc.gc[self.cluster[i]][u] += zr;
+                g[u] -= contract(1 + u, 0);
                 for v in 0..p {
-                    mm[u][v] += dot(z[u], j[v]);
-                    qq[u][v] += dot(z[u], z[v]);
+                    qq[u][v] -= contract(1 + u, 1 + v);
+                    mm[u][v] -= contract(1 + u, 1 + p + v);
                 }
             }
-            rr += dot(r, r);
-            n += 1;
-            sc.speed.push(dot(sc.jl[i], sc.jl[i]).sqrt());
-            sc.offset
-                .push((fit[0] * fit[0] + fit[1] * fit[1] + fit[2] * fit[2]).sqrt());
         }
+        let n: usize = (0..self.nblocks).filter(|&b| sc.used[b]).map(|b| sc.n[b]).sum();
         let dof = (3 * n) as f64 - (k * blocks_used + p) as f64;
         if n < MIN_POINTS || dof < 1.0 {
             return None;
@@ -935,7 +958,43 @@ impl Problem {
                 step[u] -= inv[u][v] * g[v];
             }
         }
-        let sigma2 = rr / dof;
+        if !stats {
+            return Some((step, None));
+        }
+        // Per-point projected residuals and instruments for the
+        // cluster-robust variance and the summaries.
+        sc.gc.fill([0.0; 2]);
+        sc.speed.clear();
+        sc.offset.clear();
+        for i in 0..self.t.len() {
+            let bl = self.block[i];
+            if !sc.inset[i] || !sc.used[bl] {
+                continue;
+            }
+            let xi = &self.x[i * k..(i + 1) * k];
+            let beta = &sc.beta_all[bl * k * 9..bl * k * 9 + k * nsol];
+            let mut fit = [0.0; 9];
+            for (j, xj) in xi.iter().enumerate() {
+                for c in 0..nsol {
+                    fit[c] += xj * beta[j * nsol + c];
+                }
+            }
+            let w = 1e-6 * (self.t[i] - self.t_ref);
+            let r = sub(sc.a[i], [fit[0], fit[1], fit[2]]);
+            let z0 = sub(sc.zl[i], [fit[3], fit[4], fit[5]]);
+            let z1 = if p == 2 {
+                sub(scale(sc.zl[i], w), [fit[6], fit[7], fit[8]])
+            } else {
+                [0.0; 3]
+            };
+            let c = &mut sc.gc[self.cluster[i]];
+            c[0] += dot(z0, r);
+            c[1] += dot(z1, r);
+            sc.speed.push(dot(sc.jl[i], sc.jl[i]).sqrt());
+            sc.offset
+                .push((fit[0] * fit[0] + fit[1] * fit[1] + fit[2] * fit[2]).sqrt());
+        }
+        let sigma2 = rr.max(0.0) / dof;
         let mut meat = [[0.0; 2]; 2];
         let used_clusters = sc.gc.iter().filter(|c| c[0] != 0.0).count();
         for c in &sc.gc {
@@ -951,7 +1010,7 @@ impl Problem {
             f64::INFINITY
         };
         let sand = |q: &[[f64; 2]; 2], f: f64| -> [f64; 2] {
-            // diag of inv * q * inv^T
+            // diagonal of inv * q * inv^T
             std::array::from_fn(|u| {
                 if u >= p {
                     return 0.0;
@@ -975,7 +1034,7 @@ impl Problem {
             speed_mm_s: median(&mut sc.speed),
             offset_p90_mm: quantile(&mut sc.offset, 0.9),
         };
-        Some((step, fit))
+        Some((step, Some(fit)))
     }
 
     /// Newton iterations of the estimating equations from `latency_s`.
@@ -988,7 +1047,7 @@ impl Problem {
         let mut damp = 1.0;
         let mut prev = 0.0;
         for _ in 0..25 {
-            let (step, _) = self.iv_pass(lat, dr, p, sc)?;
+            let (step, _) = self.iv_pass(lat, dr, p, false, sc)?;
             if step[0] * prev < 0.0 {
                 damp *= 0.5;
             }
@@ -997,11 +1056,11 @@ impl Problem {
             let sd = (damp * step[1]).clamp(-500.0, 500.0);
             lat += sl;
             dr += sd;
-            if sl.abs() < 1e-7 && sd.abs() < 1e-2 {
+            if sl.abs() < 1e-6 && sd.abs() < 0.05 {
                 break;
             }
         }
-        self.iv_pass(lat, dr, p, sc).map(|(_, f)| f)
+        self.iv_pass(lat, dr, p, true, sc).and_then(|(_, f)| f)
     }
 }
 
