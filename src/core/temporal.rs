@@ -156,6 +156,8 @@ const CLUSTER_S: f64 = 2.0;
 const CLUSTER_MM: f64 = 50.0;
 /// Coarse grid step of the lag search (s).
 const GRID_STEP_S: f64 = 0.005;
+/// Newton steps at most (each is one pass over the data).
+const MAX_NEWTON_STEPS: usize = 12;
 /// A candidate lag whose distortion model moves the measured points by more
 /// than this fraction of the motion itself is implausible (a fitted
 /// Jacobian near -2 is how a half-period alias of periodic strokes looks).
@@ -262,7 +264,7 @@ impl Track {
     /// four are usable, which keeps the interpolation error of fast, curved
     /// motion (and the phase-dependent lag bias it causes) far below the
     /// noise; linear otherwise (`cubic` = false).
-    fn at(&self, tau: f64) -> Option<(V3, V3, usize, bool)> {
+    fn at(&self, tau: f64, want_velocity: bool) -> Option<(V3, V3, usize, bool)> {
         let j = self.t.partition_point(|&t| t <= tau);
         if j == 0 || j >= self.t.len() {
             return None;
@@ -285,6 +287,9 @@ impl Track {
                     }
                 }
                 w[i] = prod / denom;
+                if !want_velocity {
+                    continue;
+                }
                 // derivative: sum over l != i of prod_{m != i, l} (tau - t_m) / denom
                 let mut d = 0.0;
                 for l in 0..4 {
@@ -766,7 +771,7 @@ impl Problem {
         sc.smm.fill(0.0);
         for i in 0..self.t.len() {
             let tau = self.tau(i, latency_s, drift_ppm);
-            match self.tracks[self.rec[i]].at(tau) {
+            match self.tracks[self.rec[i]].at(tau, false) {
                 Some((p, _, _, _)) => {
                     let bl = self.block[i];
                     let a = sub(self.m[i], p);
@@ -858,7 +863,7 @@ impl Problem {
             let tau = self.tau(i, latency_s, drift_ppm);
             let track = &self.tracks[self.rec[i]];
             let hit = track
-                .at(tau)
+                .at(tau, true)
                 .filter(|x| x.3)
                 .and_then(|(pos, slope, a, _)| track.wide_velocity(a).map(|z| (pos, slope, z)));
             sc.inset[i] = hit.is_some();
@@ -1046,7 +1051,7 @@ impl Problem {
         // whenever it reverses.
         let mut damp = 1.0;
         let mut prev = 0.0;
-        for _ in 0..25 {
+        for _ in 0..MAX_NEWTON_STEPS {
             let (step, _) = self.iv_pass(lat, dr, p, false, sc)?;
             if step[0] * prev < 0.0 {
                 damp *= 0.5;
@@ -1056,7 +1061,7 @@ impl Problem {
             let sd = (damp * step[1]).clamp(-500.0, 500.0);
             lat += sl;
             dr += sd;
-            if sl.abs() < 1e-6 && sd.abs() < 0.05 {
+            if sl.abs() < 1e-6 && sd.abs() < 0.2 {
                 break;
             }
         }
@@ -1308,10 +1313,10 @@ pub fn estimate_from_sweeps(
     }
     let max_s = options.max_abs_latency_ms.abs() * 1e-3;
     let problem = Problem::new(sweeps, setup, Design::Polynomial(SWEEP_DEGREE), max_s)?;
-    // Slow sweeps make a broad cost valley: a 10 ms grid on a degree-2
+    // Slow sweeps make a broad cost valley: a 20 ms grid on a degree-2
     // model finds it; the Newton steps then use the full model.
     let coarse = Problem::new(sweeps, setup, Design::Polynomial(2), max_s)?;
-    let mut o = search_with(&problem, &coarse, 2.0 * GRID_STEP_S, options)?;
+    let mut o = search_with(&problem, &coarse, 4.0 * GRID_STEP_S, options)?;
     // Model dependence: the same refinement with one degree more.
     let mut extra = 0.0;
     o.fit.var_naive[0] *= SWEEP_COVERAGE_FACTOR.powi(2);
