@@ -2,9 +2,9 @@
 
 mod cli;
 mod common;
-mod io;
-mod temporal;
 mod igtl;
+mod io;
 mod ndi;
 mod sim;
 mod core_fit;
+mod temporal;
