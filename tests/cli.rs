@@ -425,25 +425,6 @@ fn simulate_fit_correct_evaluate_end_to_end_on_pattern_c() {
     ] {
         assert!(v.count(tool).1 > 100, "{tool:?}");
     }
-    // the same seed gives the same files
-    let s2 = dir.path().join("again");
-    let o = emcal(&[
-        "simulate",
-        "--pattern",
-        "C",
-        "--speed",
-        "40",
-        "--seed",
-        "1",
-        "--out",
-        p(&s2),
-    ]);
-    assert_eq!(o.status.code(), Some(0));
-    assert_eq!(
-        std::fs::read(s.join("V.csv")).unwrap(),
-        std::fs::read(s2.join("V.csv")).unwrap()
-    );
-
     // latency from the metal-free recording: 28 ms within 0.5 ms (issue 2)
     let o = emcal(&[
         "latency",

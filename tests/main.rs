@@ -2,7 +2,7 @@
 
 mod cli;
 mod common;
-mod io;
-mod temporal;
 mod igtl;
+mod io;
 mod ndi;
+mod temporal;

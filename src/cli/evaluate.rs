@@ -3,6 +3,7 @@
 //! before and after correction, overall and over the nodes flagged inside
 //! the fitted region; JSON on stdout.
 
+use crate::cli::progress;
 use crate::core::model::DistortionModel;
 use crate::core::pose::Pose;
 use crate::io::FormatError;
@@ -163,6 +164,5 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
     if e.points == 0 {
         anyhow::bail!("{}: no grid node is valid in both files", args.truth.display());
     }
-    println!("{}", serde_json::to_string_pretty(&e)?);
-    Ok(())
+    progress::print_json(&e)
 }

@@ -39,6 +39,5 @@ pub fn run(args: LatencyArgs) -> anyhow::Result<()> {
     let report = estimate_dedicated(&recording, &setup, &options);
     pb.finish_and_clear();
     let report = report.map_err(|e| anyhow::anyhow!("{}: {e}", args.recording.display()))?;
-    println!("{}", serde_json::to_string_pretty(&report)?);
-    Ok(())
+    progress::print_json(&report)
 }

@@ -1,5 +1,6 @@
 //! Progress bars for long CLI work (indicatif), drawn only when stderr is a
-//! terminal so logs and tests see clean output.
+//! terminal so logs and tests see clean output; and JSON printed to stdout
+//! without panicking when the reader of a pipe goes away.
 
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::IsTerminal;
@@ -40,4 +41,16 @@ pub fn spinner(message: &str) -> ProgressBar {
     pb.set_message(message.to_string());
     pb.enable_steady_tick(std::time::Duration::from_millis(120));
     pb
+}
+
+/// Print a value as pretty JSON on stdout. A closed pipe (`| head`) is not
+/// an error worth a panic: the output is simply cut short.
+pub fn print_json<T: serde::Serialize>(value: &T) -> anyhow::Result<()> {
+    use std::io::Write;
+    let text = serde_json::to_string_pretty(value)?;
+    let mut out = std::io::stdout().lock();
+    match writeln!(out, "{text}").and_then(|()| out.flush()) {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => Ok(r?),
+    }
 }

@@ -83,7 +83,7 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
         em_rate_hz: 40.0,
         optical_rate_hz: 20.0,
         volume: crate::core::coverage::TargetVolume {
-            centre_mm: [0.0, 0.0, 0.0],
+            centre_mm: [0.0, 0.0, 200.0],
             size_mm: crate::core::coverage::TargetVolume::DEFAULT_SIZE_MM,
         },
     };
