@@ -4,3 +4,4 @@ mod cli;
 mod common;
 mod io;
 mod ndi;
+mod record;

@@ -101,6 +101,10 @@ impl Emulator {
     /// Open a pseudo-terminal pair and serve on its master side.
     pub fn start(options: EmulatorOptions) -> std::io::Result<Emulator> {
         let (mut master, slave) = TTYPort::pair().map_err(std::io::Error::other)?;
+        // The master must not leak into child processes (another test's
+        // `emcal` would keep the device "plugged in" after ClosePort).
+        set_cloexec(&master)?;
+        set_cloexec(&slave)?;
         let path = slave
             .name()
             .ok_or_else(|| std::io::Error::other("pseudo-terminal has no name"))?;
@@ -161,6 +165,17 @@ impl Drop for Emulator {
     fn drop(&mut self) {
         self.shut();
     }
+}
+
+fn set_cloexec(port: &TTYPort) -> std::io::Result<()> {
+    use std::os::fd::AsRawFd;
+    let fd = port.as_raw_fd();
+    // SAFETY: fcntl on a descriptor we own; no memory is passed.
+    let flags = unsafe { libc::fcntl(fd, libc::F_GETFD) };
+    if flags < 0 || unsafe { libc::fcntl(fd, libc::F_SETFD, flags | libc::FD_CLOEXEC) } < 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(())
 }
 
 /// Frames for one device of a recording: samples with the same timestamp

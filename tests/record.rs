@@ -1,0 +1,342 @@
+//! `emcal devices` and `emcal record` against NDI emulators on
+//! pseudo-terminals: every delivered frame lands in the file, a device
+//! failing mid-run keeps what was received, Ctrl-C stops cleanly.
+
+use emcal::core::pose::{Pose, pose_from_parts, pose_to_parts};
+use emcal::devices::ndi::codec::HandleState;
+use emcal::devices::ndi::emulator::{EmulatedPose, Emulator, EmulatorLog, EmulatorOptions, Fault};
+use std::path::Path;
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+fn emcal() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_emcal"))
+}
+
+fn pose(i: usize, slot: usize) -> Pose {
+    let a = 0.03 * i as f64 + 0.7 * slot as f64;
+    pose_from_parts(
+        [10.0 * slot as f64 + i as f64, -20.0, -1200.0 - 0.25 * i as f64],
+        [(a / 2.0).cos(), 0.0, (a / 2.0).sin(), 0.0],
+    )
+    .unwrap()
+}
+
+fn frames(n: usize, slots: usize) -> Vec<Vec<EmulatedPose>> {
+    (0..n)
+        .map(|i| {
+            (0..slots)
+                .map(|s| {
+                    if (i + 2 * s) % 11 == 5 {
+                        EmulatedPose::Missing
+                    } else {
+                        EmulatedPose::Visible(pose(i, s))
+                    }
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// One row of a recording CSV, parsed here independently of `emcal::io`.
+#[derive(Debug, Clone)]
+struct Row {
+    device: String,
+    tool: String,
+    t: f64,
+    valid: bool,
+    pose: Pose,
+    frame: Option<u64>,
+}
+
+fn read_rows(path: &Path) -> Vec<Row> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.trim().is_empty());
+    let header = lines.next().expect("header");
+    assert!(
+        header.starts_with("device,tool,t,valid,x,y,z,qw,qx,qy,qz"),
+        "{header}"
+    );
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            let n = |i: usize| f[i].trim().parse::<f64>().unwrap();
+            Row {
+                device: f[0].to_string(),
+                tool: f[1].to_string(),
+                t: n(2),
+                valid: f[3].trim() == "1",
+                pose: pose_from_parts([n(4), n(5), n(6)], [n(7), n(8), n(9), n(10)]).unwrap(),
+                frame: f.get(11).and_then(|x| x.trim().parse().ok()),
+            }
+        })
+        .collect()
+}
+
+/// (tool, valid, pose) the emulator delivered, one per handle and new frame.
+fn delivered(log: &EmulatorLog, tools: &[(u8, &str)]) -> Vec<(String, bool, Option<Pose>, Option<u64>)> {
+    let mut last = std::collections::BTreeMap::new();
+    let mut out = Vec::new();
+    for r in &log.delivered {
+        for h in &r.handles {
+            if last.get(&h.handle) == Some(&h.frame) {
+                continue;
+            }
+            last.insert(h.handle, h.frame);
+            let tool = tools.iter().find(|(n, _)| *n == h.handle).unwrap().1;
+            match h.state {
+                HandleState::Valid(t) => out.push((
+                    tool.to_string(),
+                    true,
+                    Some(pose_from_parts(t.translation_mm, t.q_wxyz).unwrap()),
+                    h.frame.map(u64::from),
+                )),
+                _ => out.push((tool.to_string(), false, None, h.frame.map(u64::from))),
+            }
+        }
+    }
+    out
+}
+
+fn assert_rows_match(rows: &[Row], device: &str, want: &[(String, bool, Option<Pose>, Option<u64>)]) {
+    let got: Vec<&Row> = rows.iter().filter(|r| r.device == device).collect();
+    assert_eq!(got.len(), want.len(), "{device} rows");
+    for (r, w) in got.iter().zip(want) {
+        assert_eq!(r.tool, w.0);
+        assert_eq!(r.valid, w.1);
+        assert_eq!(r.frame, w.3, "frame counter column");
+        if let Some(p) = w.2 {
+            let (ta, qa) = pose_to_parts(&r.pose);
+            let (tb, qb) = pose_to_parts(&p);
+            assert!((0..3).all(|i| (ta[i] - tb[i]).abs() < 1e-3), "{ta:?} {tb:?}");
+            assert!((0..4).all(|i| (qa[i] - qb[i]).abs() < 1e-5), "{qa:?} {qb:?}");
+        }
+    }
+    assert!(
+        got.windows(2).all(|w| w[0].t <= w[1].t),
+        "{device} timestamps go back"
+    );
+}
+
+fn write_roms(dir: &Path) -> (String, String) {
+    let a = dir.join("stylus.rom");
+    let b = dir.join("generator.rom");
+    std::fs::write(&a, b"NDI\0stylus-definition").unwrap();
+    std::fs::write(&b, b"NDI\0generator-definition").unwrap();
+    (a.to_str().unwrap().into(), b.to_str().unwrap().into())
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn devices_lists_the_serial_ports_or_says_there_are_none() {
+    let out = emcal().arg("devices").output().unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+    let ports = serialport::available_ports().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(text, emcal::cli::devices::listing(&ports));
+    if ports.is_empty() {
+        assert!(text.starts_with("No serial ports found."));
+    } else {
+        for p in &ports {
+            assert!(text.contains(&p.port_name));
+        }
+    }
+}
+
+#[test]
+fn record_writes_every_frame_of_both_ndi_devices() {
+    let dir = tempfile::tempdir().unwrap();
+    let (stylus, generator) = write_roms(dir.path());
+    let optical = Emulator::start(EmulatorOptions {
+        frames: frames(40, 2),
+        ..EmulatorOptions::default()
+    })
+    .unwrap();
+    let magnetic = Emulator::start(EmulatorOptions {
+        wired_handles: 1,
+        frames: frames(50, 1),
+        ..EmulatorOptions::default()
+    })
+    .unwrap();
+    let out = dir.path().join("rec.csv");
+    let o = emcal()
+        .args(["record", "--magnetic"])
+        .arg(format!("ndi:{}", magnetic.path()))
+        .arg("--optical")
+        .arg(format!("ndi:{}?baud=921600", optical.path()))
+        .args([
+            "--rom",
+            &stylus,
+            "--rom",
+            &generator,
+            "--duration",
+            "2.5",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (ol, ml) = (optical.stop(), magnetic.stop());
+    // the .rom files went to the optical device in --rom order
+    assert!(ol.roms[&0x0A].starts_with(b"NDI\0stylus-definition"));
+    assert!(ol.roms[&0x0B].starts_with(b"NDI\0generator-definition"));
+    let rows = read_rows(&out);
+    assert_rows_match(
+        &rows,
+        "optical",
+        &delivered(&ol, &[(0x0A, "stylus"), (0x0B, "generator")]),
+    );
+    assert_rows_match(&rows, "magnetic", &delivered(&ml, &[(0x01, "receiver")]));
+    assert_eq!(rows.len(), 80 + 50);
+    assert!(stderr(&o).contains("duration reached"), "{}", stderr(&o));
+}
+
+#[test]
+fn a_device_failing_mid_run_is_reported_and_all_data_kept() {
+    let dir = tempfile::tempdir().unwrap();
+    let (stylus, generator) = write_roms(dir.path());
+    let optical = Emulator::start(EmulatorOptions {
+        frames: frames(40, 2),
+        faults: vec![(10, Fault::ClosePort)],
+        ..EmulatorOptions::default()
+    })
+    .unwrap();
+    let magnetic = Emulator::start(EmulatorOptions {
+        wired_handles: 1,
+        frames: frames(30, 1),
+        ..EmulatorOptions::default()
+    })
+    .unwrap();
+    let out = dir.path().join("rec.csv");
+    let o = emcal()
+        .args(["record", "--magnetic"])
+        .arg(format!("ndi:{}", magnetic.path()))
+        .arg("--optical")
+        .arg(format!("ndi:{}?reply=tx", optical.path()))
+        .args([
+            "--rom",
+            &format!("generator={generator}"),
+            "--rom",
+            &format!("stylus={stylus}"),
+        ])
+        .args(["--duration", "4", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(err.contains("the optical tracker failed"), "{err}");
+    assert!(err.contains("everything received before that is in"), "{err}");
+    let (ol, ml) = (optical.stop(), magnetic.stop());
+    // generator= first: handle 0A is the generator now
+    assert!(ol.roms[&0x0A].starts_with(b"NDI\0generator"));
+    let rows = read_rows(&out);
+    let want_optical = delivered(&ol, &[(0x0A, "generator"), (0x0B, "stylus")]);
+    assert_eq!(want_optical.len(), 20);
+    // TX resolution is 0.01 mm, within the 1e-3 tolerance only after rounding:
+    let got: Vec<&Row> = rows.iter().filter(|r| r.device == "optical").collect();
+    assert_eq!(got.len(), 20);
+    for (r, w) in got.iter().zip(&want_optical) {
+        assert_eq!((r.tool.as_str(), r.valid, r.frame), (w.0.as_str(), w.1, w.3));
+    }
+    assert_rows_match(&rows, "magnetic", &delivered(&ml, &[(0x01, "receiver")]));
+    assert_eq!(rows.iter().filter(|r| r.device == "magnetic").count(), 30);
+}
+
+#[cfg(unix)]
+#[test]
+fn ctrl_c_stops_the_recording_cleanly() {
+    let dir = tempfile::tempdir().unwrap();
+    let (stylus, generator) = write_roms(dir.path());
+    let optical = Emulator::start(EmulatorOptions {
+        frames: frames(30, 2),
+        ..EmulatorOptions::default()
+    })
+    .unwrap();
+    let out = dir.path().join("rec.csv");
+    let child = emcal()
+        .args(["record", "--optical"])
+        .arg(format!("ndi:{}", optical.path()))
+        .args(["--rom", &stylus, "--rom", &generator, "--out"])
+        .arg(&out)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // wait (bounded) until all 30 frames were served, then interrupt
+    let deadline = Instant::now() + Duration::from_secs(15);
+    while optical.log().delivered.len() < 31 {
+        assert!(Instant::now() < deadline, "the recorder never polled all frames");
+        std::thread::sleep(Duration::from_millis(5)); // polling interval, not a timing assumption
+    }
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("interrupted"), "{}", stderr(&o));
+    let log = optical.stop();
+    assert!(
+        log.commands.iter().any(|c| c.starts_with("TSTOP")),
+        "the device was stopped"
+    );
+    let rows = read_rows(&out);
+    assert_rows_match(
+        &rows,
+        "optical",
+        &delivered(&log, &[(0x0A, "stylus"), (0x0B, "generator")]),
+    );
+}
+
+#[test]
+fn unusable_arguments_fail_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("rec.csv");
+    let o = emcal().args(["record", "--out"]).arg(&out).output().unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("give --magnetic and/or --optical"),
+        "{}",
+        stderr(&o)
+    );
+    let o = emcal()
+        .args([
+            "record",
+            "--optical",
+            "ndi:/dev/emcal-no-such-port",
+            "--rom",
+            "/nonexistent.rom",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("cannot read tool definition /nonexistent.rom"),
+        "{}",
+        stderr(&o)
+    );
+    let o = emcal()
+        .args(["record", "--optical", "ndi:/dev/emcal-no-such-port", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("cannot open serial port /dev/emcal-no-such-port"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!out.exists(), "no file is created when a device cannot start");
+    let o = emcal()
+        .args(["record", "--optical", "usb:whatever", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("unknown device kind"), "{}", stderr(&o));
+}
