@@ -3,5 +3,7 @@
 mod cli;
 mod common;
 mod io;
+mod temporal;
+mod igtl;
 mod ndi;
 mod record;
