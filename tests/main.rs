@@ -2,8 +2,8 @@
 
 mod cli;
 mod common;
-mod io;
-mod temporal;
 mod igtl;
+mod io;
 mod ndi;
 mod record;
+mod temporal;

@@ -480,7 +480,14 @@ impl Problem {
             if mag.t_s.is_empty() {
                 return Err(HybridError::MissingTool("magnetic receiver").into());
             }
-            let good_t = || track.t.iter().zip(&track.ok).filter(|(_, ok)| **ok).map(|(t, _)| *t);
+            let good_t = || {
+                track
+                    .t
+                    .iter()
+                    .zip(&track.ok)
+                    .filter(|(_, ok)| **ok)
+                    .map(|(t, _)| *t)
+            };
             let t0 = good_t().fold(f64::INFINITY, f64::min);
             let t1 = good_t().fold(f64::NEG_INFINITY, f64::max);
             for i in 0..mag.t_s.len() {
@@ -566,10 +573,26 @@ impl Problem {
         };
         let (block, nblocks) = compact(&block_raw);
         let (cluster, nclusters) = compact(&cluster_raw);
-        let filter = |v: &[f64]| -> Vec<f64> { v.iter().zip(&keep).filter(|(_, k)| **k).map(|(x, _)| *x).collect() };
+        let filter = |v: &[f64]| -> Vec<f64> {
+            v.iter()
+                .zip(&keep)
+                .filter(|(_, k)| **k)
+                .map(|(x, _)| *x)
+                .collect()
+        };
         let t = filter(&t);
-        let m: Vec<V3> = m.iter().zip(&keep).filter(|(_, k)| **k).map(|(x, _)| *x).collect();
-        let rec: Vec<usize> = rec.iter().zip(&keep).filter(|(_, k)| **k).map(|(x, _)| *x).collect();
+        let m: Vec<V3> = m
+            .iter()
+            .zip(&keep)
+            .filter(|(_, k)| **k)
+            .map(|(x, _)| *x)
+            .collect();
+        let rec: Vec<usize> = rec
+            .iter()
+            .zip(&keep)
+            .filter(|(_, k)| **k)
+            .map(|(x, _)| *x)
+            .collect();
         if t.len() < MIN_POINTS || nblocks == 0 {
             return Err(TemporalError::TooLittleMotion(format!(
                 "only {} magnetic samples in windows long enough for a local model",
@@ -637,7 +660,8 @@ impl Problem {
             }
         }
         let t_ref = t.iter().sum::<f64>() / n as f64;
-        let duration_s = t.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b)) - t.iter().fold(f64::INFINITY, |a, &b| a.min(b));
+        let duration_s = t.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b))
+            - t.iter().fold(f64::INFINITY, |a, &b| a.min(b));
         Ok(Self {
             tracks,
             t,
@@ -775,7 +799,13 @@ impl Problem {
             let sm = [sc.sm[bl * 3], sc.sm[bl * 3 + 1], sc.sm[bl * 3 + 2]];
             den += sc.smm[bl] - dot(sm, sm) / nb as f64;
         }
-        (n > 0).then(|| (cost / (3 * n) as f64, n, if den > 0.0 { num / den } else { f64::INFINITY }))
+        (n > 0).then(|| {
+            (
+                cost / (3 * n) as f64,
+                n,
+                if den > 0.0 { num / den } else { f64::INFINITY },
+            )
+        })
     }
 
     /// One pass of the estimating equations at `(latency_s, drift_ppm)`:
@@ -849,8 +879,15 @@ impl Problem {
                 }
             }
             let w = 1e-6 * (self.t[i] - self.t_ref);
-            let raw: [V3; NQ] = [sc.a[i], sc.zl[i], scale(sc.zl[i], w), sc.jl[i], scale(sc.jl[i], w)];
-            let pr: [V3; NQ] = std::array::from_fn(|q| std::array::from_fn(|ax| raw[q][ax] - fit[q * 3 + ax]));
+            let raw: [V3; NQ] = [
+                sc.a[i],
+                sc.zl[i],
+                scale(sc.zl[i], w),
+                sc.jl[i],
+                scale(sc.jl[i], w),
+            ];
+            let pr: [V3; NQ] =
+                std::array::from_fn(|q| std::array::from_fn(|ax| raw[q][ax] - fit[q * 3 + ax]));
             let r = pr[0];
             let (z, j) = ([pr[1], pr[2]], [pr[3], pr[4]]);
             for u in 0..p {
@@ -866,7 +903,8 @@ impl Problem {
             n += 1;
             sc.speed.push(dot(sc.jl[i], sc.jl[i]).sqrt());
             sc.motion.push(dot(sc.zl[i], sc.zl[i]).sqrt());
-            sc.offset.push((fit[0] * fit[0] + fit[1] * fit[1] + fit[2] * fit[2]).sqrt());
+            sc.offset
+                .push((fit[0] * fit[0] + fit[1] * fit[1] + fit[2] * fit[2]).sqrt());
         }
         let dof = (3 * n) as f64 - (k * blocks_used + p) as f64;
         if n < MIN_POINTS || dof < 1.0 {
@@ -988,12 +1026,18 @@ fn search(problem: &Problem, options: &LatencyOptions) -> Result<Outcome, Tempor
             (l, problem.grid_eval(l, 0.0, &mut sc))
         })
         .collect();
-    let plausible = |e: &Option<(f64, usize, f64)>| e.is_some_and(|(_, n, gain)| n >= MIN_POINTS && gain < MAX_GAIN);
+    let plausible =
+        |e: &Option<(f64, usize, f64)>| e.is_some_and(|(_, n, gain)| n >= MIN_POINTS && gain < MAX_GAIN);
     let best = grid
         .iter()
         .enumerate()
         .filter(|(_, (_, e))| plausible(e))
-        .min_by(|a, b| a.1.1.map(|e| e.0).unwrap_or(f64::INFINITY).total_cmp(&b.1.1.map(|e| e.0).unwrap_or(f64::INFINITY)))
+        .min_by(|a, b| {
+            a.1.1
+                .map(|e| e.0)
+                .unwrap_or(f64::INFINITY)
+                .total_cmp(&b.1.1.map(|e| e.0).unwrap_or(f64::INFINITY))
+        })
         .map(|(i, _)| i)
         .ok_or_else(|| {
             TemporalError::TooLittleMotion("no lag in the search range gives a plausible fit".into())
@@ -1078,7 +1122,11 @@ fn report(method: LatencyMethod, o: Outcome, extra_sigma_s: f64) -> LatencyRepor
         latency_ms: f.latency_s * 1e3,
         sigma_ms,
         drift_ppm: if o.drift_estimated { f.drift_ppm } else { 0.0 },
-        drift_sigma_ppm: if o.drift_estimated { f.drift_sigma_ppm() } else { 0.0 },
+        drift_sigma_ppm: if o.drift_estimated {
+            f.drift_sigma_ppm()
+        } else {
+            0.0
+        },
         t_ref_s: o.t_ref,
         identifiable,
         speed_mm_s: f.speed_mm_s,

@@ -4,8 +4,11 @@
 //!
 //! Syntax: `KIND:ADDRESS[?key=value&...]`. NDI keys: `baud` (rate after
 //! `COMM`, default 115200) and `reply` (`bx`, the default, or `tx`).
+//! OpenIGTLink keys: `map` (`StylusToTracker=stylus,...`) and `clock`
+//! (`host`, the default, or `device`).
 
 use crate::core::sample::{Device, Tool};
+use crate::devices::igtl::{IgtlClock, IgtlOptions, IgtlTracker};
 use crate::devices::ndi::codec::Baud;
 use crate::devices::ndi::{NdiConfig, NdiTracker, ReplyMode};
 use crate::devices::{DeviceError, Tracker};
@@ -21,8 +24,15 @@ pub enum DeviceSpec {
     },
     /// Ascension Flock of Birds / miniBIRD on a serial port.
     Fob { path: String },
-    /// OpenIGTLink server (e.g. PLUS) at host:port.
-    Igtl { host: String, port: u16 },
+    /// OpenIGTLink server (e.g. PLUS) at host:port; `map` is an optional
+    /// `Name=tool,...` transform map, `device_clock` stamps samples with the
+    /// sender's time stamps.
+    Igtl {
+        host: String,
+        port: u16,
+        map: Option<String>,
+        device_clock: bool,
+    },
 }
 
 /// Why a spec string is not understood.
@@ -101,9 +111,30 @@ pub fn parse_spec(spec: &str) -> Result<DeviceSpec, SpecError> {
             if host.is_empty() {
                 return Err(fail("OpenIGTLink needs HOST:PORT"));
             }
+            let mut map = None;
+            let mut device_clock = false;
+            for (k, v) in params {
+                match k {
+                    "map" => {
+                        crate::devices::igtl::client::parse_tool_map(v)
+                            .map_err(|e| fail(&format!("map: {e}")))?;
+                        map = Some(v.to_string());
+                    }
+                    "clock" => {
+                        device_clock = match v {
+                            "host" => false,
+                            "device" => true,
+                            _ => return Err(fail(&format!("clock {v:?} must be host or device"))),
+                        }
+                    }
+                    _ => return Err(fail(&format!("unknown OpenIGTLink option {k:?}"))),
+                }
+            }
             Ok(DeviceSpec::Igtl {
                 host: host.to_string(),
                 port,
+                map,
+                device_clock,
             })
         }
         other => Err(fail(&format!("unknown device kind {other:?}"))),
@@ -144,9 +175,32 @@ pub fn open_tracker(
         DeviceSpec::Fob { path } => Err(DeviceError::Device(format!(
             "Flock of Birds driver is not available in this build yet (asked for {path})"
         ))),
-        DeviceSpec::Igtl { host, port } => Err(DeviceError::Device(format!(
-            "OpenIGTLink tracker client is not available in this build yet (asked for {host}:{port})"
-        ))),
+        DeviceSpec::Igtl {
+            host,
+            port,
+            map,
+            device_clock,
+        } => {
+            let mut options = IgtlOptions::default();
+            if let Some(m) = map {
+                options = options.with_map(m).map_err(DeviceError::Protocol)?;
+            }
+            if *device_clock {
+                options.clock = IgtlClock::Device;
+            }
+            // Only the tools this role observes.
+            options.tools.retain(|(_, t)| t.device() == device);
+            if options.tools.is_empty() {
+                return Err(DeviceError::Protocol(format!(
+                    "the OpenIGTLink map names no {} tool",
+                    device.as_str()
+                )));
+            }
+            Ok(Box::new(IgtlTracker::connect(
+                &format!("{host}:{port}"),
+                &options,
+            )?))
+        }
     }
 }
 
@@ -182,9 +236,21 @@ mod tests {
             parse_spec("igtl:localhost:18944").unwrap(),
             DeviceSpec::Igtl {
                 host: "localhost".into(),
-                port: 18944
+                port: 18944,
+                map: None,
+                device_clock: false
             }
         );
+        assert_eq!(
+            parse_spec("igtl:127.0.0.1:18944?map=ProbeToTracker=stylus&clock=device").unwrap(),
+            DeviceSpec::Igtl {
+                host: "127.0.0.1".into(),
+                port: 18944,
+                map: Some("ProbeToTracker=stylus".into()),
+                device_clock: true
+            }
+        );
+        assert!(parse_spec("igtl:h:1?map=Probe=banana").is_err());
         let e = parse_spec("ndi:/dev/x?baud=12345").unwrap_err().to_string();
         assert!(e.contains("baud \"12345\""), "{e}");
         assert!(
