@@ -7,4 +7,5 @@ mod io;
 mod ndi;
 mod sim;
 mod core_fit;
+mod record;
 mod temporal;
