@@ -1,4 +1,618 @@
 //! Ascension Flock of Birds family trackers (miniBIRD, Flock of Birds) over a
 //! serial port: transport on top of the I/O-free [`codec`].
+//!
+//! One standalone bird (GROUP MODE off) in POSITION/QUATERNION format. The
+//! bring-up follows the spec's minimal host flow: RTS reset, `B` to leave
+//! stream mode, `O 1` to confirm the link, format `]`, hemisphere `L`,
+//! POSITION SCALING for the range, GROUP MODE 0, `F` (run), a check of the
+//! ERROR CODE, then `@` (stream) or one `B` per read (point mode).
+//!
+//! Timestamps: each record is stamped with the host time of its first byte,
+//! estimated as the time the read that returned it completed minus the
+//! transmission time of the bytes after it in that chunk (10 bits per byte at
+//! the configured baud). USB-serial adapters batch bytes, so this is as close
+//! to the wire as the host can get, not better. [`Sample::frame`] is a local
+//! counter of records received (the bird has no frame counter); it keeps
+//! counting across re-initialisations.
+//!
+//! Recovery: garbage is skipped by the codec (resync on the phasing bit) and
+//! reported as a warning. When no record arrives for
+//! [`FobOptions::silence_timeout`], the driver stops the stream, reads the
+//! ERROR CODE (reporting it in words), and reconfigures; if the bird does
+//! not answer, or the port fails, it closes and reopens the port (with an RTS
+//! reset) up to [`FobOptions::max_reconnects`] times before giving up with
+//! a clear error. Records decoded before any failure are always returned first.
 
 pub mod codec;
+pub mod emulator;
+
+use crate::core::sample::{Device, Sample, Tool};
+use crate::devices::{DeviceError, DeviceStatus, Tracker};
+use codec::{
+    Command, Decoded, Hemisphere, PositionRange, Reading, RecordDecoder, RecordFormat, RecordLayout,
+    RotationConvention, error_is_fatal, error_message, param,
+};
+use serialport::SerialPort;
+use std::collections::VecDeque;
+use std::io::{Read, Write};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+/// How records are requested.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum FobMode {
+    /// `@`: the bird sends records continuously (recommended).
+    #[default]
+    Stream,
+    /// `B` per record: one poll per [`Tracker::read`].
+    Point,
+}
+
+/// Settings of a Flock of Birds connection.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FobOptions {
+    /// Baud rate set on the unit's DIP switches (not negotiated).
+    pub baud_rate: u32,
+    pub range: PositionRange,
+    pub hemisphere: Hemisphere,
+    pub mode: FobMode,
+    pub rotation: RotationConvention,
+    /// Pulse RTS to reset the bird on open and reconnect.
+    pub rts_reset: bool,
+    /// RTS high time (spec: 1 s).
+    pub reset_hold: Duration,
+    /// Wait after RTS goes low again (spec: 2 s).
+    pub reset_settle: Duration,
+    /// Longest wait for a reply to a command.
+    pub reply_timeout: Duration,
+    /// A gap this long in the input ends a drain (reading until the line is quiet).
+    pub quiet: Duration,
+    /// No record for this long (stream mode) triggers recovery.
+    pub silence_timeout: Duration,
+    /// Consecutive failed reconnects before giving up.
+    pub max_reconnects: u32,
+    /// Pause between reconnect attempts.
+    pub reconnect_backoff: Duration,
+}
+
+impl Default for FobOptions {
+    fn default() -> Self {
+        Self {
+            baud_rate: 115_200,
+            range: PositionRange::Inches36,
+            hemisphere: Hemisphere::Forward,
+            mode: FobMode::Stream,
+            rotation: RotationConvention::default(),
+            rts_reset: true,
+            reset_hold: Duration::from_secs(1),
+            reset_settle: Duration::from_secs(2),
+            reply_timeout: Duration::from_millis(500),
+            quiet: Duration::from_millis(50),
+            silence_timeout: Duration::from_secs(1),
+            max_reconnects: 5,
+            reconnect_backoff: Duration::from_millis(500),
+        }
+    }
+}
+
+/// Host time in seconds (Unix epoch), monotonic within the process: the
+/// wall clock is read once and a monotonic clock counts from there.
+pub fn host_time_s() -> f64 {
+    static ANCHOR: OnceLock<(Instant, f64)> = OnceLock::new();
+    let (t0, unix0) = ANCHOR.get_or_init(|| {
+        let unix = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map(|d| d.as_secs_f64())
+            .unwrap_or(0.0);
+        (Instant::now(), unix)
+    });
+    unix0 + t0.elapsed().as_secs_f64()
+}
+
+type Port = serialport::TTYPort;
+
+/// A Flock of Birds / miniBIRD receiver as a [`Tracker`] (tool `Receiver`,
+/// device `Magnetic`).
+pub struct FobTracker {
+    path: String,
+    options: FobOptions,
+    port: Option<Port>,
+    decoder: RecordDecoder<f64>,
+    frame: u64,
+    warnings: Vec<String>,
+    last_record: Instant,
+    failed_reconnects: u32,
+    recent: VecDeque<f64>,
+    last_valid: Option<Instant>,
+    message: String,
+    revision: Option<(u8, u8)>,
+    buf: Vec<u8>,
+    /// Samples received while opening, handed out by the first `read`.
+    pending: Vec<Sample>,
+    /// An error to report on the next `read`, after the samples that came
+    /// before it were handed out.
+    deferred: Option<DeviceError>,
+    /// Host time of the previous read that returned bytes, and of the
+    /// previous sample (timestamps never go back).
+    prev_chunk_t: f64,
+    prev_sample_t: f64,
+}
+
+const LAYOUT: RecordLayout = RecordLayout {
+    button: false,
+    group: false,
+};
+
+impl FobTracker {
+    /// Open the port, reset the bird and start tracking. Fails with a clear
+    /// message when the port cannot be opened or the bird does not answer.
+    pub fn open(port_path: &str, options: &FobOptions) -> Result<Self, DeviceError> {
+        let mut t = FobTracker {
+            path: port_path.to_string(),
+            options: options.clone(),
+            port: None,
+            decoder: RecordDecoder::new(LAYOUT),
+            frame: 0,
+            warnings: Vec::new(),
+            last_record: Instant::now(),
+            failed_reconnects: 0,
+            recent: VecDeque::new(),
+            last_valid: None,
+            message: "connecting".into(),
+            revision: None,
+            buf: vec![0; 4096],
+            pending: Vec::new(),
+            deferred: None,
+            prev_chunk_t: f64::NEG_INFINITY,
+            prev_sample_t: f64::NEG_INFINITY,
+        };
+        let mut out = Vec::new();
+        t.connect(&mut out)?;
+        t.pending = out;
+        Ok(t)
+    }
+
+    /// Software revision reported by the bird (integer, fraction).
+    pub fn revision(&self) -> Option<(u8, u8)> {
+        self.revision
+    }
+
+    fn open_port(&self) -> Result<Port, DeviceError> {
+        let port = serialport::new(&self.path, self.options.baud_rate)
+            .data_bits(serialport::DataBits::Eight)
+            .parity(serialport::Parity::None)
+            .stop_bits(serialport::StopBits::One)
+            .flow_control(serialport::FlowControl::None)
+            .timeout(Duration::from_millis(20))
+            .open_native()
+            .map_err(|e| DeviceError::Closed(format!("cannot open serial port {}: {e}", self.path)))?;
+        Ok(port)
+    }
+
+    /// Open (if needed), reset and configure; start streaming. Records that
+    /// arrive while configuring (e.g. the reply to `B`) go to `out`.
+    fn connect(&mut self, out: &mut Vec<Sample>) -> Result<(), DeviceError> {
+        self.close_port();
+        let mut port = self.open_port()?;
+        let _ = port.write_request_to_send(false);
+        if self.options.rts_reset {
+            let ok = port.write_request_to_send(true).is_ok();
+            std::thread::sleep(self.options.reset_hold);
+            let ok = ok && port.write_request_to_send(false).is_ok();
+            if !ok {
+                self.warnings.push(format!(
+                    "{}: cannot drive RTS (3-wire cable or pseudo-terminal?); hardware reset skipped",
+                    self.path
+                ));
+            }
+            std::thread::sleep(self.options.reset_settle);
+        }
+        let _ = port.clear(serialport::ClearBuffer::Input);
+        self.port = Some(port);
+        self.decoder.reset();
+        let _ = self.decoder.take_skipped();
+        // Leave stream mode. The reply to `B` is kept if it decodes as a
+        // POSITION/QUATERNION record (a bird still configured from before,
+        // e.g. on a reconnect); records of other formats cannot complete
+        // (their next phasing byte comes too early) and are skipped.
+        self.send(&Command::Point)?;
+        out.extend(self.drain(true)?);
+        let rev = self.examine(param::SOFTWARE_REVISION, out)?;
+        self.revision = Some((rev[0], rev.get(1).copied().unwrap_or(0)));
+        self.configure(out)
+    }
+
+    /// Format, hemisphere, scaling, group mode, run; then check the error
+    /// code and start the stream.
+    fn configure(&mut self, out: &mut Vec<Sample>) -> Result<(), DeviceError> {
+        self.send(&Command::Format(RecordFormat::PositionQuaternion))?;
+        self.send(&Command::Hemisphere(self.options.hemisphere))?;
+        if let Some(s) = self.options.range.scaling_parameter() {
+            self.send(&Command::change_word(param::POSITION_SCALING, s))?;
+        }
+        self.send(&Command::Change {
+            parameter: param::GROUP_MODE,
+            data: vec![0],
+        })?;
+        self.send(&Command::Run)?;
+        self.check_error_code(out)?;
+        if self.options.mode == FobMode::Stream {
+            self.send(&Command::Stream)?;
+        }
+        self.last_record = Instant::now();
+        self.failed_reconnects = 0;
+        self.message = format!(
+            "tracking ({} mode, {:?} hemisphere)",
+            match self.options.mode {
+                FobMode::Stream => "stream",
+                FobMode::Point => "point",
+            },
+            self.options.hemisphere
+        )
+        .to_lowercase();
+        Ok(())
+    }
+
+    /// Read the ERROR CODE; warn about recoverable codes, fail on fatal ones.
+    fn check_error_code(&mut self, out: &mut Vec<Sample>) -> Result<(), DeviceError> {
+        // Any record still in flight goes to `out`, so the examine reply is clean.
+        out.extend(self.drain(true)?);
+        let code = self.examine(param::ERROR_CODE, out)?[0];
+        if code == 0 {
+            return Ok(());
+        }
+        let msg = format!(
+            "Flock of Birds on {} reports error {code}: {}",
+            self.path,
+            error_message(code)
+        );
+        if error_is_fatal(code) {
+            Err(DeviceError::Device(msg))
+        } else {
+            self.warnings.push(msg);
+            Ok(())
+        }
+    }
+
+    fn send(&mut self, c: &Command) -> Result<(), DeviceError> {
+        let bytes = c.encode().map_err(|e| DeviceError::Protocol(e.to_string()))?;
+        let port = self
+            .port
+            .as_mut()
+            .ok_or_else(|| DeviceError::Closed("port not open".into()))?;
+        port.write_all(&bytes)
+            .and_then(|_| port.flush())
+            .map_err(|e| DeviceError::Closed(format!("write to {} failed: {e}", self.path)))
+    }
+
+    /// EXAMINE VALUE: send `O n` and read the fixed-length raw reply.
+    /// The parameters emcal examines reply with 7-bit bytes, so a byte with
+    /// the phasing bit starts a data record still in flight (e.g. the reply
+    /// to a `B`): those bytes are decoded as a record into `out`, not taken
+    /// as the reply.
+    fn examine(&mut self, parameter: u8, out: &mut Vec<Sample>) -> Result<Vec<u8>, DeviceError> {
+        let (n, _) = codec::parameter_len(parameter)
+            .ok_or_else(|| DeviceError::Protocol(format!("unknown parameter {parameter}")))?;
+        self.send(&Command::Examine(parameter))?;
+        let deadline = Instant::now() + self.options.reply_timeout;
+        let mut reply = Vec::with_capacity(n);
+        let record_len = self.decoder.layout().record_len();
+        let mut in_record = 0usize;
+        while reply.len() < n {
+            if Instant::now() >= deadline {
+                return Err(DeviceError::Protocol(format!(
+                    "no reply from the bird on {} to EXAMINE VALUE {parameter} within {} ms \
+                     (check power, cable and the baud rate {})",
+                    self.path,
+                    self.options.reply_timeout.as_millis(),
+                    self.options.baud_rate
+                )));
+            }
+            // One byte at a time: the reply must not be over-read.
+            let mut b = [0u8; 1];
+            let port = self
+                .port
+                .as_mut()
+                .ok_or_else(|| DeviceError::Closed("port not open".into()))?;
+            match port.read(&mut b) {
+                Ok(0) => return Err(DeviceError::Closed(format!("{}: port closed", self.path))),
+                Ok(_) => {
+                    if b[0] & 0x80 != 0 {
+                        in_record = record_len;
+                    }
+                    if in_record > 0 {
+                        in_record -= 1;
+                        self.decode_bytes(&b, out);
+                    } else {
+                        reply.push(b[0]);
+                    }
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
+                Err(e) => {
+                    return Err(DeviceError::Closed(format!(
+                        "read from {} failed: {e}",
+                        self.path
+                    )));
+                }
+            }
+        }
+        Ok(reply)
+    }
+
+    /// Read until the line is quiet (or the reply timeout passes). With
+    /// `decode` the bytes are decoded as records into the returned samples,
+    /// otherwise they are dropped.
+    fn drain(&mut self, decode: bool) -> Result<Vec<Sample>, DeviceError> {
+        let mut samples = Vec::new();
+        let deadline = Instant::now() + self.options.reply_timeout.max(self.options.quiet);
+        let mut last = Instant::now();
+        loop {
+            let now = Instant::now();
+            if now >= deadline || now.duration_since(last) >= self.options.quiet {
+                break;
+            }
+            let n = self.read_chunk()?;
+            if n > 0 {
+                last = Instant::now();
+                if decode {
+                    self.decode_chunk(n, &mut samples);
+                }
+            }
+        }
+        if decode {
+            self.decoder.reset();
+            let skipped = self.decoder.take_skipped();
+            if skipped > 0 {
+                self.warnings
+                    .push(format!("{}: {skipped} stray bytes skipped", self.path));
+            }
+        }
+        Ok(samples)
+    }
+
+    /// One read into `self.buf`; 0 on a quiet timeout.
+    fn read_chunk(&mut self) -> Result<usize, DeviceError> {
+        let path = &self.path;
+        let port = self
+            .port
+            .as_mut()
+            .ok_or_else(|| DeviceError::Closed("port not open".into()))?;
+        match port.read(&mut self.buf) {
+            Ok(0) => Err(DeviceError::Closed(format!("{path}: port closed (end of file)"))),
+            Ok(n) => Ok(n),
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => Ok(0),
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => Ok(0),
+            Err(e) => Err(DeviceError::Closed(format!("read from {path} failed: {e}"))),
+        }
+    }
+
+    /// Decode `self.buf[..n]`, stamping records with their first byte's time.
+    fn decode_chunk(&mut self, n: usize, out: &mut Vec<Sample>) {
+        let chunk = std::mem::take(&mut self.buf);
+        self.decode_bytes(chunk.get(..n).unwrap_or_default(), out);
+        self.buf = chunk;
+    }
+
+    /// Decode a chunk just read, stamping records with their first byte's time.
+    fn decode_bytes(&mut self, chunk: &[u8], out: &mut Vec<Sample>) {
+        let n = chunk.len();
+        let t_read = host_time_s();
+        let byte_s = 10.0 / f64::from(self.options.baud_rate.max(1));
+        let mut decoded = Vec::new();
+        self.decoder.feed(chunk, t_read, &mut decoded);
+        let prev_chunk = self.prev_chunk_t;
+        for d in decoded {
+            match d {
+                Decoded::Skipped(k) => self.warnings.push(format!(
+                    "{}: {k} bytes of garbage skipped (resynchronised on the phasing bit)",
+                    self.path
+                )),
+                Decoded::Record { record, tag, offset } => {
+                    // Back off by the bytes that followed the first one in
+                    // this chunk, but not before the previous chunk was read
+                    // (the byte was not there yet) nor before the last sample.
+                    let t = (tag - (n.saturating_sub(offset)) as f64 * byte_s)
+                        .max(if tag == t_read {
+                            prev_chunk
+                        } else {
+                            f64::NEG_INFINITY
+                        })
+                        .max(self.prev_sample_t);
+                    self.prev_sample_t = t;
+                    let reading = Reading::from_record(&record, self.options.range);
+                    match reading.to_pose(self.options.rotation) {
+                        Ok(pose) => {
+                            self.frame += 1;
+                            self.last_record = Instant::now();
+                            self.last_valid = Some(self.last_record);
+                            self.recent.push_back(t);
+                            out.push(Sample {
+                                device: Device::Magnetic,
+                                tool: Tool::Receiver,
+                                t_host_s: t,
+                                valid: true,
+                                tool_in_device: pose,
+                                frame: Some(self.frame),
+                            });
+                        }
+                        Err(e) => self
+                            .warnings
+                            .push(format!("{}: corrupt record dropped ({e})", self.path)),
+                    }
+                }
+            }
+        }
+        self.prev_chunk_t = t_read;
+    }
+
+    fn close_port(&mut self) {
+        if let Some(mut p) = self.port.take() {
+            let _ = p.set_exclusive(false);
+        }
+    }
+
+    /// The bird went quiet: stop the stream, read the error code, reconfigure.
+    fn recover_soft(&mut self, out: &mut Vec<Sample>) -> Result<(), DeviceError> {
+        self.send(&Command::Point)?;
+        out.extend(self.drain(true)?);
+        self.configure(out)
+    }
+
+    /// Everything failed: reopen the port and start again.
+    fn reconnect(&mut self, out: &mut Vec<Sample>) -> Result<(), DeviceError> {
+        self.failed_reconnects += 1;
+        let attempt = self.failed_reconnects;
+        if attempt > self.options.max_reconnects {
+            return Err(DeviceError::Closed(format!(
+                "Flock of Birds on {} lost: gave up after {} reconnect attempts ({})",
+                self.path, self.options.max_reconnects, self.message
+            )));
+        }
+        self.message = format!("reconnecting ({attempt}/{})", self.options.max_reconnects);
+        if attempt > 1 {
+            std::thread::sleep(self.options.reconnect_backoff);
+        }
+        match self.connect(out) {
+            Ok(()) => {
+                self.warnings.push(format!("{}: reconnected", self.path));
+                Ok(())
+            }
+            Err(e @ DeviceError::Device(_)) => Err(e),
+            Err(e) => {
+                self.close_port();
+                let m = format!("{}: reconnect {attempt} failed: {e}", self.path);
+                self.message = m.clone();
+                self.warnings.push(m);
+                Ok(())
+            }
+        }
+    }
+
+    /// Handle a failure of the link after `out` has been filled: an error the
+    /// bird reported as fatal ends the stream; anything else (timeouts, I/O
+    /// errors, a closed port) leads to a reconnect.
+    fn handle_failure(&mut self, e: DeviceError, out: &mut Vec<Sample>) -> Result<(), DeviceError> {
+        if let DeviceError::Device(_) = e {
+            return Err(e);
+        }
+        self.warnings.push(format!("{}: {e}; reconnecting", self.path));
+        self.close_port();
+        self.message = "disconnected".into();
+        self.reconnect(out)
+    }
+
+    fn read_stream(&mut self, out: &mut Vec<Sample>) -> Result<(), DeviceError> {
+        let deadline = Instant::now() + Duration::from_millis(60);
+        while Instant::now() < deadline {
+            let n = self.read_chunk()?;
+            if n == 0 {
+                break;
+            }
+            self.decode_chunk(n, out);
+            if n < self.buf.len() {
+                break;
+            }
+        }
+        Ok(())
+    }
+
+    fn read_point(&mut self, out: &mut Vec<Sample>) -> Result<(), DeviceError> {
+        self.send(&Command::Point)?;
+        let deadline = Instant::now() + self.options.reply_timeout;
+        let before = out.len();
+        while out.len() == before && Instant::now() < deadline {
+            let n = self.read_chunk()?;
+            if n > 0 {
+                self.decode_chunk(n, out);
+            }
+        }
+        if out.len() == before {
+            return Err(DeviceError::Protocol(format!(
+                "no record from the bird on {} within {} ms of a POINT request",
+                self.path,
+                self.options.reply_timeout.as_millis()
+            )));
+        }
+        Ok(())
+    }
+}
+
+impl Tracker for FobTracker {
+    fn describe(&self) -> String {
+        format!("Ascension Flock of Birds on {}", self.path)
+    }
+
+    fn read(&mut self) -> Result<Vec<Sample>, DeviceError> {
+        if let Some(e) = self.deferred.take() {
+            return Err(e);
+        }
+        let mut out = std::mem::take(&mut self.pending);
+        match self.read_inner(&mut out) {
+            Ok(()) => Ok(out),
+            Err(e) if out.is_empty() => Err(e),
+            Err(e) => {
+                // Hand out what was received first; fail on the next call.
+                self.deferred = Some(e);
+                Ok(out)
+            }
+        }
+    }
+
+    fn take_warnings(&mut self) -> Vec<String> {
+        std::mem::take(&mut self.warnings)
+    }
+
+    fn status(&self) -> DeviceStatus {
+        let visible = self
+            .last_valid
+            .is_some_and(|t| t.elapsed() < Duration::from_secs(1));
+        DeviceStatus {
+            connected: self.port.is_some(),
+            rate_hz: self.recent.len() as f64,
+            tools_visible: vec![(Tool::Receiver, visible)],
+            message: self.message.clone(),
+        }
+    }
+
+    fn shutdown(&mut self) {
+        if self.port.is_some() {
+            let _ = self.send(&Command::Point);
+            let _ = self.send(&Command::Sleep);
+        }
+        self.close_port();
+    }
+}
+
+impl FobTracker {
+    fn read_inner(&mut self, out: &mut Vec<Sample>) -> Result<(), DeviceError> {
+        if self.port.is_none() {
+            return self.reconnect(out);
+        }
+        let r = match self.options.mode {
+            FobMode::Stream => self.read_stream(out),
+            FobMode::Point => self.read_point(out),
+        };
+        match r {
+            Ok(()) => {
+                if self.options.mode == FobMode::Stream
+                    && self.last_record.elapsed() >= self.options.silence_timeout
+                {
+                    self.warnings.push(format!(
+                        "{}: no data for {} ms; stopping the stream and re-initialising",
+                        self.path,
+                        self.options.silence_timeout.as_millis()
+                    ));
+                    if let Err(e) = self.recover_soft(out) {
+                        self.handle_failure(e, out)?;
+                    }
+                }
+            }
+            Err(e) => self.handle_failure(e, out)?,
+        }
+        let now = host_time_s();
+        while self.recent.front().is_some_and(|t| now - t > 1.0) {
+            self.recent.pop_front();
+        }
+        Ok(())
+    }
+}

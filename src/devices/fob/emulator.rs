@@ -1,0 +1,423 @@
+//! A Flock of Birds emulator on a pseudo-terminal, for tests: it speaks the
+//! bird side of the protocol (commands in, POSITION/QUATERNION records out),
+//! serves the poses it is given, and can misbehave on request (garbage
+//! bytes, silence, a muted link, error codes, closing the port).
+//!
+//! The driver opens [`FobEmulator::path`] like a real serial port. Poses are
+//! served from a queue: in stream mode one record per queued pose (paced at
+//! `rate_hz` if set, else as fast as the line takes them); a `B` (POINT)
+//! answers with the next queued pose, or repeats the last one when the queue
+//! is empty, as a bird reports its current pose. Every record put on the
+//! wire is logged ([`FobEmulator::served`]) so tests can check that none was lost.
+
+use super::codec::{
+    Command, CommandDecoder, Hemisphere, PositionRange, Reading, RecordFormat, RecordLayout,
+    RotationConvention, param,
+};
+use crate::core::pose::Pose;
+use serialport::{SerialPort, TTYPort};
+use std::collections::VecDeque;
+use std::io::{Read, Write};
+use std::sync::mpsc::{Receiver, Sender, channel};
+use std::sync::{Arc, Condvar, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// Misbehaviour to inject.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Fault {
+    /// Send these bytes before the next record.
+    Garbage(Vec<u8>),
+    /// Stop streaming (as if the stream were lost) until the next `@`.
+    Silence,
+    /// Ignore every command and send nothing until [`Fault::Unmute`], which
+    /// brings the bird back in point mode.
+    Mute,
+    Unmute,
+    /// Set the ERROR CODE and stop streaming (a bird halting on an error);
+    /// the code is cleared when examined.
+    Error(u8),
+    /// Close the pseudo-terminal and stop the emulator.
+    ClosePort,
+}
+
+/// Settings of the emulated bird.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EmulatorConfig {
+    /// Range the bird scales positions for (the driver's POSITION SCALING
+    /// command changes it, as on a real bird).
+    pub range: PositionRange,
+    pub rotation: RotationConvention,
+    /// Stream pacing; `None` = as fast as the line takes records.
+    pub rate_hz: Option<f64>,
+    /// Software revision reported by `O 1`.
+    pub revision: (u8, u8),
+}
+
+impl Default for EmulatorConfig {
+    fn default() -> Self {
+        Self {
+            range: PositionRange::Inches36,
+            rotation: RotationConvention::default(),
+            rate_hz: None,
+            revision: (3, 67),
+        }
+    }
+}
+
+/// What the emulator saw and did, shared with the test.
+#[derive(Debug, Default)]
+struct Shared {
+    served: Vec<Pose>,
+    commands: Vec<Command>,
+    bad_commands: usize,
+    hemisphere: Option<Hemisphere>,
+    queued: usize,
+}
+
+enum Control {
+    Push(Vec<Pose>),
+    Fault(Fault),
+    Stop,
+}
+
+/// A running emulator.
+pub struct FobEmulator {
+    path: String,
+    tx: Sender<Control>,
+    shared: Arc<(Mutex<Shared>, Condvar)>,
+    join: Option<JoinHandle<()>>,
+}
+
+impl FobEmulator {
+    /// Open a pseudo-terminal pair and start the bird.
+    pub fn start(config: EmulatorConfig) -> std::io::Result<Self> {
+        let (master, slave) = TTYPort::pair().map_err(std::io::Error::other)?;
+        let path = slave
+            .name()
+            .ok_or_else(|| std::io::Error::other("pseudo-terminal has no name"))?;
+        let (tx, rx) = channel();
+        let shared = Arc::new((Mutex::new(Shared::default()), Condvar::new()));
+        let sh = shared.clone();
+        let join = std::thread::Builder::new()
+            .name("fob emulator".into())
+            .spawn(move || {
+                let mut bird = Bird::new(config, master, slave, sh);
+                bird.run(rx);
+            })?;
+        Ok(Self {
+            path,
+            tx,
+            shared,
+            join: Some(join),
+        })
+    }
+
+    /// Path of the port the driver opens.
+    pub fn path(&self) -> &str {
+        &self.path
+    }
+
+    /// Queue poses (receiver in transmitter, mm) to serve.
+    pub fn push_poses(&self, poses: impl IntoIterator<Item = Pose>) {
+        let v: Vec<Pose> = poses.into_iter().collect();
+        if let Ok(mut s) = self.shared.0.lock() {
+            s.queued += v.len();
+        }
+        let _ = self.tx.send(Control::Push(v));
+    }
+
+    pub fn inject(&self, fault: Fault) {
+        let _ = self.tx.send(Control::Fault(fault));
+    }
+
+    /// Poses of every record put on the wire so far, in order.
+    pub fn served(&self) -> Vec<Pose> {
+        self.shared.0.lock().map(|s| s.served.clone()).unwrap_or_default()
+    }
+
+    /// Commands received so far (valid ones), in order.
+    pub fn commands(&self) -> Vec<Command> {
+        self.shared
+            .0
+            .lock()
+            .map(|s| s.commands.clone())
+            .unwrap_or_default()
+    }
+
+    /// Number of bytes/commands the emulator could not parse.
+    pub fn bad_commands(&self) -> usize {
+        self.shared.0.lock().map(|s| s.bad_commands).unwrap_or_default()
+    }
+
+    /// Hemisphere last set by the host.
+    pub fn hemisphere(&self) -> Option<Hemisphere> {
+        self.shared.0.lock().ok().and_then(|s| s.hemisphere)
+    }
+
+    /// Poses queued and not yet served.
+    pub fn queued(&self) -> usize {
+        self.shared.0.lock().map(|s| s.queued).unwrap_or_default()
+    }
+
+    /// Wait until at least `n` records were served, or `timeout` passes
+    /// (an upper bound, not a delay). True if reached.
+    pub fn wait_served(&self, n: usize, timeout: Duration) -> bool {
+        let (m, cv) = &*self.shared;
+        let Ok(guard) = m.lock() else { return false };
+        cv.wait_timeout_while(guard, timeout, |s| s.served.len() < n)
+            .map(|(g, _)| g.served.len() >= n)
+            .unwrap_or(false)
+    }
+
+    /// Wait until every queued pose has been served.
+    pub fn wait_queue_empty(&self, timeout: Duration) -> bool {
+        let (m, cv) = &*self.shared;
+        let Ok(guard) = m.lock() else { return false };
+        cv.wait_timeout_while(guard, timeout, |s| s.queued > 0)
+            .map(|(g, _)| g.queued == 0)
+            .unwrap_or(false)
+    }
+}
+
+impl Drop for FobEmulator {
+    fn drop(&mut self) {
+        let _ = self.tx.send(Control::Stop);
+        if let Some(j) = self.join.take() {
+            let _ = j.join();
+        }
+    }
+}
+
+struct Bird {
+    config: EmulatorConfig,
+    master: Option<TTYPort>,
+    _slave: Option<TTYPort>,
+    shared: Arc<(Mutex<Shared>, Condvar)>,
+    decoder: CommandDecoder,
+    queue: VecDeque<Pose>,
+    last: Pose,
+    streaming: bool,
+    muted: bool,
+    format: Option<RecordFormat>,
+    error_code: u8,
+    garbage: Vec<u8>,
+    next_due: Instant,
+}
+
+impl Bird {
+    fn new(
+        config: EmulatorConfig,
+        master: TTYPort,
+        slave: TTYPort,
+        shared: Arc<(Mutex<Shared>, Condvar)>,
+    ) -> Self {
+        Self {
+            config,
+            master: Some(master),
+            _slave: Some(slave),
+            shared,
+            decoder: CommandDecoder::new(),
+            queue: VecDeque::new(),
+            last: Pose::identity(),
+            streaming: false,
+            muted: false,
+            format: None,
+            error_code: 0,
+            garbage: Vec::new(),
+            next_due: Instant::now(),
+        }
+    }
+
+    fn run(&mut self, rx: Receiver<Control>) {
+        let mut buf = [0u8; 256];
+        loop {
+            loop {
+                match rx.try_recv() {
+                    Ok(Control::Push(v)) => self.queue.extend(v),
+                    Ok(Control::Fault(f)) => self.fault(f),
+                    Ok(Control::Stop) | Err(std::sync::mpsc::TryRecvError::Disconnected) => return,
+                    Err(std::sync::mpsc::TryRecvError::Empty) => break,
+                }
+            }
+            let Some(master) = self.master.as_mut() else {
+                // Port closed: only wait for Stop.
+                match rx.recv() {
+                    Ok(Control::Stop) | Err(_) => return,
+                    Ok(_) => continue,
+                }
+            };
+            let busy = self.streaming && !self.muted && !self.queue.is_empty();
+            let wait = if busy {
+                self.next_due
+                    .saturating_duration_since(Instant::now())
+                    .min(Duration::from_millis(5))
+            } else {
+                Duration::from_millis(5)
+            };
+            let _ = master.set_timeout(wait.max(Duration::from_micros(100)));
+            match master.read(&mut buf) {
+                Ok(n) if n > 0 => {
+                    let cmds = self.decoder.push(&buf[..n]);
+                    for c in cmds {
+                        self.command(c);
+                    }
+                }
+                _ => {}
+            }
+            if self.streaming && !self.muted && !self.queue.is_empty() && Instant::now() >= self.next_due {
+                if let Some(p) = self.queue.pop_front() {
+                    self.send_record(p, true);
+                }
+                if let Some(hz) = self.config.rate_hz {
+                    self.next_due = self.next_due.max(Instant::now() - Duration::from_millis(50))
+                        + Duration::from_secs_f64(1.0 / hz.max(1e-3));
+                }
+            }
+        }
+    }
+
+    fn fault(&mut self, f: Fault) {
+        match f {
+            Fault::Garbage(g) => self.garbage.extend(g),
+            Fault::Silence => self.streaming = false,
+            Fault::Mute => self.muted = true,
+            Fault::Unmute => {
+                // Back from a hang in point mode, as after a reset.
+                self.muted = false;
+                self.streaming = false;
+            }
+            Fault::Error(code) => {
+                self.error_code = code;
+                self.streaming = false;
+            }
+            Fault::ClosePort => {
+                self.master = None;
+                self._slave = None;
+            }
+        }
+    }
+
+    fn command(&mut self, c: Result<Command, super::codec::CommandError>) {
+        if self.muted {
+            return;
+        }
+        let c = match c {
+            Ok(c) => c,
+            Err(_) => {
+                self.error_code = 6;
+                if let Ok(mut s) = self.shared.0.lock() {
+                    s.bad_commands += 1;
+                }
+                return;
+            }
+        };
+        if let Ok(mut s) = self.shared.0.lock() {
+            s.commands.push(c.clone());
+        }
+        match c {
+            Command::Point => {
+                self.streaming = false;
+                match self.queue.pop_front() {
+                    Some(p) => self.send_record(p, true),
+                    None => self.send_record(self.last, false),
+                }
+            }
+            Command::Stream => {
+                self.streaming = true;
+                self.next_due = Instant::now();
+            }
+            Command::Format(f) => {
+                self.streaming = false;
+                self.format = Some(f);
+                if f != RecordFormat::PositionQuaternion {
+                    // Only POSITION/QUATERNION is emulated.
+                    self.error_code = 6;
+                }
+            }
+            Command::Examine(p) => {
+                self.streaming = false;
+                let reply = self.examine(p);
+                self.write(&reply);
+            }
+            Command::Change { parameter, data } => {
+                if parameter == param::POSITION_SCALING {
+                    self.config.range = match data.first() {
+                        Some(1) => PositionRange::Inches72,
+                        _ => PositionRange::Inches36,
+                    };
+                }
+            }
+            Command::Hemisphere(h) => {
+                if let Ok(mut s) = self.shared.0.lock() {
+                    s.hemisphere = Some(h);
+                }
+            }
+            Command::Run | Command::Sleep | Command::FbbReset | Command::ToFbb(_) => {}
+        }
+    }
+
+    fn examine(&mut self, p: u8) -> Vec<u8> {
+        let (n, _) = super::codec::parameter_len(p).unwrap_or((1, 1));
+        let mut v = vec![0u8; n];
+        match p {
+            param::SOFTWARE_REVISION => {
+                v[0] = self.config.revision.0;
+                v[1] = self.config.revision.1;
+            }
+            param::ERROR_CODE => {
+                v[0] = std::mem::take(&mut self.error_code);
+            }
+            param::EXPANDED_ERROR_CODE => {
+                v[0] = std::mem::take(&mut self.error_code);
+            }
+            param::POSITION_SCALING => {
+                v[0] = u8::from(self.config.range == PositionRange::Inches72);
+            }
+            param::CRYSTAL_SPEED => v[0] = 25,
+            _ => {}
+        }
+        v
+    }
+
+    /// Put one record on the wire (after any pending garbage) and log it.
+    fn send_record(&mut self, p: Pose, from_queue: bool) {
+        let garbage = std::mem::take(&mut self.garbage);
+        if !garbage.is_empty() {
+            self.write(&garbage);
+        }
+        let reading = Reading::from_pose(&p, self.config.rotation);
+        let record = reading.to_record(self.config.range);
+        // Log before writing: the driver may decode it before we return.
+        let (m, cv) = &*self.shared;
+        if let Ok(mut s) = m.lock() {
+            if record.is_ok() {
+                s.served.push(p);
+            }
+            if from_queue {
+                s.queued = s.queued.saturating_sub(1);
+            }
+        }
+        cv.notify_all();
+        if let Ok(record) = &record {
+            self.write(&record.encode(RecordLayout::default()));
+            self.last = p;
+        }
+    }
+
+    fn write(&mut self, bytes: &[u8]) {
+        let Some(master) = self.master.as_mut() else {
+            return;
+        };
+        let _ = master.set_timeout(Duration::from_millis(500));
+        let mut rest = bytes;
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while !rest.is_empty() && Instant::now() < deadline {
+            match master.write(rest) {
+                Ok(n) => rest = rest.get(n..).unwrap_or_default(),
+                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
+                Err(_) => return,
+            }
+        }
+    }
+}
