@@ -1,5 +1,10 @@
 //! All integration tests in one binary (one link, shared helpers).
 
+mod cli;
 mod common;
 mod fob;
+mod io;
+mod temporal;
+mod igtl;
+mod ndi;
 mod plus;
