@@ -2,6 +2,9 @@
 
 mod cli;
 mod common;
+mod fob;
+mod io;
+mod temporal;
 mod igtl;
 mod io;
 mod ndi;
@@ -9,3 +12,4 @@ mod sim;
 mod core_fit;
 mod record;
 mod temporal;
+mod plus;
