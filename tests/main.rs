@@ -13,3 +13,5 @@ mod core_fit;
 mod record;
 mod temporal;
 mod plus;
+mod igtl;
+mod io;
