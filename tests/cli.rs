@@ -275,7 +275,7 @@ fn write_small_model(path: &Path) {
             coefficients: vec![[0.0; 3]],
             ..field
         },
-        region: SampledRegion { volume },
+        region: SampledRegion::whole_volume(volume, 10.0),
     };
     let report = FitReport {
         latency: LatencyReport {
@@ -298,6 +298,8 @@ fn write_small_model(path: &Path) {
             chosen_orientation_degree: 0,
             estimated_accuracy_mm: 0.0,
             estimated_accuracy_deg: 0.0,
+            skipped_degrees: vec![],
+            notes: vec![],
         },
         points: PointCounts {
             per_sweep: vec![],

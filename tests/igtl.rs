@@ -880,7 +880,7 @@ fn write_constant_model(path: &std::path::Path) -> emcal::core::model::Distortio
             coefficients: vec![[0.01, 0.0, -0.02]],
             ..field
         },
-        region: SampledRegion { volume },
+        region: SampledRegion::whole_volume(volume, 10.0),
     };
     let report = FitReport {
         latency: LatencyReport {
@@ -903,6 +903,8 @@ fn write_constant_model(path: &std::path::Path) -> emcal::core::model::Distortio
             chosen_orientation_degree: 0,
             estimated_accuracy_mm: 0.0,
             estimated_accuracy_deg: 0.0,
+            skipped_degrees: vec![],
+            notes: vec![],
         },
         points: PointCounts {
             per_sweep: vec![],

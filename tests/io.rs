@@ -502,7 +502,7 @@ fn sample_model() -> (DistortionModel, FitReport) {
     let model = DistortionModel {
         position: field(3, 1.5),
         orientation: field(1, 0.01),
-        region: SampledRegion { volume: volume() },
+        region: SampledRegion::whole_volume(volume(), 10.0),
     };
     let report = FitReport {
         latency: LatencyReport {
@@ -531,6 +531,8 @@ fn sample_model() -> (DistortionModel, FitReport) {
             chosen_orientation_degree: 1,
             estimated_accuracy_mm: 0.93,
             estimated_accuracy_deg: 0.4,
+            skipped_degrees: vec![],
+            notes: vec![],
         },
         points: PointCounts {
             per_sweep: vec![1600, 1580],

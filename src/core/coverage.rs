@@ -215,6 +215,31 @@ impl From<SampledRegion> for RegionData {
 }
 
 impl SampledRegion {
+    /// A region that holds the whole target volume (every voxel sampled):
+    /// for models whose validity is known a priori, e.g. in tests and demos.
+    pub fn whole_volume(volume: TargetVolume, voxel_mm: f64) -> Self {
+        let n = volume.size_mm.map(|s| ((s / voxel_mm).ceil() as usize).max(1));
+        let mut points = Vec::with_capacity(n[0] * n[1] * n[2]);
+        for iz in 0..n[2] {
+            for iy in 0..n[1] {
+                for ix in 0..n[0] {
+                    let i = [ix, iy, iz];
+                    points.push(std::array::from_fn(|a| {
+                        volume.centre_mm[a] - 0.5 * volume.size_mm[a]
+                            + (i[a] as f64 + 0.5) * volume.size_mm[a] / n[a] as f64
+                    }));
+                }
+            }
+        }
+        let options = RegionOptions {
+            voxel_mm,
+            min_count: 1,
+            dilate: false,
+            fill_radius: 0,
+        };
+        Self::from_points(&points, volume, &options)
+    }
+
     /// The region of a set of fitted (measured) positions; non-finite
     /// points are ignored. With no finite point, nothing is inside.
     pub fn from_points(points_mm: &[[f64; 3]], volume: TargetVolume, options: &RegionOptions) -> Self {
