@@ -525,3 +525,45 @@ fn pattern_c_meets_the_issue_accuracy_target() {
     assert!(after <= 1.2, "corrected mean error {after} mm");
     assert!(before / after >= 15.0, "only {:.1}x better", before / after);
 }
+
+#[test]
+fn fit_on_a_rod_held_still_fails_plainly_with_poor_coverage() {
+    // 5 s of a rod that never moves: plenty of pairs, no spread at all
+    let dir = tempfile::tempdir().unwrap();
+    let setup = dir.path().join("setup.json");
+    emcal::io::setup::write_setup(
+        &setup,
+        &emcal::core::hybrid::Setup {
+            transmitter_in_generator_marker: emcal::core::pose::Pose::identity(),
+            receiver_in_stylus_marker: emcal::core::pose::Pose::identity(),
+        },
+    )
+    .unwrap();
+    let mut text = String::from("device,tool,t,valid,x,y,z,qw,qx,qy,qz\n");
+    for k in 0..200 {
+        let t = k as f64 * 0.025;
+        text.push_str(&format!("magnetic,receiver,{t},1,10.5,20,200,1,0,0,0\n"));
+        if k % 2 == 0 {
+            text.push_str(&format!("optical,generator,{t},1,0,0,0,1,0,0,0\n"));
+            text.push_str(&format!("optical,stylus,{t},1,10,20,201,1,0,0,0\n"));
+        }
+    }
+    let v = dir.path().join("still.csv");
+    std::fs::write(&v, text).unwrap();
+    let model = dir.path().join("model.json");
+    let o = emcal(&[
+        "fit",
+        "--setup",
+        p(&setup),
+        "--recording",
+        p(&v),
+        "--latency-ms",
+        "0",
+        "--out",
+        p(&model),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("coverage too poor"), "{}", stderr(&o));
+    assert!(!stderr(&o).contains("panicked"));
+    assert!(!model.exists());
+}
