@@ -804,3 +804,33 @@ fn the_examples_in_formats_md_read_as_documented() {
         assert!(rows[0].valid && !rows[1].valid);
     }
 }
+
+/// A reader that fails once its data is used up, like a device or pipe
+/// that breaks: a streaming reader must hand out the rows before that.
+struct BreaksAfter(std::io::Cursor<Vec<u8>>);
+
+impl std::io::Read for BreaksAfter {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        match self.0.read(buf)? {
+            0 => Err(std::io::Error::other("link lost")),
+            n => Ok(n),
+        }
+    }
+}
+
+#[test]
+fn the_pose_reader_streams_rows_before_the_input_ends() {
+    let data = b"t,valid,x,y,z,qw,qx,qy,qz\n0.5,1,1,2,3,1,0,0,0\n".to_vec();
+    let input = std::io::BufReader::with_capacity(16, BreaksAfter(std::io::Cursor::new(data)));
+    let mut rows = PoseCsvReader::new(input, Path::new("pipe")).unwrap();
+    let first = rows.next().unwrap().unwrap();
+    assert_eq!(first.t_s, 0.5);
+    assert_eq!(
+        first.receiver_in_transmitter.translation.vector.as_slice(),
+        &[1.0, 2.0, 3.0]
+    );
+    let e = rows.next().unwrap().unwrap_err();
+    assert_eq!(e.line, Some(3));
+    assert!(e.message.contains("link lost"), "{e}");
+    assert!(rows.next().is_none());
+}
