@@ -166,6 +166,16 @@ fn invalid_rows_may_carry_nan_and_a_file_without_a_tool_is_not_an_error_here() {
     );
     let r = read_recording(&p).unwrap();
     assert_eq!(r.samples.len(), 3);
+    // a spreadsheet's byte-order mark before the header is accepted
+    let with_bom = format!("\u{feff}{}", std::fs::read_to_string(&p).unwrap());
+    let q = write_tmp(dir.path(), "bom.csv", &with_bom);
+    assert_eq!(read_recording(&q).unwrap(), r);
+    let q = write_tmp(
+        dir.path(),
+        "bom_poses.csv",
+        "\u{feff}t,valid,x,y,z,qw,qx,qy,qz\n0,1,0,0,0,1,0,0,0\n",
+    );
+    assert_eq!(pose_csv::read_poses(&q).unwrap().len(), 1);
     assert!(
         r.samples
             .iter()

@@ -68,7 +68,7 @@ impl<R: BufRead> PoseCsvReader<R> {
                     format!("empty file: no header `{HEADER}`"),
                 ));
             }
-            let l = r.buf.trim();
+            let l = r.buf.trim().trim_start_matches('\u{feff}');
             if l.is_empty() || l.starts_with('#') {
                 continue;
             }

@@ -44,6 +44,8 @@ pub fn read_recording(path: &Path) -> Result<Recording, FormatError> {
 /// Parse recording CSV text; `path` is only used in error messages.
 pub fn parse_recording(text: &str, path: &Path) -> Result<Recording, FormatError> {
     let err = |line: usize, msg: String| FormatError::new(path, Some(line), msg);
+    // a byte-order mark (spreadsheet exports) is not part of the header
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l));
     let mut with_frame = None;
     for (n, line) in lines.by_ref() {
