@@ -3,8 +3,8 @@
 mod cli;
 mod common;
 mod fob;
-mod io;
-mod temporal;
 mod igtl;
+mod io;
 mod ndi;
 mod plus;
+mod temporal;

@@ -385,3 +385,80 @@ fn slightly_non_orthonormal_rotations_are_orthonormalised() {
     assert!((rtr - nalgebra::Matrix3::identity()).amax() < 1e-12);
     assert!((r[(0, 2)] - 0.986973).abs() < 5e-4);
 }
+
+#[test]
+fn cli_import_export_round_trip_and_exit_codes() {
+    use std::process::Command;
+    let bin = crate::common::emcal_bin();
+    let dir = tempfile::tempdir().unwrap();
+    let rec_csv = dir.path().join("rec.csv");
+    let maps = [
+        "--map",
+        "StylusToTracker=stylus",
+        "--map",
+        "ReferenceToTracker=generator",
+        "--map",
+        "ProbeToTracker=receiver",
+    ];
+    let st = Command::new(&bin)
+        .args(["plus", "import", "--in"])
+        .arg(data(WATER))
+        .args(maps)
+        .arg("--out")
+        .arg(&rec_csv)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let text = std::fs::read_to_string(&rec_csv).unwrap();
+    let rows: Vec<&str> = text.lines().filter(|l| !l.starts_with('#')).collect();
+    assert_eq!(rows.len(), 1 + 3 * 801);
+    // first stylus row: timestamp and translation as in the file's text
+    let m = grep_field(&data(WATER), 0, "StylusToTrackerTransform");
+    let cols: Vec<&str> = rows[1].split(',').collect();
+    assert_eq!(&cols[..2], &["optical", "stylus"]);
+    assert_eq!(
+        cols[2].parse::<f64>().unwrap(),
+        grep_field(&data(WATER), 0, "Timestamp")[0]
+    );
+    for (k, idx) in [(4, 3), (5, 7), (6, 11)] {
+        assert_eq!(cols[k].parse::<f64>().unwrap(), m[idx]);
+    }
+    // export and import again: same recording (within float round-off)
+    let mha = dir.path().join("x.igs.mha");
+    let st = Command::new(&bin)
+        .args(["plus", "export", "--in"])
+        .arg(&rec_csv)
+        .arg("--out")
+        .arg(&mha)
+        .args(maps)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let map = vec![
+        ("StylusToTracker".to_string(), Tool::Stylus),
+        ("ReferenceToTracker".to_string(), Tool::Generator),
+        ("ProbeToTracker".to_string(), Tool::Receiver),
+    ];
+    assert_recordings_equal(&import(&data(WATER), &map).unwrap(), &import(&mha, &map).unwrap());
+    // usage error -> 2; bad file -> 1 naming file and line
+    let out = Command::new(&bin)
+        .args([
+            "plus", "import", "--in", "x.mha", "--map", "A=hand", "--out", "y.csv",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let bad = dir.path().join("bad.igs.mha");
+    std::fs::write(&bad, GOOD.replace("12.395", "later")).unwrap();
+    let out = Command::new(&bin)
+        .args(["plus", "import", "--in"])
+        .arg(&bad)
+        .args(["--map", "StylusToTracker=stylus", "--out"])
+        .arg(dir.path().join("z.csv"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.igs.mha:9"), "{err}");
+    assert!(!dir.path().join("z.csv").exists());
+}

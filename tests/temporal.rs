@@ -87,11 +87,22 @@ impl Rig {
     fn nominal_setup() -> Setup {
         let s = Self::true_setup();
         let err = |p: Pose, t: V3, r: V3| {
-            Pose::from_parts(Translation3::new(t[0], t[1], t[2]), UnitQuaternion::from_scaled_axis(r.into())) * p
+            Pose::from_parts(
+                Translation3::new(t[0], t[1], t[2]),
+                UnitQuaternion::from_scaled_axis(r.into()),
+            ) * p
         };
         Setup {
-            transmitter_in_generator_marker: err(s.transmitter_in_generator_marker, [0.4, -0.3, 0.5], [0.003, 0.0, -0.002]),
-            receiver_in_stylus_marker: err(s.receiver_in_stylus_marker, [-0.3, 0.2, 0.4], [0.0, 0.002, 0.003]),
+            transmitter_in_generator_marker: err(
+                s.transmitter_in_generator_marker,
+                [0.4, -0.3, 0.5],
+                [0.003, 0.0, -0.002],
+            ),
+            receiver_in_stylus_marker: err(
+                s.receiver_in_stylus_marker,
+                [-0.3, 0.2, 0.4],
+                [0.0, 0.002, 0.003],
+            ),
         }
     }
 
@@ -126,7 +137,10 @@ impl Rig {
             let visible = drop_left == 0;
             drop_left = drop_left.saturating_sub(1);
             let receiver = pose_at(t_state);
-            let stylus = gen_cam * setup.transmitter_in_generator_marker * receiver * setup.receiver_in_stylus_marker.inverse();
+            let stylus = gen_cam
+                * setup.transmitter_in_generator_marker
+                * receiver
+                * setup.receiver_in_stylus_marker.inverse();
             let noisy = |p: Pose, s: f64, rng: &mut ChaCha8Rng| {
                 let n = Vector3::new(opt.sample(rng), opt.sample(rng), opt.sample(rng)) * s;
                 Pose::from_parts(Translation3::from(p.translation.vector + n), p.rotation)
@@ -134,7 +148,12 @@ impl Rig {
             let g = noisy(gen_cam, 0.5, &mut rng);
             let s = noisy(stylus, 1.0, &mut rng);
             samples.push(sample(Tool::Generator, stamp, true, g));
-            samples.push(sample(Tool::Stylus, stamp, visible, if visible { s } else { garbage }));
+            samples.push(sample(
+                Tool::Stylus,
+                stamp,
+                visible,
+                if visible { s } else { garbage },
+            ));
         }
         // magnetic: state at t_state, stamped per ClockCorrection's convention
         let n_em = (duration_s * self.em_hz) as usize;
@@ -145,7 +164,11 @@ impl Rig {
             let stamp = (t_state + self.latency_s) / (1.0 - d) + rng.random_range(-1.0..=1.0) * self.jitter_s;
             let truth = pose_at(t_state);
             let p = truth.translation.vector;
-            let dist = if self.distorted { distortion([p.x, p.y, p.z]) } else { [0.0; 3] };
+            let dist = if self.distorted {
+                distortion([p.x, p.y, p.z])
+            } else {
+                [0.0; 3]
+            };
             let meas = Vector3::new(
                 p.x + dist[0] + em.sample(&mut rng),
                 p.y + dist[1] + em.sample(&mut rng),
@@ -153,7 +176,12 @@ impl Rig {
             );
             let valid = rng.random::<f64>() > 0.01;
             let pose = Pose::from_parts(Translation3::from(meas), truth.rotation);
-            samples.push(sample(Tool::Receiver, stamp, valid, if valid { pose } else { garbage }));
+            samples.push(sample(
+                Tool::Receiver,
+                stamp,
+                valid,
+                if valid { pose } else { garbage },
+            ));
         }
         // interleave by host time, as a real recording would
         samples.sort_by(|a, b| a.t_host_s.total_cmp(&b.t_host_s));
@@ -181,7 +209,13 @@ fn sample(tool: Tool, t: f64, valid: bool, pose: Pose) -> Sample {
 fn varied(seed: u64) -> impl Fn(f64) -> V3 {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xabc);
     let terms: Vec<[f64; 3]> = (0..9)
-        .map(|_| [rng.random_range(25.0..55.0), rng.random_range(0.3..1.4), rng.random_range(0.0..6.3)])
+        .map(|_| {
+            [
+                rng.random_range(25.0..55.0),
+                rng.random_range(0.3..1.4),
+                rng.random_range(0.0..6.3),
+            ]
+        })
         .collect();
     move |t| {
         std::array::from_fn(|ax| {
@@ -198,7 +232,11 @@ fn varied(seed: u64) -> impl Fn(f64) -> V3 {
 /// direction turns slowly, around a slowly wandering centre in the volume.
 fn strokes(seed: u64) -> impl Fn(f64) -> V3 {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
-    let c0 = [rng.random_range(-60.0..60.0), rng.random_range(-60.0..60.0), 250.0];
+    let c0 = [
+        rng.random_range(-60.0..60.0),
+        rng.random_range(-60.0..60.0),
+        250.0,
+    ];
     let ph: f64 = rng.random_range(0.0..6.3);
     move |t| {
         // phase of a stroke frequency f(t) = 2.4 + 0.4 sin(0.9 t + ph)
@@ -223,7 +261,11 @@ fn raster(speed: f64, along_y: bool, seed: u64) -> impl Fn(f64) -> V3 {
     let r = 12.5;
     for line in 0..9 {
         let y = -100.0 + 25.0 * line as f64;
-        let (x0, x1) = if line % 2 == 0 { (-100.0, 100.0) } else { (100.0, -100.0) };
+        let (x0, x1) = if line % 2 == 0 {
+            (-100.0, 100.0)
+        } else {
+            (100.0, -100.0)
+        };
         for j in 0..=40 {
             path.push([x0 + (x1 - x0) * j as f64 / 40.0, y]);
         }
@@ -239,7 +281,8 @@ fn raster(speed: f64, along_y: bool, seed: u64) -> impl Fn(f64) -> V3 {
         cum.push(cum.last().unwrap() + d);
     }
     move |t| {
-        let s = (speed * (t + 0.3 / 0.7 * ((ph).cos() - (0.7 * t + ph).cos()))).rem_euclid(*cum.last().unwrap());
+        let s =
+            (speed * (t + 0.3 / 0.7 * ((ph).cos() - (0.7 * t + ph).cos()))).rem_euclid(*cum.last().unwrap());
         let j = cum.partition_point(|&c| c <= s).clamp(1, cum.len() - 1);
         let a = (s - cum[j - 1]) / (cum[j] - cum[j - 1]);
         let u = path[j - 1][0] + a * (path[j][0] - path[j - 1][0]) + 0.3 * (50.0 * t).sin();
@@ -267,7 +310,10 @@ fn metal_free_fast_motion_gives_the_latency_within_half_a_millisecond() {
         let rec = rig.record(&varied(seed), 5.0, 12.0);
         let rep = estimate_dedicated(&rec, &Rig::nominal_setup(), &opts(true)).unwrap();
         let e = err_ms(&rig, &rep);
-        println!("metal-free seed {seed}: err {e:+.3} ms sigma {:.3} ms speed {:.0} mm/s n {} notes {:?}", rep.sigma_ms, rep.speed_mm_s, rep.points, rep.notes);
+        println!(
+            "metal-free seed {seed}: err {e:+.3} ms sigma {:.3} ms speed {:.0} mm/s n {} notes {:?}",
+            rep.sigma_ms, rep.speed_mm_s, rep.points, rep.notes
+        );
         assert!(e.abs() < 0.5, "error {e} ms");
         assert_eq!(rep.method, LatencyMethod::MetalFree);
         assert!(rep.identifiable);
@@ -286,7 +332,10 @@ fn in_place_strokes_inside_the_distortion_give_the_latency_within_half_a_millise
         let rec = rig.record(&strokes(seed), 2.0, 10.0);
         let rep = estimate_dedicated(&rec, &Rig::nominal_setup(), &opts(true)).unwrap();
         let e = err_ms(&rig, &rep);
-        println!("in-place seed {seed}: err {e:+.3} ms sigma {:.3} ms speed {:.0} mm/s n {} notes {:?}", rep.sigma_ms, rep.speed_mm_s, rep.points, rep.notes);
+        println!(
+            "in-place seed {seed}: err {e:+.3} ms sigma {:.3} ms speed {:.0} mm/s n {} notes {:?}",
+            rep.sigma_ms, rep.speed_mm_s, rep.points, rep.notes
+        );
         assert!(e.abs() < 0.5, "error {e} ms");
         assert_eq!(rep.method, LatencyMethod::InPlace);
         assert!(rep.identifiable);
@@ -299,7 +348,12 @@ fn clock_drift_of_50_ppm_is_recovered_within_10_ppm() {
     rig.drift_ppm = 50.0;
     let rec = rig.record(&varied(11), 100.0, 90.0);
     let rep = estimate_dedicated(&rec, &Rig::nominal_setup(), &opts(true)).unwrap();
-    println!("drift: {:.1} +- {:.1} ppm, latency err {:+.3} ms", rep.drift_ppm, rep.drift_sigma_ppm, err_ms(&rig, &rep));
+    println!(
+        "drift: {:.1} +- {:.1} ppm, latency err {:+.3} ms",
+        rep.drift_ppm,
+        rep.drift_sigma_ppm,
+        err_ms(&rig, &rep)
+    );
     assert!((rep.drift_ppm - 50.0).abs() < 10.0, "drift {}", rep.drift_ppm);
     assert!(err_ms(&rig, &rep).abs() < 0.5);
     // the clock maps magnetic stamps like the truth does, across the recording
@@ -324,7 +378,10 @@ fn phase_locked_40_and_20_hz_streams_do_not_bias_the_latency() {
         let rec = rig.record(&varied(seed), 0.0, 15.0);
         let rep = estimate_dedicated(&rec, &Rig::nominal_setup(), &opts(false)).unwrap();
         let e = err_ms(&rig, &rep);
-        println!("phase-locked seed {seed}: err {e:+.3} ms sigma {:.3}", rep.sigma_ms);
+        println!(
+            "phase-locked seed {seed}: err {e:+.3} ms sigma {:.3}",
+            rep.sigma_ms
+        );
         assert!(e.abs() < 0.5, "error {e} ms");
         errs.push(e);
     }
@@ -348,7 +405,12 @@ fn from_sweeps_the_sigma_covers_the_true_lag_in_nine_of_ten_seeds() {
         let e = err_ms(&rig, &rep);
         println!(
             "sweep seed {seed}: err {e:+.2} ms sigma {:.2} ms ident {} speed {:.0} n {} in {:.1} ms; {:?}",
-            rep.sigma_ms, rep.identifiable, rep.speed_mm_s, rep.points, el.as_secs_f64() * 1e3, rep.notes
+            rep.sigma_ms,
+            rep.identifiable,
+            rep.speed_mm_s,
+            rep.points,
+            el.as_secs_f64() * 1e3,
+            rep.notes
         );
         assert_eq!(rep.method, LatencyMethod::FromSweep);
         if e.abs() <= rep.sigma_ms {
@@ -366,7 +428,10 @@ fn a_still_tool_gives_too_little_motion_never_a_confident_number() {
     let rec = rig.record(&|_| [10.0, -20.0, 250.0], 0.0, 10.0);
     match estimate_dedicated(&rec, &Rig::nominal_setup(), &opts(true)) {
         Err(TemporalError::TooLittleMotion(_)) => {}
-        Ok(rep) => assert!(!rep.identifiable && (err_ms(&rig, &rep)).abs() <= rep.sigma_ms, "{rep:?}"),
+        Ok(rep) => assert!(
+            !rep.identifiable && (err_ms(&rig, &rep)).abs() <= rep.sigma_ms,
+            "{rep:?}"
+        ),
         Err(e) => panic!("{e}"),
     }
     // barely moving (a few mm/s drift): not identifiable, sigma honest
@@ -388,11 +453,16 @@ fn optical_gaps_are_never_interpolated_across() {
     let mut rec = full.clone();
     // remove optical rows in 2.0-2.6 s and 7.0-7.3 s entirely (no rows at all)
     rec.samples.retain(|s| {
-        s.device == Device::Magnetic || !((2.0..2.6).contains(&s.t_host_s) || (7.0..7.3).contains(&s.t_host_s))
+        s.device == Device::Magnetic
+            || !((2.0..2.6).contains(&s.t_host_s) || (7.0..7.3).contains(&s.t_host_s))
     });
     let rep = estimate_dedicated(&rec, &Rig::nominal_setup(), &opts(false)).unwrap();
     let e = err_ms(&rig, &rep);
-    println!("gaps: err {e:+.3} ms points {} of {}", rep.points, rec.count(Tool::Receiver).1);
+    println!(
+        "gaps: err {e:+.3} ms points {} of {}",
+        rep.points,
+        rec.count(Tool::Receiver).1
+    );
     assert!(e.abs() < 0.5, "error {e} ms");
     assert!(rep.points < rec.count(Tool::Receiver).1 * 9 / 10);
 }
@@ -413,18 +483,46 @@ fn a_missing_tool_is_an_error_not_a_panic() {
 }
 
 #[test]
-#[ignore]
-fn debug_conditions() {
-    for (name, em, opt, jit) in [("clean", 0.0, 0.0, 0.0), ("em", 1.0, 0.0, 0.0), ("opt", 0.0, 0.2, 0.0), ("jit", 0.0, 0.0, 0.001)] {
-        for seed in 1..=3 {
-            let mut rig = Rig::new(seed);
-            rig.em_noise_mm = em;
-            rig.optical_noise_mm = opt;
-            rig.jitter_s = jit;
-            rig.dropout = 0.0;
-            let rec = rig.record(&varied(seed), 5.0, 12.0);
-            let rep = estimate_dedicated(&rec, &Rig::true_setup(), &opts(false)).unwrap();
-            println!("{name} seed {seed}: err {:+.4} sigma {:.4}", err_ms(&rig, &rep), rep.sigma_ms);
+fn from_sweeps_on_3200_points_is_fast_and_pins_a_slow_sweep_loosely() {
+    let mut rig = Rig::new(77);
+    rig.distorted = true;
+    let v = rig.record(&raster(40.0, false, 77), 0.0, 40.0);
+    rig.seed += 1;
+    let w = rig.record(&raster(40.0, true, 78), 50.0, 40.0);
+    let setup = Rig::nominal_setup();
+    let t = Instant::now();
+    let rep = estimate_from_sweeps(&[&v, &w], &setup, &opts(true)).unwrap();
+    let el = t.elapsed().as_secs_f64();
+    println!(
+        "3200-point sweep fit: {:.1} ms, err {:+.2} ms sigma {:.2} ms points {}",
+        el * 1e3,
+        err_ms(&rig, &rep),
+        rep.sigma_ms,
+        rep.points
+    );
+    assert!(rep.points > 2800);
+    // an upper bound only (shared, loaded CI machines, unoptimised test profile)
+    assert!(el < 5.0, "took {el} s");
+    // a very slow sweep: the lag is loose, and the report says so honestly
+    let mut rig = Rig::new(78);
+    rig.distorted = true;
+    let slow = rig.record(&raster(8.0, false, 79), 0.0, 30.0);
+    match estimate_from_sweeps(&[&slow], &setup, &opts(true)) {
+        Err(TemporalError::TooLittleMotion(_)) => {}
+        Ok(rep) => {
+            println!(
+                "slow sweep: err {:+.2} ms sigma {:.2} ms ident {} notes {:?}",
+                err_ms(&rig, &rep),
+                rep.sigma_ms,
+                rep.identifiable,
+                rep.notes
+            );
+            assert!(err_ms(&rig, &rep).abs() <= rep.sigma_ms || !rep.identifiable);
+            assert!((rep.implied_position_error_mm - rep.speed_mm_s * rep.sigma_ms * 1e-3).abs() < 1e-9);
+            if !rep.identifiable {
+                assert!(rep.notes.iter().any(|n| n.contains("matters little")));
+            }
         }
+        Err(e) => panic!("{e}"),
     }
 }
