@@ -612,3 +612,55 @@ fn open_errors_are_clear() {
     assert!(e.to_string().contains("no reply from the bird"), "{e}");
     assert!(e.to_string().contains("baud rate"), "{e}");
 }
+
+#[test]
+fn paced_stream_is_stamped_on_arrival() {
+    let emu = FobEmulator::start(EmulatorConfig {
+        rate_hz: Some(100.0),
+        ..EmulatorConfig::default()
+    })
+    .unwrap();
+    let mut t = FobTracker::open(emu.path(), &fast_options()).unwrap();
+    let want = poses(30, 100.0);
+    emu.push_poses(want.clone());
+    let run = read_all(&mut t, &emu, 0, Duration::from_secs(10));
+    assert!(run.error.is_none(), "{:?}", run.error);
+    assert_nothing_lost(&run, &emu, &want, PositionRange::Inches36);
+    // 29 periods of 10 ms; the emulator may burst at most 50 ms to catch up
+    let s = &run.samples[1..];
+    let span = s[s.len() - 1].t_host_s - s[0].t_host_s;
+    assert!(
+        span >= 0.29 - 0.05,
+        "span {span} s: stamps must follow arrival, not reading"
+    );
+}
+
+#[test]
+fn runs_on_the_device_stream_thread_and_reports_closing() {
+    use emcal::devices::{DeviceEvent, spawn_stream};
+    let emu = FobEmulator::start(EmulatorConfig::default()).unwrap();
+    let t = FobTracker::open(emu.path(), &fast_options()).unwrap();
+    let h = spawn_stream(Box::new(t), 16, std::sync::Arc::new(|| {}));
+    let want = poses(50, 100.0);
+    emu.push_poses(want.clone());
+    let mut got = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while got.len() < want.len() + 1 && Instant::now() < deadline {
+        if let Ok(DeviceEvent::Samples(s)) = h.events.recv_timeout(Duration::from_secs(1)) {
+            got.extend(s);
+        }
+    }
+    assert_same_poses(&got, &emu.served(), PositionRange::Inches36);
+    emu.inject(Fault::ClosePort);
+    let mut closed = None;
+    while closed.is_none() && Instant::now() < deadline {
+        match h.events.recv_timeout(Duration::from_secs(1)) {
+            Ok(DeviceEvent::Closed(m)) => closed = Some(m),
+            Ok(DeviceEvent::Samples(s)) => got.extend(s),
+            _ => {}
+        }
+    }
+    let m = closed.expect("Closed event").unwrap_or_default();
+    assert!(m.contains("Flock of Birds"), "{m}");
+    h.stop();
+}
