@@ -95,6 +95,61 @@ impl Default for FobOptions {
     }
 }
 
+impl FobOptions {
+    /// Apply one `key=value` option of a device spec such as
+    /// `fob:/dev/ttyUSB0?baud=38400&range=72&hemisphere=lower&mode=point`.
+    /// Keys: `baud`, `range` (36, 72 or 144 inches), `hemisphere` (forward,
+    /// aft, upper, lower, left, right), `mode` (stream, point), `rotation`
+    /// (`inverse`: the bird reports transmitter->sensor, the default;
+    /// `direct`), `reset` (rts, none).
+    pub fn set(&mut self, key: &str, value: &str) -> Result<(), String> {
+        let v = value.trim().to_ascii_lowercase();
+        match key.trim().to_ascii_lowercase().as_str() {
+            "baud" => {
+                self.baud_rate = match v.parse::<u32>() {
+                    Ok(b @ (2400 | 4800 | 9600 | 19200 | 38400 | 57600 | 115200)) => b,
+                    _ => return Err(format!("baud {value:?}: the bird supports 2400 .. 115200")),
+                }
+            }
+            "range" => {
+                self.range = match v.as_str() {
+                    "36" => PositionRange::Inches36,
+                    "72" => PositionRange::Inches72,
+                    "144" => PositionRange::Inches144,
+                    _ => return Err(format!("range {value:?} must be 36, 72 or 144 (inches)")),
+                }
+            }
+            "hemisphere" => {
+                self.hemisphere =
+                    Hemisphere::parse(&v).ok_or_else(|| format!("unknown hemisphere {value:?}"))?
+            }
+            "mode" => {
+                self.mode = match v.as_str() {
+                    "stream" => FobMode::Stream,
+                    "point" => FobMode::Point,
+                    _ => return Err(format!("mode {value:?} must be stream or point")),
+                }
+            }
+            "rotation" => {
+                self.rotation = match v.as_str() {
+                    "inverse" => RotationConvention::TransmitterToSensor,
+                    "direct" => RotationConvention::SensorToTransmitter,
+                    _ => return Err(format!("rotation {value:?} must be inverse or direct")),
+                }
+            }
+            "reset" => {
+                self.rts_reset = match v.as_str() {
+                    "rts" => true,
+                    "none" => false,
+                    _ => return Err(format!("reset {value:?} must be rts or none")),
+                }
+            }
+            _ => return Err(format!("unknown Flock of Birds option {key:?}")),
+        }
+        Ok(())
+    }
+}
+
 /// Host time in seconds (Unix epoch), monotonic within the process: the
 /// wall clock is read once and a monotonic clock counts from there.
 pub fn host_time_s() -> f64 {
@@ -614,5 +669,32 @@ impl FobTracker {
             self.recent.pop_front();
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spec_options_are_applied_and_bad_ones_say_why() {
+        let mut o = FobOptions::default();
+        for (k, v) in [
+            ("baud", "38400"),
+            ("range", "72"),
+            ("hemisphere", "Lower"),
+            ("mode", "point"),
+            ("reset", "none"),
+        ] {
+            o.set(k, v).unwrap();
+        }
+        assert_eq!(o.baud_rate, 38400);
+        assert_eq!(o.range, PositionRange::Inches72);
+        assert_eq!(o.hemisphere, Hemisphere::Lower);
+        assert_eq!(o.mode, FobMode::Point);
+        assert!(!o.rts_reset);
+        assert!(o.set("baud", "12345").unwrap_err().contains("115200"));
+        assert!(o.set("range", "48").is_err());
+        assert!(o.set("colour", "red").unwrap_err().contains("unknown"));
     }
 }
