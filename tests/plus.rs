@@ -462,3 +462,36 @@ fn cli_import_export_round_trip_and_exit_codes() {
     assert!(err.contains("bad.igs.mha:9"), "{err}");
     assert!(!dir.path().join("z.csv").exists());
 }
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(300))]
+
+    /// Arbitrary bytes, and the minimal file with bytes overwritten, never
+    /// panic: they parse or fail with an error naming the file.
+    #[test]
+    fn random_and_mutated_files_never_panic(
+        bytes in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..300),
+        edits in proptest::collection::vec((0usize..400, proptest::prelude::any::<u8>()), 1..6),
+        nrrd in proptest::prelude::any::<bool>(),
+    ) {
+        let p = Path::new("r.igs.mha");
+        let map = [("StylusToTracker".to_string(), Tool::Stylus)];
+        let _ = parse_sequence(&bytes, p);
+        let mut good = if nrrd {
+            GOOD.replace("ObjectType = Image\n", "NRRD0004\n").replace(" = ", ":=").replace("ElementDataFile:=LOCAL\n", "\n")
+        } else {
+            GOOD.to_string()
+        }
+        .into_bytes();
+        for (i, b) in edits {
+            let n = good.len();
+            good[i % n] = b;
+        }
+        match parse_sequence(&good, p) {
+            Ok(seq) => {
+                let _ = sequence_to_recording(&seq, &map, p);
+            }
+            Err(e) => proptest::prop_assert!(e.to_string().starts_with("r.igs.mha")),
+        }
+    }
+}
