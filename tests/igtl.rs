@@ -852,3 +852,181 @@ fn pyigtl_clients_decode_the_servers_stream_v1_and_v3() {
         }
     }
 }
+
+/// A degree-0 model (constant displacement and rotation) written through
+/// the library, fitted on a 200 x 200 x 20 mm box around (0, 0, 250).
+fn write_constant_model(path: &std::path::Path) -> emcal::core::model::DistortionModel {
+    use emcal::core::basis::Normalisation;
+    use emcal::core::calibration::{FitReport, PointCounts};
+    use emcal::core::coverage::{SampledRegion, TargetVolume};
+    use emcal::core::model::{DistortionModel, FieldFamily, VectorField};
+    use emcal::core::selection::{CvReport, CvScheme};
+    use emcal::core::temporal::{LatencyMethod, LatencyReport};
+    let volume = TargetVolume {
+        centre_mm: [0.0, 0.0, 250.0],
+        size_mm: TargetVolume::DEFAULT_SIZE_MM,
+    };
+    let field = VectorField {
+        family: FieldFamily::Polynomial { degree: 0 },
+        normalisation: Normalisation {
+            centre_mm: [0.0, 0.0, 250.0],
+            half_extent_mm: [100.0, 100.0, 10.0],
+        },
+        coefficients: vec![[1.5, -2.0, 0.75]],
+    };
+    let model = DistortionModel {
+        position: field.clone(),
+        orientation: VectorField {
+            coefficients: vec![[0.01, 0.0, -0.02]],
+            ..field
+        },
+        region: SampledRegion::whole_volume(volume, 10.0),
+    };
+    let report = FitReport {
+        latency: LatencyReport {
+            method: LatencyMethod::Fixed,
+            latency_ms: 28.0,
+            sigma_ms: 0.0,
+            drift_ppm: 0.0,
+            drift_sigma_ppm: 0.0,
+            t_ref_s: 0.0,
+            identifiable: true,
+            speed_mm_s: 0.0,
+            implied_position_error_mm: 0.0,
+            points: 0,
+            notes: vec![],
+        },
+        cv: CvReport {
+            scheme: CvScheme::TwoFold,
+            rows: vec![],
+            chosen_position_degree: 0,
+            chosen_orientation_degree: 0,
+            estimated_accuracy_mm: 0.0,
+            estimated_accuracy_deg: 0.0,
+            skipped_degrees: vec![],
+            notes: vec![],
+        },
+        points: PointCounts {
+            per_sweep: vec![],
+            total: 0,
+            dropped: 0,
+            invalid: 0,
+        },
+        volume,
+        coverage_fraction: 1.0,
+        uncorrected_mean_mm: 0.0,
+        corrected_residual_mean_mm: 0.0,
+        warnings: vec![],
+    };
+    emcal::io::model::save_model(path, &model, &report).unwrap();
+    model
+}
+
+#[test]
+#[ignore = "needs core::model::DistortionModel::correct (engine helper's todo!)"]
+fn emcal_serve_streams_corrected_poses_that_pyigtl_decodes() {
+    use emcal::core::sample::{Device, Recording, Sample};
+    if !pyigtl_available() {
+        return;
+    }
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let dir = tempfile::tempdir().unwrap();
+    let model_path = dir.path().join("model.json");
+    let model = write_constant_model(&model_path);
+    // receiver rows inside and outside the fitted box, one invalid, and
+    // optical rows that serve must ignore
+    let mut samples = Vec::new();
+    for i in 0..30usize {
+        let inside = i % 7 != 3;
+        let mut pose = test_pose(5 * i);
+        pose.translation.vector.x = if inside { -80.0 + 5.0 * i as f64 } else { 180.0 };
+        samples.push(Sample {
+            device: Device::Magnetic,
+            tool: Tool::Receiver,
+            t_host_s: 100.0 + 0.025 * i as f64,
+            valid: i != 11,
+            tool_in_device: pose,
+            frame: None,
+        });
+        samples.push(Sample {
+            device: Device::Optical,
+            tool: Tool::Stylus,
+            t_host_s: 100.0 + 0.025 * i as f64 + 0.01,
+            valid: true,
+            tool_in_device: Pose::identity(),
+            frame: None,
+        });
+    }
+    let rec_path = dir.path().join("rec.csv");
+    emcal::io::recording::write_recording(
+        &rec_path,
+        &Recording {
+            samples: samples.clone(),
+        },
+    )
+    .unwrap();
+    let valid: Vec<&Sample> = samples
+        .iter()
+        .filter(|s| s.tool == Tool::Receiver && s.valid)
+        .collect();
+
+    let mut serve = Command::new(common_bin())
+        .args(["serve", "--model"])
+        .arg(&model_path)
+        .arg("--magnetic")
+        .arg(format!("replay:{}", rec_path.display()))
+        .args([
+            "--port",
+            "0",
+            "--wait-clients",
+            "1",
+            "--replay-speed",
+            "0",
+            "--header-version",
+            "2",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let log = line_channel(serve.stderr.take().unwrap());
+    let port = loop {
+        let l = log
+            .recv_timeout(deadline.saturating_duration_since(Instant::now()))
+            .expect("serve is listening");
+        if let Some(rest) = l.split("listening on 127.0.0.1:").nth(1) {
+            break rest.split_whitespace().next().unwrap().to_string();
+        }
+    };
+    let peer = Peer::spawn(
+        "igtl_client_peer.py",
+        &["--port".into(), port, "--count".into(), valid.len().to_string()],
+    );
+    assert_eq!(peer.line(deadline), "CONNECTED");
+    let lines: Vec<serde_json::Value> = peer.until_done(deadline).iter().map(|l| json(l)).collect();
+    let transforms: Vec<_> = lines.iter().filter(|l| l["type"] == "TRANSFORM").collect();
+    assert_eq!(transforms.len(), valid.len());
+    for (i, (t, s)) in transforms.iter().zip(&valid).enumerate() {
+        let c = model.correct(&s.tool_in_device);
+        assert_pose_matches(
+            &c.receiver_in_transmitter,
+            &matrix_of(&t["matrix"]),
+            &format!("pose {i}"),
+        );
+        assert_eq!(
+            t["metadata"]["CorrectionStatus"],
+            if c.inside { "INSIDE" } else { "OUTSIDE" }
+        );
+        assert!((t["timestamp"].as_f64().unwrap() - s.t_host_s).abs() < 1e-6);
+        // and the correction really moved the pose (the model is not identity)
+        let moved =
+            (c.receiver_in_transmitter.translation.vector - s.tool_in_device.translation.vector).norm();
+        assert!(!c.inside || moved > 1.0, "pose {i} moved {moved} mm");
+    }
+    let status = serve.wait().unwrap();
+    assert!(status.success(), "serve exit {status:?}");
+}
+
+fn common_bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_emcal"))
+}

@@ -8,14 +8,13 @@
 //! `sim` (the simulated rig, live) and `igtl:HOST[:PORT]` (the receiver of
 //! an OpenIGTLink server such as PLUS, mapped with `--igtl-map`).
 
-use crate::core::model::DistortionModel;
-use crate::core::pose::pose_from_parts;
-use crate::core::sample::{Device, Sample, Tool};
+use crate::core::sample::{Sample, Tool};
 use crate::devices::igtl::client::{IgtlOptions, IgtlTracker, parse_tool_map};
 use crate::devices::igtl::server::{CorrectedPose, IgtlServer, ServerOptions, VersionPolicy};
 use crate::devices::{DeviceError, DeviceEvent, DeviceStatus, Tracker, spawn_stream};
+use crate::io::model::load_model;
+use crate::io::recording::read_recording;
 use anyhow::{Context, bail};
-use std::io::BufRead;
 use std::net::{IpAddr, SocketAddr};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -61,16 +60,8 @@ pub struct ServeArgs {
     pub igtl_map: Option<String>,
 }
 
-/// Load a model file. TODO(io): switch to `io::model::load_model` once the
-/// versioned model file lands; until then the JSON is the model itself.
-fn load_model(path: &Path) -> anyhow::Result<DistortionModel> {
-    let f = std::fs::File::open(path).with_context(|| format!("cannot open model {}", path.display()))?;
-    serde_json::from_reader(std::io::BufReader::new(f))
-        .map_err(|e| anyhow::anyhow!("{}:{}: invalid model: {e}", path.display(), e.line()))
-}
-
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
-    let model = load_model(&args.model)?;
+    let model = load_model(&args.model)?.model;
     if !(args.replay_speed.is_finite() && args.replay_speed >= 0.0) {
         bail!("--replay-speed must be >= 0");
     }
@@ -186,12 +177,9 @@ fn open_source(args: &ServeArgs) -> anyhow::Result<Box<dyn Tracker>> {
 }
 
 /// The receiver rows of a recording CSV, paced by their time stamps.
-/// TODO(io): use `io::recording` / `devices::replay` once they land; this
-/// reads just the columns it needs, with file:line errors.
 struct ReplayReceiver {
     path: PathBuf,
-    lines: std::io::Lines<std::io::BufReader<std::fs::File>>,
-    line_no: usize,
+    samples: std::collections::VecDeque<Sample>,
     speed: f64,
     start: Option<(Instant, f64)>,
     pending: Option<Sample>,
@@ -200,110 +188,27 @@ struct ReplayReceiver {
 
 impl ReplayReceiver {
     fn open(path: &Path, speed: f64) -> anyhow::Result<Self> {
-        let f =
-            std::fs::File::open(path).with_context(|| format!("cannot open recording {}", path.display()))?;
-        let mut r = ReplayReceiver {
+        let recording = read_recording(path)?;
+        let samples: std::collections::VecDeque<Sample> = recording
+            .samples
+            .into_iter()
+            .filter(|s| s.tool == Tool::Receiver)
+            .collect();
+        if samples.is_empty() {
+            bail!("{}: no magnetic receiver rows to replay", path.display());
+        }
+        Ok(ReplayReceiver {
             path: path.to_path_buf(),
-            lines: std::io::BufReader::new(f).lines(),
-            line_no: 0,
+            samples,
             speed,
             start: None,
             pending: None,
             done: false,
-        };
-        // header
-        loop {
-            let Some(line) = r.next_line()? else {
-                bail!("{}: empty recording", path.display());
-            };
-            let l = line.trim();
-            if l.is_empty() || l.starts_with('#') {
-                continue;
-            }
-            if !l.starts_with("device,tool,t,valid,x,y,z,qw,qx,qy,qz") {
-                bail!(
-                    "{}:{}: not a recording CSV header: '{l}'",
-                    path.display(),
-                    r.line_no
-                );
-            }
-            break;
-        }
-        Ok(r)
+        })
     }
 
-    fn next_line(&mut self) -> anyhow::Result<Option<String>> {
-        match self.lines.next() {
-            None => Ok(None),
-            Some(l) => {
-                self.line_no += 1;
-                Ok(Some(l.with_context(|| {
-                    format!("{}:{}: read error", self.path.display(), self.line_no)
-                })?))
-            }
-        }
-    }
-
-    fn err(&self, msg: impl std::fmt::Display) -> DeviceError {
-        DeviceError::Protocol(format!("{}:{}: {msg}", self.path.display(), self.line_no))
-    }
-
-    /// Next receiver sample in the file, or None at the end.
     fn next_receiver(&mut self) -> Result<Option<Sample>, DeviceError> {
-        loop {
-            let line = self
-                .next_line()
-                .map_err(|e| DeviceError::Protocol(format!("{e:#}")))?;
-            let Some(line) = line else { return Ok(None) };
-            let l = line.trim();
-            if l.is_empty() || l.starts_with('#') {
-                continue;
-            }
-            let f: Vec<&str> = l.split(',').map(str::trim).collect();
-            if f.len() < 11 {
-                return Err(self.err(format!("expected 11 columns, found {}", f.len())));
-            }
-            if f[0] != "magnetic" || f[1] != "receiver" {
-                continue;
-            }
-            let num = |i: usize| -> Result<f64, DeviceError> {
-                f[i].parse::<f64>()
-                    .map_err(|_| self.err(format!("bad number '{}'", f[i])))
-            };
-            let t = num(2)?;
-            if !t.is_finite() {
-                return Err(self.err("time stamp is not finite"));
-            }
-            let valid = match f[3] {
-                "1" => true,
-                "0" => false,
-                other => return Err(self.err(format!("valid must be 0 or 1, found '{other}'"))),
-            };
-            let parts = (|| {
-                Ok::<_, DeviceError>(([num(4)?, num(5)?, num(6)?], [num(7)?, num(8)?, num(9)?, num(10)?]))
-            })();
-            let (valid, pose) = match parts.map(|(p, q)| pose_from_parts(p, q)) {
-                Ok(Ok(p)) => (valid, p),
-                // an invalid row's pose is meaningless, whatever it holds
-                _ if !valid => (false, crate::core::pose::Pose::identity()),
-                Ok(Err(e)) => return Err(self.err(e)),
-                Err(e) => return Err(e),
-            };
-            let frame = match f.get(11) {
-                Some(s) if !s.is_empty() => {
-                    Some(s.parse().map_err(|_| self.err(format!("bad frame '{s}'")))?)
-                }
-                _ => None,
-            };
-            return Ok(Some(Sample {
-                device: Device::Magnetic,
-                tool: Tool::Receiver,
-                t_host_s: t,
-                valid,
-                tool_in_device: pose,
-                frame,
-            }));
-        }
+        Ok(self.samples.pop_front())
     }
 }
 
@@ -383,12 +288,7 @@ impl SimReceiver {
             seed: 1,
             latency_s: 0.028,
             drift_ppm: 0.0,
-            em_rate_hz: 40.0,
-            optical_rate_hz: 20.0,
-            volume: crate::core::coverage::TargetVolume {
-                centre_mm: [0.0, 0.0, 250.0],
-                size_mm: crate::core::coverage::TargetVolume::DEFAULT_SIZE_MM,
-            },
+            ..SimOptions::default()
         };
         let rig = Rig::new(&options);
         let t0_s = crate::devices::igtl::client::host_now_s();
