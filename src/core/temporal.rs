@@ -1243,14 +1243,17 @@ fn report(method: LatencyMethod, o: Outcome, extra_sigma_s: f64) -> LatencyRepor
 /// present (smooth distortion is modelled locally), so the caller need not
 /// say which kind it is; `method` in the report says what it looked like.
 ///
-/// The optical stream is interpolated at the magnetic timestamps shifted by
-/// the lag (never across gaps); per one-second window the displacement
-/// between the two is modelled as an offset plus a linear term in the
-/// measured position (the distortion, zero in a metal-free place, and
-/// errors of the fixed transforms), with the lag (and drift) shared. The lag
-/// is found on a 5 ms grid of the profile cost, then refined by Newton
-/// steps; sigma is the larger of the curvature-based and the
-/// cluster-robust (per-window) estimate.
+/// The optical stream (never the noisier magnetic one) is interpolated,
+/// cubically, at the magnetic timestamps shifted by the lag, never across
+/// gaps. The displacement between the two (the distortion, zero in a
+/// metal-free place, plus errors of the fixed transforms) is modelled
+/// either per one-second window as an offset plus a linear term in the
+/// measured position, or, when it fits as well, by one degree-3 polynomial
+/// over the recording; the lag (and drift) are shared. The lag is found on
+/// a 5 ms grid of the profile cost (rejecting lags whose distortion model
+/// would have to mirror the motion, the alias of periodic strokes), then
+/// refined by Newton steps on instrumented estimating equations; sigma is
+/// the larger of the curvature-based and the cluster-robust estimate.
 pub fn estimate_dedicated(
     recording: &Recording,
     setup: &Setup,
