@@ -2,7 +2,12 @@
 
 mod cli;
 mod common;
+mod core_fit;
+mod fob;
 mod igtl;
 mod io;
 mod ndi;
+mod plus;
+mod record;
+mod sim;
 mod temporal;
