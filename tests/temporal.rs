@@ -526,3 +526,94 @@ fn from_sweeps_on_3200_points_is_fast_and_pins_a_slow_sweep_loosely() {
         Err(e) => panic!("{e}"),
     }
 }
+
+/// The same checks on the project's simulator (`devices::sim`).
+mod on_the_simulator {
+    use super::opts;
+    use emcal::core::temporal::{LatencyMethod, estimate_dedicated, estimate_from_sweeps};
+    use emcal::devices::sim::{LatencyKind, Pattern, Rig, SimOptions};
+
+    fn rig(seed: u64, drift_ppm: f64) -> (Rig, SimOptions) {
+        let o = SimOptions {
+            seed,
+            drift_ppm,
+            ..SimOptions::default()
+        };
+        (Rig::new(&o), o)
+    }
+
+    /// Latency at the report's reference time (the simulator's drift is
+    /// referred to t = 0).
+    fn truth_ms(o: &SimOptions, t_ref_s: f64) -> f64 {
+        (o.latency_s + o.drift_ppm * 1e-6 * t_ref_s) * 1e3
+    }
+
+    /// The simulator's dedicated recordings are shorter and slower than the
+    /// synthetic ones above (20 s metal-free at a median ~85 mm/s, 8 s of
+    /// strokes), so the lag is pinned to a few tenths of a millisecond:
+    /// the error must stay within 3 sigma and under 1 ms, and the method
+    /// must be recognised.
+    #[test]
+    fn metal_free_and_in_place_recordings_give_the_latency_within_their_sigma() {
+        for seed in 1..=2 {
+            let (sim, o) = rig(seed, 0.0);
+            for (kind, method) in [
+                (LatencyKind::MetalFree, LatencyMethod::MetalFree),
+                (LatencyKind::InPlace, LatencyMethod::InPlace),
+            ] {
+                let rec = sim.latency_recording(kind, seed, 3.0);
+                let rep = estimate_dedicated(&rec, &sim.nominal_setup(), &opts(true)).unwrap();
+                let e = rep.latency_ms - truth_ms(&o, rep.t_ref_s);
+                println!(
+                    "sim {kind:?} seed {seed}: err {e:+.3} ms sigma {:.3} ms speed {:.0} {:?}",
+                    rep.sigma_ms, rep.speed_mm_s, rep.notes
+                );
+                assert!(
+                    e.abs() < 1.0 && e.abs() <= 3.0 * rep.sigma_ms,
+                    "{kind:?}: error {e} ms"
+                );
+                assert_eq!(rep.method, method);
+                assert!(rep.identifiable);
+            }
+        }
+    }
+
+    #[test]
+    fn drift_of_50_ppm_from_the_simulator_lies_within_the_reported_sigma() {
+        let (sim, o) = rig(3, 50.0);
+        let rec = sim.latency_recording(LatencyKind::MetalFree, 3, 100.0);
+        let rep = estimate_dedicated(&rec, &sim.nominal_setup(), &opts(true)).unwrap();
+        let e = rep.latency_ms - truth_ms(&o, rep.t_ref_s);
+        println!(
+            "sim drift: {:.1} +- {:.1} ppm, latency err {e:+.3} ms sigma {:.3}, notes {:?}",
+            rep.drift_ppm, rep.drift_sigma_ppm, rep.sigma_ms, rep.notes
+        );
+        assert!(e.abs() <= 3.0 * rep.sigma_ms, "error {e} ms");
+        // 20 s pin the drift only loosely: the truth must lie within the
+        // reported uncertainty (or the drift was not estimated at all)
+        if rep.drift_sigma_ppm > 0.0 {
+            assert!((rep.drift_ppm - 50.0).abs() <= 3.0 * rep.drift_sigma_ppm);
+        }
+    }
+
+    #[test]
+    fn from_pattern_c_sweeps_the_sigma_covers_the_true_lag() {
+        let mut covered = 0;
+        for seed in 1..=10u64 {
+            let (sim, o) = rig(seed, 0.0);
+            let v = sim.sweep(Pattern::C, 40.0, 2 * seed, 0.0);
+            let w = sim.sweep(Pattern::C, 40.0, 2 * seed + 1, 40.0);
+            let rep = estimate_from_sweeps(&[&v, &w], &sim.nominal_setup(), &opts(true)).unwrap();
+            let e = rep.latency_ms - truth_ms(&o, rep.t_ref_s);
+            println!(
+                "sim sweep seed {seed}: err {e:+.2} ms sigma {:.2} ms ident {} speed {:.0} n {}",
+                rep.sigma_ms, rep.identifiable, rep.speed_mm_s, rep.points
+            );
+            if e.abs() <= rep.sigma_ms {
+                covered += 1;
+            }
+        }
+        println!("sim sweep coverage {covered}/10");
+        assert!(covered >= 9, "covered {covered} of 10");
+    }
+}

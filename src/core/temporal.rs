@@ -123,7 +123,7 @@ pub const MIN_SPEED_MM_S: f64 = 5.0;
 /// Fewest usable magnetic samples.
 pub const MIN_POINTS: usize = 30;
 /// Shortest recording (s) on which the clock drift is estimated.
-pub const MIN_DRIFT_DURATION_S: f64 = 20.0;
+pub const MIN_DRIFT_DURATION_S: f64 = 15.0;
 /// Drift estimates looser than this (ppm, one sigma) are dropped (drift fixed at 0).
 const DRIFT_MAX_SIGMA_PPM: f64 = 100.0;
 /// 90th percentile of the fitted distortion offsets (mm) above which a
