@@ -236,8 +236,16 @@ fn distortion_is_smooth_but_not_a_polynomial() {
     }
     eprintln!("noise-free polynomial residual per degree (mm): {errors:.3?}");
     assert!(errors.windows(2).all(|w| w[1] < w[0]), "{errors:?}");
+    // the paper's pattern C reaches 1.11 mm at degree 3 with noise, so the
+    // noise-free field must be well below that at degree 3, yet no
+    // polynomial of low degree is exact
     assert!(
-        (0.5..=0.9).contains(&errors[4]),
+        (0.25..=0.8).contains(&errors[3]),
+        "degree-3 residual {:.3} mm",
+        errors[3]
+    );
+    assert!(
+        (0.1..=0.9).contains(&errors[4]),
         "degree-4 residual {:.3} mm",
         errors[4]
     );
@@ -472,7 +480,7 @@ fn pattern_durations_and_point_counts_are_the_papers() {
             let p = m.receiver_in_transmitter.translation.vector;
             for a in 0..3 {
                 let off = (p[a] - volume.centre_mm[a]).abs() - 0.5 * volume.size_mm[a];
-                assert!(off < 8.0, "{pattern:?} leaves the volume by {off:.1} mm");
+                assert!(off < 12.0, "{pattern:?} leaves the volume by {off:.1} mm");
             }
         }
     }
@@ -538,70 +546,41 @@ fn live_samples_are_endless_time_ordered_and_continuous() {
     }
 }
 
-/// Tuning aid: `cargo test --test main sim::tune -- --ignored --nocapture`.
 #[test]
-#[ignore]
-fn tune() {
-    let base = SimOptions::noise_free();
-    let vals: Vec<f64> = std::env::var("TUNE")
-        .unwrap_or_default()
-        .split(',')
-        .filter_map(|x| x.parse().ok())
-        .collect();
-    let mut o = base.clone();
-    if vals.len() >= 8 {
-        o.metal.image_scale = vals[0];
-        o.metal.induced_point_mm = [vals[1], vals[2], vals[3]];
-        o.metal.induced_polarisability = [vals[4], vals[5], vals[6]];
-        o.metal_scale = vals[7];
+fn a_polynomial_fitted_on_two_pattern_c_sweeps_reaches_the_papers_accuracy() {
+    let sim = rig(SimOptions::default());
+    let o = sim.options().clone();
+    let clock = ClockCorrection::from_latency_s(o.latency_s);
+    let mut train = Vec::new();
+    for (seed, t0) in [(0, 0.0), (1, 40.0)] {
+        let rec = sim.sweep(Pattern::C, 40.0, seed, t0);
+        let pairs = build_pairs(&rec, &sim.nominal_setup(), &clock, &HybridOptions::default()).unwrap();
+        train.extend(
+            pairs
+                .pairs
+                .iter()
+                .map(|p| (p.measured.translation.vector, p.truth.translation.vector)),
+        );
     }
-    let sim = rig(o.clone());
     let grid = sim.truth_grid(20.0);
-    let err = mean(
-        grid.measured
-            .iter()
-            .zip(&grid.truth)
-            .map(|(m, t)| position_error(m, t)),
-    );
-    let max = grid
-        .measured
-        .iter()
-        .zip(&grid.truth)
-        .map(|(m, t)| position_error(m, t))
-        .fold(0.0, f64::max);
-    let rot = mean(
-        grid.measured
-            .iter()
-            .zip(&grid.truth)
-            .map(|(m, t)| m.rotation.angle_to(&t.rotation).to_degrees()),
-    );
     let centre = Vector3::from(o.volume.centre_mm);
     let half = Vector3::from(o.volume.size_mm) * 0.5;
-    let rotation = UnitQuaternion::from_euler_angles(2.9, 0.2, 0.4);
-    let mut train = Vec::new();
-    for iz in 0..5 {
-        for iy in 0..21 {
-            for ix in 0..21 {
-                let p = centre
-                    + Vector3::new(
-                        -half.x + 10.0 * ix as f64,
-                        -half.y + 10.0 * iy as f64,
-                        -half.z + 5.0 * iz as f64,
-                    );
-                let truth = Pose::from_parts(Translation3::from(p), rotation);
-                let meas = sim.reading_noise_free(&truth, true).unwrap();
-                train.push((meas.translation.vector, p));
-            }
-        }
-    }
-    let mut errors = Vec::new();
-    for degree in 0..=5 {
-        let fit = PolyFit::fit(&train, degree, centre, half);
-        errors.push(mean(grid.measured.iter().zip(&grid.truth).map(|(m, t)| {
-            (fit.correct(&m.translation.vector) - t.translation.vector).norm()
-        })));
-    }
-    println!("mean {err:.2} max {max:.2} rot {rot:.2} deg; residuals {errors:.3?}");
+    let errors: Vec<f64> = (0..=4)
+        .map(|degree| {
+            let fit = PolyFit::fit(&train, degree, centre, half);
+            mean(
+                grid.measured
+                    .iter()
+                    .zip(&grid.truth)
+                    .map(|(m, t)| (fit.correct(&m.translation.vector) - t.translation.vector).norm()),
+            )
+        })
+        .collect();
+    eprintln!("{} pairs; grid error per degree (mm): {errors:.3?}", train.len());
+    // the paper: 23.3 mm -> 1.11 mm (degree 3) / 1.08 mm (degree 4) for pattern C
+    let best = errors[3].min(errors[4]);
+    assert!((0.6..=1.3).contains(&best), "{errors:?}");
+    assert!(errors[0] > 10.0 * best);
 }
 
 #[test]

@@ -79,9 +79,9 @@ impl Default for MetalGeometry {
         Self {
             plate_point_mm: [230.0, 0.0, 200.0],
             plate_normal: [1.0, 0.15, -0.3],
-            image_scale: 0.56,
-            induced_point_mm: [170.0, -75.0, 240.0],
-            induced_polarisability: [0.12, 0.064, 0.096],
+            image_scale: 0.57,
+            induced_point_mm: [200.0, -100.0, 280.0],
+            induced_polarisability: [0.38, 0.19, 0.285],
         }
     }
 }

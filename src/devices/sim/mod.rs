@@ -408,8 +408,18 @@ impl Rig {
             corners.insert(0, p);
         }
         let hand = hand.unwrap_or_else(|| self.sweep_hand(rng));
+        // the hand goes up and down through the slab's thickness as it sweeps
+        let mut path = Path::rounded(&corners, 12.0);
+        if pattern != Pattern::A {
+            let amp = 0.7 * 0.5 * o.volume.size_mm[2];
+            path = path.with_bob(
+                amp,
+                rng.random_range(90.0..150.0),
+                rng.random_range(0.0..std::f64::consts::TAU),
+            );
+        }
         Motion::Sweep {
-            path: Path::rounded(&corners, 12.0),
+            path,
             speed_mm_s,
             t_start_s: t0_s,
             hand,

@@ -120,6 +120,9 @@ impl Hand {
 pub(crate) struct Path {
     points: Vec<Vector3<f64>>,
     cumulative_mm: Vec<f64>,
+    /// Up-and-down motion through the slab (mm, as a function of arc
+    /// length in mm), tapered to zero at both ends of the path.
+    bob_mm: Option<Harmonic>,
 }
 
 impl Path {
@@ -165,7 +168,18 @@ impl Path {
         Self {
             points,
             cumulative_mm,
+            bob_mm: None,
         }
+    }
+
+    /// Add an up-and-down (z) motion of `amp_mm` with the given wavelength.
+    pub fn with_bob(mut self, amp_mm: f64, wavelength_mm: f64, phase: f64) -> Self {
+        self.bob_mm = Some(Harmonic {
+            amp: amp_mm,
+            omega: TAU / wavelength_mm.max(1.0),
+            phase,
+        });
+        self
     }
 
     pub fn length_mm(&self) -> f64 {
@@ -187,7 +201,12 @@ impl Path {
         }
         let (c0, c1) = (self.cumulative_mm[j - 1], self.cumulative_mm[j]);
         let f = if c1 > c0 { (s - c0) / (c1 - c0) } else { 0.0 };
-        self.points[j - 1] * (1.0 - f) + self.points[j] * f
+        let mut p = self.points[j - 1] * (1.0 - f) + self.points[j] * f;
+        if let Some(b) = &self.bob_mm {
+            let taper = (s.min(self.length_mm() - s) / 30.0).clamp(0.0, 1.0);
+            p.z += taper * b.at(s);
+        }
+        p
     }
 
     pub fn end(&self) -> Vector3<f64> {
@@ -224,9 +243,9 @@ pub(crate) fn pattern_corners(
     let rows = |n: usize| -> Vec<[f64; 3]> {
         let mut v = Vec::new();
         for i in 0..n {
-            let b = -0.95 + 1.9 * i as f64 / (n - 1) as f64;
-            let z = if i % 2 == 0 { -0.7 } else { 0.7 };
-            let (a0, a1) = if i % 2 == 0 { (-0.95, 0.95) } else { (0.95, -0.95) };
+            let b = -1.0 + 2.0 * i as f64 / (n - 1) as f64;
+            let z = if i % 2 == 0 { -0.4 } else { 0.4 };
+            let (a0, a1) = if i % 2 == 0 { (-1.03, 1.03) } else { (1.03, -1.03) };
             v.push([a0, b, z]);
             v.push([a1, b, z]);
         }
@@ -234,7 +253,7 @@ pub(crate) fn pattern_corners(
     };
     let local: Vec<[f64; 3]> = match pattern {
         Pattern::A => vec![[-0.7, 0.0, 0.0], [0.7, 0.0, 0.0]],
-        Pattern::B => vec![[-0.9, -0.9, -0.5], [0.9, 0.0, 0.0], [-0.9, 0.9, 0.5]],
+        Pattern::B => vec![[-0.9, -0.9, -0.35], [0.9, 0.0, 0.0], [-0.9, 0.9, 0.35]],
         Pattern::C => rows(3),
         Pattern::D => rows(5),
         Pattern::E => rows(9),
