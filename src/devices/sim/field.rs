@@ -203,7 +203,7 @@ pub fn solve(s: &Matrix3<f64>, start: Option<&Pose>, hemisphere: &Vector3<f64>) 
         refine(s, u, p.rotation.to_rotation_matrix())
     });
     let sol = match warm {
-        Some(w) if w.relative_residual < 0.05 => Some(w),
+        Some(w) if w.relative_residual < 0.3 => Some(w),
         other => {
             let (u, r) = closed_form(s, hemisphere)?;
             let cold = refine(s, u, r);
@@ -273,7 +273,7 @@ fn refine(s: &Matrix3<f64>, mut u: Vector3<f64>, mut r: Rotation3<f64>) -> Optio
             }
             lambda *= 10.0;
         }
-        if !accepted || step_norm < 1e-13 || cost < 1e-28 * norm2 {
+        if !accepted || step_norm < 1e-10 || cost < 1e-28 * norm2 {
             break;
         }
     }
@@ -352,5 +352,23 @@ mod tests {
             sa.relative_residual > 1e-6,
             "metal field is not a free-space dipole field"
         );
+    }
+
+    #[test]
+    fn warm_and_cold_starts_agree_with_metal() {
+        let field = Field::with_metal(&MetalGeometry::default(), 1.0);
+        let hemisphere = Vector3::z();
+        let mut previous: Option<Pose> = None;
+        for k in 0..60 {
+            let truth = pose([-100.0 + 3.5 * k as f64, 30.0, 195.0], [3.0, 0.1, 0.2]);
+            let s = field.coupling(&truth);
+            let warm = solve(&s, previous.as_ref(), &hemisphere).unwrap();
+            let cold = solve(&s, None, &hemisphere).unwrap();
+            let (a, b) = (warm.receiver_in_transmitter, cold.receiver_in_transmitter);
+            assert!((a.translation.vector - b.translation.vector).norm() < 1e-6);
+            assert!(a.rotation.angle_to(&b.rotation) < 1e-8);
+            assert!(warm.iterations <= 30, "{}", warm.iterations);
+            previous = Some(a);
+        }
     }
 }
