@@ -1,4 +1,13 @@
 //! All integration tests in one binary (one link, shared helpers).
 
+mod cli;
 mod common;
+mod core_fit;
+mod fob;
+mod igtl;
+mod io;
+mod ndi;
+mod plus;
+mod record;
 mod sim;
+mod temporal;
