@@ -475,12 +475,13 @@ fn pattern_durations_and_point_counts_are_the_papers() {
         };
         let ratio = span(&slow) / span(&v);
         assert!((ratio - 2.0).abs() < tolerance, "{pattern:?}: {ratio:.2}");
-        // the truth stays near the volume (wander of a few mm at most)
+        // the truth stays near the volume (the hand overshoots the edges and
+        // sways off its lines by up to ~20 mm)
         for m in v.magnetic_truth.iter().chain(&w.magnetic_truth) {
             let p = m.receiver_in_transmitter.translation.vector;
             for a in 0..3 {
                 let off = (p[a] - volume.centre_mm[a]).abs() - 0.5 * volume.size_mm[a];
-                assert!(off < 12.0, "{pattern:?} leaves the volume by {off:.1} mm");
+                assert!(off < 25.0, "{pattern:?} leaves the volume by {off:.1} mm");
             }
         }
     }
@@ -502,7 +503,7 @@ fn the_two_sweeps_of_a_raster_cover_the_volume_along_different_paths() {
         acc
     };
     let (a, b) = (axis_motion(&v), axis_motion(&w));
-    assert!(a.x > 2.0 * a.y && b.y > 2.0 * b.x, "{a:?} {b:?}");
+    assert!(a.x > 1.5 * a.y && b.y > 1.5 * b.x, "{a:?} {b:?}");
     // both reach all four quadrants of the x-y area
     for r in [&v, &w] {
         let c = sim.options().volume.centre_mm;
@@ -601,4 +602,66 @@ fn simulation_is_fast() {
     );
     // generous bounds for the unoptimised test profile on a loaded machine
     assert!(sweep_s < 2.0 && grid_s < 2.0);
+}
+
+/// Corrected mean grid error (mm) and the fit's report after calibrating
+/// with emcal's core on two simulated sweeps of `pattern`.
+fn calibrate_on(
+    sim: &Rig,
+    pattern: Pattern,
+    latency: Option<f64>,
+) -> (f64, f64, emcal::core::calibration::FitReport) {
+    use emcal::core::calibration::{CalibrationOptions, LatencySource, calibrate};
+    let v = sim.sweep(pattern, 40.0, 10, 0.0);
+    let w = sim.sweep(pattern, 40.0, 11, 120.0);
+    let options = CalibrationOptions {
+        volume: Some(sim.options().volume),
+        ..CalibrationOptions::default()
+    };
+    let source = match latency {
+        Some(ms) => LatencySource::FixedMs(ms),
+        None => LatencySource::FromSweeps,
+    };
+    let cal = calibrate(&[&v, &w], &sim.nominal_setup(), source, &options).unwrap();
+    let grid = sim.truth_grid(20.0);
+    let corrected = mean(
+        grid.measured
+            .iter()
+            .zip(&grid.truth)
+            .map(|(m, t)| position_error(&cal.model.correct(m).receiver_in_transmitter, t)),
+    );
+    let uncorrected = mean(
+        grid.measured
+            .iter()
+            .zip(&grid.truth)
+            .map(|(m, t)| position_error(m, t)),
+    );
+    (corrected, uncorrected, cal.report)
+}
+
+#[test]
+fn emcal_core_calibrates_the_simulated_pattern_c_to_the_papers_accuracy() {
+    let sim = rig(SimOptions::default());
+    let (corrected, uncorrected, report) = calibrate_on(&sim, Pattern::C, Some(28.0));
+    eprintln!(
+        "pattern C: {uncorrected:.2} -> {corrected:.3} mm, degree {} (estimate {:.3} mm), {} pairs",
+        report.cv.chosen_position_degree, report.cv.estimated_accuracy_mm, report.points.total
+    );
+    assert!(corrected <= 1.2 && uncorrected >= 15.0 * corrected);
+}
+
+#[test]
+fn more_coverage_gives_a_higher_degree_and_a_lower_error() {
+    let sim = rig(SimOptions::default());
+    let mut rows = Vec::new();
+    for pattern in [Pattern::B, Pattern::C, Pattern::E] {
+        let (corrected, _, report) = calibrate_on(&sim, pattern, Some(28.0));
+        eprintln!(
+            "pattern {pattern:?}: {corrected:.3} mm, degree {}, estimate {:.3} mm, {} pairs",
+            report.cv.chosen_position_degree, report.cv.estimated_accuracy_mm, report.points.total
+        );
+        rows.push((corrected, report.cv.chosen_position_degree));
+    }
+    assert!(rows[0].0 > rows[1].0 && rows[1].0 > rows[2].0, "{rows:?}");
+    assert!(rows[0].1 <= rows[1].1 && rows[1].1 <= rows[2].1, "{rows:?}");
 }

@@ -417,6 +417,12 @@ impl Rig {
                 rng.random_range(90.0..150.0),
                 rng.random_range(0.0..std::f64::consts::TAU),
             );
+            // and sways off the ideal line: a free hand, not a plotter
+            path = path.with_sway(
+                12.0,
+                rng.random_range(140.0..220.0),
+                rng.random_range(0.0..std::f64::consts::TAU),
+            );
         }
         Motion::Sweep {
             path,

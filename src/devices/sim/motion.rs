@@ -123,6 +123,9 @@ pub(crate) struct Path {
     /// Up-and-down motion through the slab (mm, as a function of arc
     /// length in mm), tapered to zero at both ends of the path.
     bob_mm: Option<Harmonic>,
+    /// Sideways sway of the hand off the ideal line (mm, in the horizontal
+    /// plane, perpendicular to the path), tapered like the bob.
+    sway_mm: Option<Harmonic>,
 }
 
 impl Path {
@@ -169,7 +172,18 @@ impl Path {
             points,
             cumulative_mm,
             bob_mm: None,
+            sway_mm: None,
         }
+    }
+
+    /// Add a sideways sway of `amp_mm` with the given wavelength.
+    pub fn with_sway(mut self, amp_mm: f64, wavelength_mm: f64, phase: f64) -> Self {
+        self.sway_mm = Some(Harmonic {
+            amp: amp_mm,
+            omega: TAU / wavelength_mm.max(1.0),
+            phase,
+        });
+        self
     }
 
     /// Add an up-and-down (z) motion of `amp_mm` with the given wavelength.
@@ -202,9 +216,16 @@ impl Path {
         let (c0, c1) = (self.cumulative_mm[j - 1], self.cumulative_mm[j]);
         let f = if c1 > c0 { (s - c0) / (c1 - c0) } else { 0.0 };
         let mut p = self.points[j - 1] * (1.0 - f) + self.points[j] * f;
+        let taper = (s.min(self.length_mm() - s) / 30.0).clamp(0.0, 1.0);
         if let Some(b) = &self.bob_mm {
-            let taper = (s.min(self.length_mm() - s) / 30.0).clamp(0.0, 1.0);
             p.z += taper * b.at(s);
+        }
+        if let Some(w) = &self.sway_mm {
+            let d = self.points[j] - self.points[j - 1];
+            let across = Vector3::new(-d.y, d.x, 0.0);
+            if across.norm() > 1e-9 {
+                p += across.normalize() * (taper * w.at(s));
+            }
         }
         p
     }
