@@ -12,6 +12,13 @@
 //! `stylus_marker_in_camera = generator_marker_in_camera * transmitter_in_generator_marker
 //!     * receiver_in_transmitter * receiver_in_stylus_marker^-1` with the true ones.
 //!
+//! Sweeps (Fig. 8 of the paper, ~40 mm/s): A one line (~3.5 s per sweep),
+//! B a coarse zig-zag (~10 s), C/D/E rasters of 3/5/9 rows (~20/30/50 s);
+//! V runs its rows along x, V' along y. The hand varies its speed by +-30%,
+//! wanders, trembles (8-12 Hz, sub-mm), sways off the ideal line (+-12 mm),
+//! goes up and down through the slab and tilts the rod by up to ~25 deg.
+//! Defaults give a mean uncorrected error of ~22 mm on the truth grid.
+//!
 //! Clocks follow [`crate::core::temporal::ClockCorrection`] exactly: optical
 //! stamps are the physical time (plus jitter); a magnetic sample stamped
 //! `t_m` shows the instant `t_m - latency_s - drift_ppm * 1e-6 * t_m`.
