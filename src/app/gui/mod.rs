@@ -1,8 +1,514 @@
 //! The egui face of the wizard (eframe/egui/egui_plot/rfd): one file per
-//! step plus widgets; it turns clicks into wizard events and shows the
-//! wizard's state. The only module that imports GUI crates.
+//! step plus widgets; it turns clicks and keys into wizard actions and shows
+//! the wizard's state. The only module that imports GUI crates. It never
+//! blocks: devices, latency, compute and saving run on other threads and the
+//! window repaints when their data arrive (the session's waker).
+
+mod results;
+mod save;
+mod setup;
+mod sweep;
+mod verify;
+pub mod widgets;
+
+use crate::app::session::Session;
+use crate::app::wizard::{Action, Level, RunState, Step, Wizard};
+use crate::devices::replay::Pacing;
+use crate::devices::sim::{Pattern, Rig};
+use egui::{Color32, Key, RichText};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// A save dialog. Implementations block, so the app calls them on a worker
+/// thread; `None` means cancelled or no dialog available (then the app
+/// offers its path field).
+pub trait SaveDialog: Send + Sync {
+    fn pick(&self, suggested: &Path) -> Option<PathBuf>;
+}
+
+/// The native dialog (rfd over the xdg desktop portal on Linux).
+pub struct NativeDialog;
+
+impl SaveDialog for NativeDialog {
+    fn pick(&self, suggested: &Path) -> Option<PathBuf> {
+        let mut d = rfd::FileDialog::new().add_filter("emcal model (JSON)", &["json"]);
+        if let Some(name) = suggested.file_name() {
+            d = d.set_file_name(name.to_string_lossy());
+        }
+        if let Some(dir) = suggested.parent().filter(|p| p.is_dir()) {
+            d = d.set_directory(dir);
+        }
+        d.save_file()
+    }
+}
+
+/// No dialog at all (as on a machine without a portal): always `None`.
+pub struct NoDialog;
+
+impl SaveDialog for NoDialog {
+    fn pick(&self, _suggested: &Path) -> Option<PathBuf> {
+        None
+    }
+}
+
+/// Which screen a demo run opens on (`EMCAL_DEMO=sweep|results`), for screenshots.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Demo {
+    /// Sweep V running on the simulated rig in real time.
+    Sweep,
+    /// The whole calibration run through quickly, showing the results.
+    Results,
+}
+
+/// How the app is started.
+#[derive(Clone)]
+pub struct AppConfig {
+    /// Pacing of simulated and replayed devices.
+    pub pacing: Pacing,
+    /// Where the raw recordings of the session are written.
+    pub session_dir: PathBuf,
+    pub dialog: Arc<dyn SaveDialog>,
+    pub demo: Option<Demo>,
+    pub seed: u64,
+    pub pattern: Pattern,
+    pub speed_mm_s: f64,
+    pub dark: bool,
+}
+
+impl AppConfig {
+    /// The defaults of `cargo run --release`: simulated trackers in real time.
+    pub fn interactive() -> Self {
+        let stamp = chrono::Local::now().format("%Y%m%d-%H%M%S");
+        Self {
+            pacing: Pacing::RealTime,
+            session_dir: std::env::temp_dir().join(format!("emcal-session-{stamp}")),
+            dialog: Arc::new(NativeDialog),
+            demo: None,
+            seed: 1,
+            pattern: Pattern::C,
+            speed_mm_s: 40.0,
+            dark: true,
+        }
+    }
+
+    /// Simulated devices as fast as possible, no native dialog (tests).
+    pub fn fast(session_dir: &Path) -> Self {
+        Self {
+            pacing: Pacing::AsFastAsPossible,
+            session_dir: session_dir.to_path_buf(),
+            dialog: Arc::new(NoDialog),
+            ..Self::interactive()
+        }
+    }
+}
+
+/// The device source chosen in set-up.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Source {
+    Simulated,
+    Replay(PathBuf),
+}
+
+/// The wizard window.
+pub struct EmcalApp {
+    config: AppConfig,
+    session: Option<Session>,
+    pub(crate) setup: setup::SetupForm,
+    pub(crate) save: save::SaveForm,
+    dark: bool,
+    rig: Option<Arc<Rig>>,
+    demo_mark: Option<usize>,
+    /// Set when a device source could not be opened.
+    pub source_error: Option<String>,
+}
+
+impl EmcalApp {
+    pub fn new(config: AppConfig) -> Self {
+        let dark = config.dark;
+        let save = save::SaveForm::new(&config.session_dir, config.dialog.clone());
+        Self {
+            setup: setup::SetupForm::new(&config),
+            save,
+            config,
+            session: None,
+            dark,
+            rig: None,
+            demo_mark: None,
+            source_error: None,
+        }
+    }
+
+    /// The session, once the first frame has created it.
+    pub fn session(&self) -> Option<&Session> {
+        self.session.as_ref()
+    }
+
+    pub fn session_mut(&mut self) -> Option<&mut Session> {
+        self.session.as_mut()
+    }
+
+    /// The wizard (once the first frame ran).
+    pub fn wizard(&self) -> Option<&Wizard> {
+        self.session.as_ref().map(|s| &s.wizard)
+    }
+
+    pub fn config(&self) -> &AppConfig {
+        &self.config
+    }
+
+    /// The simulated rig in use, if any.
+    pub fn rig(&self) -> Option<&Arc<Rig>> {
+        self.rig.as_ref()
+    }
+
+    /// (Re)connect the devices chosen in set-up.
+    pub(crate) fn connect(&mut self, ctx: &egui::Context, source: Source) {
+        self.source_error = None;
+        let waker_ctx = ctx.clone();
+        let waker: crate::devices::Waker = Arc::new(move || waker_ctx.request_repaint());
+        // Keep the wizard (and what the operator entered) across reconnects.
+        let wizard = match self.session.take() {
+            Some(mut s) => {
+                s.clear_devices();
+                std::mem::take(&mut s.wizard)
+            }
+            None => Wizard::new(crate::app::headless::sim_options(self.config.seed).volume),
+        };
+        let mut session = Session::new(wizard, &self.config.session_dir, waker);
+        match source {
+            Source::Simulated => {
+                let opts = crate::app::headless::sim_options(self.config.seed);
+                let rig = Arc::new(Rig::new(&opts));
+                session.add_simulated_rig(
+                    rig.clone(),
+                    self.setup.pattern,
+                    self.setup.speed_mm_s,
+                    self.config.seed,
+                    self.config.pacing,
+                );
+                if self.setup.transforms_untouched {
+                    self.setup.fill_transforms(&rig.nominal_setup());
+                }
+                self.setup.fill_volume(&opts.volume);
+                self.rig = Some(rig);
+            }
+            Source::Replay(path) => match crate::io::recording::read_recording(&path) {
+                Ok(rec) => {
+                    if let Some(c) = setup::receiver_centroid(&rec) {
+                        self.setup.volume_centre_mm = c;
+                    }
+                    let name = format!(
+                        "Replay of {}",
+                        path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default()
+                    );
+                    session.add_device(Box::new(crate::devices::replay::Replay::recording(
+                        name,
+                        rec,
+                        self.config.pacing,
+                    )));
+                    self.rig = None;
+                }
+                Err(e) => self.source_error = Some(e.to_string()),
+            },
+        }
+        self.session = Some(session);
+    }
+
+    /// One frame of the whole window.
+    pub fn show(&mut self, ui: &mut egui::Ui) {
+        let ctx = ui.ctx().clone();
+        if self.session.is_none() {
+            style(&ctx, self.dark);
+            self.connect(&ctx, Source::Simulated);
+        }
+        if let Some(s) = self.session.as_mut() {
+            s.pump(16);
+        }
+        self.run_demo();
+        self.keyboard(&ctx);
+        self.save.poll();
+
+        egui::Panel::top("steps").show(ui, |ui| self.top_bar(ui));
+        egui::Panel::bottom("status").show(ui, |ui| self.status_bar(ui));
+        egui::CentralPanel::default().show(ui, |ui| {
+            egui::ScrollArea::vertical()
+                .auto_shrink([false, false])
+                .show(ui, |ui| {
+                    self.notices(ui);
+                    let step = self.session.as_ref().map_or(Step::SetUp, |s| s.step());
+                    match step {
+                        Step::SetUp => setup::show(self, ui),
+                        Step::Latency | Step::SweepV | Step::SweepW => sweep::show(self, ui),
+                        Step::Compute | Step::Review => results::show(self, ui),
+                        Step::Save => save::show(self, ui),
+                        Step::Verify => verify::show(self, ui),
+                    }
+                });
+        });
+        let busy = self
+            .session
+            .as_ref()
+            .is_some_and(|s| s.busy() || s.wizard.computing);
+        if busy || self.save.dialog_open() {
+            ctx.request_repaint_after(std::time::Duration::from_millis(100));
+        }
+    }
+
+    pub(crate) fn act(&mut self, a: Action) {
+        if let Some(s) = self.session.as_mut() {
+            s.act(a);
+        }
+    }
+
+    fn top_bar(&mut self, ui: &mut egui::Ui) {
+        ui.horizontal(|ui| {
+            ui.label(RichText::new("emcal").strong().size(26.0));
+            ui.separator();
+            let current = self.session.as_ref().map_or(Step::SetUp, |s| s.step());
+            for step in Step::ALL {
+                let text = RichText::new(step.title()).size(18.0);
+                let text = if step == current {
+                    text.strong().color(ui.visuals().selection.stroke.color)
+                } else if step < current {
+                    text
+                } else {
+                    text.weak()
+                };
+                ui.label(text);
+                if step != Step::Verify {
+                    ui.label(RichText::new("›").weak());
+                }
+            }
+            ui.with_layout(egui::Layout::right_to_left(egui::Align::Center), |ui| {
+                let label = if self.dark { "Light theme" } else { "Dark theme" };
+                if ui.button(label).clicked() {
+                    self.dark = !self.dark;
+                    style(ui.ctx(), self.dark);
+                }
+            });
+        });
+    }
+
+    fn status_bar(&mut self, ui: &mut egui::Ui) {
+        let Some(s) = self.session.as_ref() else { return };
+        let w = &s.wizard;
+        ui.horizontal_wrapped(|ui| {
+            for d in &w.devices {
+                let (dot, text) = match &d.closed {
+                    Some(why) => (Color32::RED, format!("{}: stopped ({why})", d.name)),
+                    None if d.status.connected => (
+                        Color32::from_rgb(40, 180, 90),
+                        format!("{}: {}", d.name, d.status.message),
+                    ),
+                    None => (Color32::GRAY, format!("{}: connecting", d.name)),
+                };
+                ui.label(RichText::new("●").color(dot));
+                ui.label(text);
+                ui.separator();
+            }
+            use crate::core::sample::Device;
+            ui.label(format!(
+                "EM {:.0} Hz · optical {:.0} Hz",
+                w.liveness.rate_hz(Device::Magnetic),
+                w.liveness.rate_hz(Device::Optical)
+            ));
+            ui.separator();
+            ui.label(RichText::new(format!("recordings: {}", s.recordings_dir().display())).weak());
+        });
+    }
+
+    fn notices(&mut self, ui: &mut egui::Ui) {
+        let Some(s) = self.session.as_ref() else { return };
+        if s.wizard.notices.is_empty() {
+            return;
+        }
+        let notices = s.wizard.notices.clone();
+        let mut dismiss = false;
+        widgets::alert_frame(ui, notices.iter().any(|n| n.level == Level::Error), |ui| {
+            for n in notices.iter().rev().take(4) {
+                let (tag, colour) = match n.level {
+                    Level::Info => ("Note", ui.visuals().text_color()),
+                    Level::Warning => ("Warning", widgets::AMBER),
+                    Level::Error => ("Error", widgets::RED),
+                };
+                ui.label(
+                    RichText::new(format!("{tag}: {}", n.text))
+                        .size(18.0)
+                        .color(colour),
+                );
+            }
+            if ui.button("Dismiss messages").clicked() {
+                dismiss = true;
+            }
+        });
+        if dismiss {
+            self.act(Action::DismissNotices);
+        }
+    }
+
+    /// Shortcuts (ignored while a text field has the keyboard).
+    fn keyboard(&mut self, ctx: &egui::Context) {
+        if ctx.egui_wants_keyboard_input() {
+            return;
+        }
+        let Some(s) = self.session.as_ref() else { return };
+        let step = s.step();
+        let run = s.wizard.current_capture().map(|c| c.run);
+        let pressed = |k: Key| ctx.input_mut(|i| i.consume_key(egui::Modifiers::NONE, k));
+        let mut action = None;
+        if matches!(step, Step::Latency | Step::SweepV | Step::SweepW) {
+            if pressed(Key::Space) {
+                action = match run {
+                    Some(RunState::Running) => Some(Action::Pause),
+                    Some(RunState::Paused) => Some(Action::Resume),
+                    Some(RunState::Ready) | None => Some(Action::Start),
+                    Some(RunState::Finished) => None,
+                };
+            } else if pressed(Key::Enter) {
+                action = match run {
+                    Some(RunState::Running | RunState::Paused) => Some(Action::Stop),
+                    _ if step == Step::Latency => Some(Action::Continue),
+                    _ => None,
+                };
+            } else if pressed(Key::Delete) || pressed(Key::Backspace) {
+                action = Some(Action::Discard);
+            } else if step == Step::Latency && pressed(Key::K) {
+                action = Some(Action::SkipLatency);
+            }
+        } else if pressed(Key::Enter) {
+            action = match step {
+                Step::SetUp => {
+                    self.apply_setup_form();
+                    Some(Action::Continue)
+                }
+                Step::Review => Some(Action::Continue),
+                _ => None,
+            };
+        }
+        if let Some(a) = action {
+            self.act(a);
+        }
+    }
+
+    /// Push the set-up form (transforms, volume) into the wizard; false if invalid.
+    pub(crate) fn apply_setup_form(&mut self) -> bool {
+        match self.setup.parse() {
+            Ok((setup, volume)) => {
+                self.act(Action::SetSetup(setup));
+                self.act(Action::SetVolume(volume));
+                self.setup.error = None;
+                true
+            }
+            Err(e) => {
+                self.setup.error = Some(e);
+                false
+            }
+        }
+    }
+
+    /// Demo mode: walk the wizard to the screen to show.
+    fn run_demo(&mut self) {
+        let Some(demo) = self.config.demo else { return };
+        let Some(s) = self.session.as_mut() else { return };
+        let finished = s.sim().map_or(0, |o| o.script.progress.finished_segments());
+        let step = s.step();
+        let run = s.wizard.current_capture().map(|c| c.run);
+        match step {
+            Step::SetUp => {
+                if self.apply_setup_form() {
+                    self.act(Action::Continue);
+                }
+            }
+            Step::Latency if demo == Demo::Sweep => self.act(Action::SkipLatency),
+            Step::SweepV if demo == Demo::Sweep => {
+                if run == Some(RunState::Ready) {
+                    self.act(Action::Start);
+                }
+            }
+            Step::Latency | Step::SweepV | Step::SweepW => match run {
+                Some(RunState::Ready) | None => {
+                    self.demo_mark = Some(finished);
+                    self.act(Action::Start);
+                }
+                Some(RunState::Running) if self.demo_mark.is_some_and(|m| finished > m) => {
+                    if let Some(s) = self.session.as_mut() {
+                        s.drain();
+                    }
+                    self.demo_mark = None;
+                    self.act(Action::Stop);
+                }
+                Some(RunState::Finished) if step == Step::Latency => {
+                    if s.wizard.latency_report.is_some() {
+                        self.act(Action::Continue);
+                    }
+                }
+                _ => {}
+            },
+            _ => {}
+        }
+    }
+}
+
+impl eframe::App for EmcalApp {
+    fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
+        self.show(ui);
+    }
+}
+
+/// Large, readable-at-arm's-length text and the chosen theme.
+pub fn style(ctx: &egui::Context, dark: bool) {
+    use egui::{FontFamily, FontId, TextStyle};
+    ctx.set_theme(if dark {
+        egui::Theme::Dark
+    } else {
+        egui::Theme::Light
+    });
+    ctx.all_styles_mut(|s| {
+        s.text_styles = [
+            (TextStyle::Small, FontId::new(14.0, FontFamily::Proportional)),
+            (TextStyle::Body, FontId::new(17.0, FontFamily::Proportional)),
+            (TextStyle::Monospace, FontId::new(16.0, FontFamily::Monospace)),
+            (TextStyle::Button, FontId::new(19.0, FontFamily::Proportional)),
+            (TextStyle::Heading, FontId::new(28.0, FontFamily::Proportional)),
+        ]
+        .into();
+        s.spacing.button_padding = egui::vec2(12.0, 6.0);
+        s.spacing.item_spacing = egui::vec2(10.0, 8.0);
+    });
+}
 
 /// Open the wizard window (the default when `emcal` runs with no subcommand).
 pub fn run_gui() -> anyhow::Result<()> {
-    anyhow::bail!("the GUI is not built yet")
+    let mut config = AppConfig::interactive();
+    match std::env::var("EMCAL_DEMO").ok().as_deref() {
+        Some("sweep") => config.demo = Some(Demo::Sweep),
+        Some("results") => {
+            config.demo = Some(Demo::Results);
+            config.pacing = Pacing::AsFastAsPossible;
+        }
+        Some(other) if !other.is_empty() => {
+            anyhow::bail!("EMCAL_DEMO must be `sweep` or `results`, not `{other}`")
+        }
+        _ => {}
+    }
+    if std::env::var("EMCAL_THEME").ok().as_deref() == Some("light") {
+        config.dark = false;
+    }
+    let (w, h) = match std::env::var("EMCAL_WINDOW").ok().as_deref() {
+        Some("fullhd") => (1920.0, 1080.0),
+        _ => (1280.0, 800.0),
+    };
+    let options = eframe::NativeOptions {
+        viewport: egui::ViewportBuilder::default()
+            .with_inner_size([w, h])
+            .with_min_inner_size([1024.0, 700.0])
+            .with_title("emcal: EM tracker calibration"),
+        ..Default::default()
+    };
+    eframe::run_native(
+        "emcal",
+        options,
+        Box::new(move |_cc| Ok(Box::new(EmcalApp::new(config)))),
+    )
+    .map_err(|e| anyhow::anyhow!("could not open the window: {e}"))
 }

@@ -1,0 +1,295 @@
+//! Set-up step: choose the trackers (simulated rig by default, or a
+//! recording replayed as if live), load or enter the two fixed transforms,
+//! set the target volume, and see the live status of each device.
+
+use super::{AppConfig, EmcalApp, Source, widgets};
+use crate::app::wizard::Action;
+use crate::core::coverage::TargetVolume;
+use crate::core::hybrid::Setup;
+use crate::core::pose::{Pose, pose_from_parts, pose_to_parts};
+use crate::core::sample::{Device, Recording, Tool};
+use crate::devices::sim::Pattern;
+use egui::RichText;
+
+/// What the operator has typed on the set-up screen.
+pub struct SetupForm {
+    pub source: Source,
+    pub replay_path: String,
+    pub pattern: Pattern,
+    pub speed_mm_s: f64,
+    pub setup_path: String,
+    /// `tx, ty, tz, qw, qx, qy, qz` of the transmitter in the generator marker.
+    pub transmitter_in_generator_marker: String,
+    /// Same for the receiver in the stylus marker.
+    pub receiver_in_stylus_marker: String,
+    /// True until the operator edits the transforms (then a reconnect keeps them).
+    pub transforms_untouched: bool,
+    pub volume_centre_mm: [f64; 3],
+    pub volume_size_mm: [f64; 3],
+    pub error: Option<String>,
+}
+
+fn pose_text(p: &Pose) -> String {
+    let (t, q) = pose_to_parts(p);
+    format!(
+        "{:.3}, {:.3}, {:.3}, {:.6}, {:.6}, {:.6}, {:.6}",
+        t[0], t[1], t[2], q[0], q[1], q[2], q[3]
+    )
+}
+
+fn parse_pose(what: &str, text: &str) -> Result<Pose, String> {
+    let v: Result<Vec<f64>, _> = text
+        .split([',', ' ', ';'])
+        .filter(|s| !s.is_empty())
+        .map(str::parse)
+        .collect();
+    let v = v.map_err(|_| format!("{what}: not a list of numbers"))?;
+    let [tx, ty, tz, qw, qx, qy, qz] = v[..] else {
+        return Err(format!(
+            "{what}: expected 7 numbers (x, y, z in mm, then qw, qx, qy, qz), got {}",
+            v.len()
+        ));
+    };
+    pose_from_parts([tx, ty, tz], [qw, qx, qy, qz]).map_err(|e| format!("{what}: {e}"))
+}
+
+/// Centroid of the valid receiver positions of a recording (mm).
+pub fn receiver_centroid(rec: &Recording) -> Option<[f64; 3]> {
+    let mut sum = [0.0; 3];
+    let mut n = 0usize;
+    for s in rec.samples.iter().filter(|s| s.tool == Tool::Receiver && s.valid) {
+        let t = s.tool_in_device.translation.vector;
+        if t.iter().all(|x| x.is_finite()) {
+            sum = [sum[0] + t.x, sum[1] + t.y, sum[2] + t.z];
+            n += 1;
+        }
+    }
+    (n > 0).then(|| sum.map(|s| s / n as f64))
+}
+
+impl SetupForm {
+    pub fn new(config: &AppConfig) -> Self {
+        let v = crate::app::wizard::default_volume();
+        Self {
+            source: Source::Simulated,
+            replay_path: String::new(),
+            pattern: config.pattern,
+            speed_mm_s: config.speed_mm_s,
+            setup_path: String::new(),
+            transmitter_in_generator_marker: pose_text(&Pose::identity()),
+            receiver_in_stylus_marker: pose_text(&Pose::identity()),
+            transforms_untouched: true,
+            volume_centre_mm: v.centre_mm,
+            volume_size_mm: v.size_mm,
+            error: None,
+        }
+    }
+
+    pub fn fill_transforms(&mut self, s: &Setup) {
+        self.transmitter_in_generator_marker = pose_text(&s.transmitter_in_generator_marker);
+        self.receiver_in_stylus_marker = pose_text(&s.receiver_in_stylus_marker);
+    }
+
+    pub fn fill_volume(&mut self, v: &TargetVolume) {
+        self.volume_centre_mm = v.centre_mm;
+        self.volume_size_mm = v.size_mm;
+    }
+
+    /// The transforms and volume as typed, or what is wrong with them.
+    pub fn parse(&self) -> Result<(Setup, TargetVolume), String> {
+        let setup = Setup {
+            transmitter_in_generator_marker: parse_pose(
+                "transmitter in generator marker",
+                &self.transmitter_in_generator_marker,
+            )?,
+            receiver_in_stylus_marker: parse_pose(
+                "receiver in stylus marker",
+                &self.receiver_in_stylus_marker,
+            )?,
+        };
+        if self.volume_size_mm.iter().any(|s| !(s.is_finite() && *s > 0.0))
+            || self.volume_centre_mm.iter().any(|c| !c.is_finite())
+        {
+            return Err("the target volume needs a finite centre and positive sizes".into());
+        }
+        Ok((
+            setup,
+            TargetVolume {
+                centre_mm: self.volume_centre_mm,
+                size_mm: self.volume_size_mm,
+            },
+        ))
+    }
+}
+
+pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
+    ui.heading("Set up the trackers");
+    ui.add_space(6.0);
+    let ctx = ui.ctx().clone();
+    let mut connect = None;
+    ui.columns(2, |cols| {
+        let ui = &mut cols[0];
+        ui.label(RichText::new("Trackers").strong().size(20.0));
+        let f = &mut app.setup;
+        let sim = matches!(f.source, Source::Simulated);
+        if ui.radio(sim, "Simulated hybrid rig").clicked() {
+            f.source = Source::Simulated;
+        }
+        if ui.radio(!sim, "Replay a recording file").clicked() {
+            f.source = Source::Replay(f.replay_path.clone().into());
+        }
+        if sim {
+            ui.horizontal(|ui| {
+                let l = ui.label("Sweep pattern");
+                egui::ComboBox::from_id_salt("pattern")
+                    .selected_text(format!("{:?}", f.pattern))
+                    .show_ui(ui, |ui| {
+                        for p in [Pattern::A, Pattern::B, Pattern::C, Pattern::D, Pattern::E] {
+                            ui.selectable_value(&mut f.pattern, p, format!("{p:?}"));
+                        }
+                    })
+                    .response
+                    .labelled_by(l.id);
+            });
+            ui.horizontal(|ui| {
+                let l = ui.label("Hand speed");
+                ui.add(
+                    egui::DragValue::new(&mut f.speed_mm_s)
+                        .range(5.0..=300.0)
+                        .suffix(" mm/s"),
+                )
+                .labelled_by(l.id);
+            });
+        } else {
+            ui.horizontal(|ui| {
+                let l = ui.label("Recording file");
+                ui.add(egui::TextEdit::singleline(&mut f.replay_path).desired_width(320.0))
+                    .labelled_by(l.id);
+            });
+        }
+        if ui.button("Connect").clicked() {
+            connect = Some(match &f.source {
+                Source::Simulated => Source::Simulated,
+                Source::Replay(_) => Source::Replay(f.replay_path.trim().into()),
+            });
+        }
+        if let Some(e) = &app.source_error {
+            ui.label(RichText::new(e).color(widgets::RED));
+        }
+        ui.add_space(10.0);
+        ui.label(RichText::new("Live status").strong().size(20.0));
+        if let Some(w) = app.wizard() {
+            for d in &w.devices {
+                let state = match &d.closed {
+                    Some(why) => format!("stopped: {why}"),
+                    None if d.status.connected => format!("connected, {}", d.status.message),
+                    None => "connecting".into(),
+                };
+                ui.label(format!("{}: {state}", d.name));
+            }
+            egui::Grid::new("device-status").striped(true).show(ui, |ui| {
+                ui.label(RichText::new("Device").strong());
+                ui.label(RichText::new("Rate").strong());
+                ui.label(RichText::new("Tools").strong());
+                ui.end_row();
+                for (device, tools) in [
+                    (Device::Magnetic, &[Tool::Receiver][..]),
+                    (Device::Optical, &[Tool::Generator, Tool::Stylus][..]),
+                ] {
+                    ui.label(device.as_str());
+                    ui.label(format!("{:.0} Hz", w.liveness.rate_hz(device)));
+                    let t: Vec<String> = tools
+                        .iter()
+                        .map(|&t| {
+                            format!(
+                                "{} {}",
+                                t.as_str(),
+                                if w.liveness.visible(t) {
+                                    "visible"
+                                } else {
+                                    "missing"
+                                }
+                            )
+                        })
+                        .collect();
+                    ui.label(t.join(", "));
+                    ui.end_row();
+                }
+            });
+        }
+
+        let ui = &mut cols[1];
+        let f = &mut app.setup;
+        ui.label(RichText::new("Fixed transforms").strong().size(20.0));
+        ui.horizontal(|ui| {
+            let l = ui.label("Setup file");
+            ui.add(egui::TextEdit::singleline(&mut f.setup_path).desired_width(260.0))
+                .labelled_by(l.id);
+            if ui.button("Load").clicked() {
+                match crate::io::setup::read_setup(std::path::Path::new(f.setup_path.trim())) {
+                    Ok(s) => {
+                        f.fill_transforms(&s);
+                        f.transforms_untouched = false;
+                        f.error = None;
+                    }
+                    Err(e) => f.error = Some(e.to_string()),
+                }
+            }
+        });
+        ui.label(RichText::new("x, y, z (mm), qw, qx, qy, qz").weak());
+        let l = ui.label("Transmitter in generator marker");
+        if ui
+            .add(
+                egui::TextEdit::singleline(&mut f.transmitter_in_generator_marker)
+                    .desired_width(f32::INFINITY),
+            )
+            .labelled_by(l.id)
+            .changed()
+        {
+            f.transforms_untouched = false;
+        }
+        let l = ui.label("Receiver in stylus marker");
+        if ui
+            .add(egui::TextEdit::singleline(&mut f.receiver_in_stylus_marker).desired_width(f32::INFINITY))
+            .labelled_by(l.id)
+            .changed()
+        {
+            f.transforms_untouched = false;
+        }
+        ui.add_space(10.0);
+        ui.label(
+            RichText::new("Target volume (transmitter frame)")
+                .strong()
+                .size(20.0),
+        );
+        egui::Grid::new("volume").show(ui, |ui| {
+            for (name, values) in [
+                ("Centre", &mut f.volume_centre_mm),
+                ("Size", &mut f.volume_size_mm),
+            ] {
+                let l = ui.label(name);
+                for (axis, v) in ["x", "y", "z"].iter().zip(values.iter_mut()) {
+                    ui.add(
+                        egui::DragValue::new(v)
+                            .speed(1.0)
+                            .prefix(format!("{axis} "))
+                            .suffix(" mm"),
+                    )
+                    .labelled_by(l.id);
+                }
+                ui.end_row();
+            }
+        });
+        if let Some(e) = &f.error {
+            ui.label(RichText::new(e).color(widgets::RED));
+        }
+        ui.add_space(14.0);
+        if ui.button(RichText::new("Continue").size(24.0)).clicked() && app.apply_setup_form() {
+            app.act(Action::Continue);
+        }
+        ui.label(RichText::new("Enter: continue").weak());
+    });
+    if let Some(src) = connect {
+        app.connect(&ctx, src);
+    }
+}
