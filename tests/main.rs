@@ -2,16 +2,14 @@
 
 mod cli;
 mod common;
+mod core_fit;
 mod fob;
-mod io;
-mod temporal;
+mod gui;
 mod igtl;
 mod io;
 mod ndi;
-mod sim;
-mod core_fit;
-mod record;
-mod temporal;
 mod plus;
-mod igtl;
-mod io;
+mod record;
+mod sim;
+mod temporal;
+mod wizard;

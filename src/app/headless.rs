@@ -191,10 +191,6 @@ pub fn run_simulated(opts: &HeadlessOptions) -> anyhow::Result<HeadlessOutcome> 
 pub fn sim_options(seed: u64) -> SimOptions {
     SimOptions {
         seed,
-        latency_s: 0.028,
-        drift_ppm: 0.0,
-        em_rate_hz: 40.0,
-        optical_rate_hz: 20.0,
-        volume: crate::app::wizard::default_volume(),
+        ..SimOptions::default()
     }
 }

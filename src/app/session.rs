@@ -73,7 +73,8 @@ impl SimOperator {
             }
             (Some(r), false) => Box::new(r.samples.into_iter()),
             (None, true) => self.rig.live(self.pattern, self.speed_mm_s, self.seed, t0),
-            (None, false) => Box::new(std::iter::empty()),
+            // As fast as possible, holding still is silence: no source at all.
+            (None, false) => return,
         };
         self.script.play(source);
     }
@@ -282,23 +283,24 @@ impl Session {
         }
     }
 
-    fn spawn_job(&mut self, job: impl FnOnce() -> Event + Send + 'static) {
+    /// Run `job` on a worker thread; its event comes back through `pump`.
+    /// A panicking job reports `on_failure` instead of leaving the wizard waiting.
+    fn spawn_job(&mut self, job: impl FnOnce() -> Event + Send + 'static, on_failure: fn(String) -> Event) {
         let tx = self.results_tx.clone();
         let waker = self.waker.clone();
         self.busy += 1;
         let spawned = std::thread::Builder::new()
             .name("emcal worker".into())
             .spawn(move || {
-                let ev = job();
+                let ev = std::panic::catch_unwind(std::panic::AssertUnwindSafe(job))
+                    .unwrap_or_else(|_| on_failure("internal error in the worker (see the log)".into()));
                 let _ = tx.send(ev);
                 waker();
             });
         if let Err(e) = spawned {
-            self.busy -= 1;
-            let _ = self.results_tx.send(Event::ComputeFinished(Err(format!(
-                "could not start a worker: {e}"
-            ))));
-            self.busy += 1;
+            let _ = self
+                .results_tx
+                .send(on_failure(format!("could not start a worker: {e}")));
         }
     }
 
@@ -326,14 +328,23 @@ impl Session {
                     }
                 }
                 Effect::EstimateLatency(job) => {
-                    self.spawn_job(move || Event::LatencyEstimated(job.run()));
+                    self.spawn_job(
+                        move || Event::LatencyEstimated(job.run()),
+                        |e| Event::LatencyEstimated(Err(e)),
+                    );
                 }
                 Effect::StartCompute(job) => {
-                    self.spawn_job(move || Event::ComputeFinished(job.run().map(Box::new)));
+                    self.spawn_job(
+                        move || Event::ComputeFinished(job.run().map(Box::new)),
+                        |e| Event::ComputeFinished(Err(e)),
+                    );
                 }
                 Effect::Save(job) => {
                     let dir = self.recorder.dir.clone();
-                    self.spawn_job(move || Event::Saved(save_outputs(&job, &dir)));
+                    self.spawn_job(
+                        move || Event::Saved(save_outputs(&job, &dir)),
+                        |e| Event::Saved(Err(e)),
+                    );
                 }
                 Effect::StepChanged(_step) => {}
             }
@@ -384,15 +395,10 @@ pub fn save_outputs(job: &SaveJob, recordings_dir: &Path) -> Result<SavedFiles, 
     };
     std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     let cal = &job.calibration;
-    crate::io::write_atomic(model_path, |w| {
-        serde_json::to_writer_pretty(&mut *w, &cal.model).map_err(std::io::Error::other)
-    })
-    .map_err(|e| format!("{}: {e}", model_path.display()))?;
+    crate::io::model::save_model(model_path, &cal.model, &cal.report)
+        .map_err(|e| format!("{}: {e}", model_path.display()))?;
     let report = report_path_for(model_path);
-    crate::io::write_atomic(&report, |w| {
-        serde_json::to_writer_pretty(&mut *w, &cal.report).map_err(std::io::Error::other)
-    })
-    .map_err(|e| format!("{}: {e}", report.display()))?;
+    crate::io::model::write_report(&report, &cal.report).map_err(|e| format!("{}: {e}", report.display()))?;
     let mut recordings = Vec::new();
     let same_dir = std::fs::canonicalize(&dir).ok() == std::fs::canonicalize(recordings_dir).ok();
     for c in &job.captures {

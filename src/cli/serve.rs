@@ -288,12 +288,7 @@ impl SimReceiver {
             seed: 1,
             latency_s: 0.028,
             drift_ppm: 0.0,
-            em_rate_hz: 40.0,
-            optical_rate_hz: 20.0,
-            volume: crate::core::coverage::TargetVolume {
-                centre_mm: [0.0, 0.0, 250.0],
-                size_mm: crate::core::coverage::TargetVolume::DEFAULT_SIZE_MM,
-            },
+            ..SimOptions::default()
         };
         let rig = Rig::new(&options);
         let t0_s = crate::devices::igtl::client::host_now_s();

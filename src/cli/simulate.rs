@@ -79,13 +79,7 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
         seed: args.seed,
         latency_s: args.latency_ms * 1e-3,
         drift_ppm: args.drift_ppm,
-        // TODO(merge): `..SimOptions::default()` once the simulator lands
-        em_rate_hz: 40.0,
-        optical_rate_hz: 20.0,
-        volume: crate::core::coverage::TargetVolume {
-            centre_mm: [0.0, 0.0, 200.0],
-            size_mm: crate::core::coverage::TargetVolume::DEFAULT_SIZE_MM,
-        },
+        ..SimOptions::default()
     };
     let pb = progress::bar(6, "simulating");
     let rig = Rig::new(&options);

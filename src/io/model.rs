@@ -256,6 +256,12 @@ pub struct ReportFile {
     /// Per-degree cross-validated error: position (mm), orientation (deg).
     pub cv: Vec<CvRow>,
     pub cv_scheme: CvScheme,
+    /// Degrees not tried because too few points support them.
+    #[serde(default)]
+    pub cv_skipped_degrees: Vec<u32>,
+    /// Remarks of the selection (ties, skipped degrees).
+    #[serde(default)]
+    pub cv_notes: Vec<String>,
     pub chosen_position_degree: u32,
     pub chosen_orientation_degree: u32,
     /// Eq. 18 (mm and deg).
@@ -283,6 +289,8 @@ impl ReportFile {
             drift_ppm: r.latency.drift_ppm,
             cv: r.cv.rows.clone(),
             cv_scheme: r.cv.scheme,
+            cv_skipped_degrees: r.cv.skipped_degrees.clone(),
+            cv_notes: r.cv.notes.clone(),
             chosen_position_degree: r.cv.chosen_position_degree,
             chosen_orientation_degree: r.cv.chosen_orientation_degree,
             estimated_accuracy_mm: r.cv.estimated_accuracy_mm,
@@ -309,6 +317,8 @@ impl ReportFile {
                 chosen_orientation_degree: self.chosen_orientation_degree,
                 estimated_accuracy_mm: self.estimated_accuracy_mm,
                 estimated_accuracy_deg: self.estimated_accuracy_deg,
+                skipped_degrees: self.cv_skipped_degrees.clone(),
+                notes: self.cv_notes.clone(),
             },
             points: self.points.clone(),
             volume: self.volume,

@@ -156,6 +156,16 @@ impl EmcalApp {
         &self.config
     }
 
+    /// Whether the save dialog is open (waiting for the operator).
+    pub fn save_dialog_open(&self) -> bool {
+        self.save.dialog_open()
+    }
+
+    /// The model path currently in the save step's field.
+    pub fn save_path(&self) -> &str {
+        &self.save.path
+    }
+
     /// The simulated rig in use, if any.
     pub fn rig(&self) -> Option<&Arc<Rig>> {
         self.rig.as_ref()
@@ -302,7 +312,7 @@ impl EmcalApp {
                     ),
                     None => (Color32::GRAY, format!("{}: connecting", d.name)),
                 };
-                ui.label(RichText::new("●").color(dot));
+                ui.label(RichText::new("•").color(dot));
                 ui.label(text);
                 ui.separator();
             }

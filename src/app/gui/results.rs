@@ -88,9 +88,9 @@ pub fn show_calibration(ui: &mut egui::Ui, cal: &Calibration) {
         ui.add_space(30.0);
         widgets::big_number(
             ui,
-            "Mean error before → after",
+            "Mean error before » after",
             &format!(
-                "{:.1} → {:.2} mm",
+                "{:.1} » {:.2} mm",
                 r.uncorrected_mean_mm, r.corrected_residual_mean_mm
             ),
             None,
@@ -152,9 +152,9 @@ pub fn show_calibration(ui: &mut egui::Ui, cal: &Calibration) {
                     ui.label(cell(row.position_mm, pos));
                     ui.label(cell(row.orientation_deg, ori));
                     let mark = match (pos, ori) {
-                        (true, true) => "◀ chosen",
-                        (true, false) => "◀ chosen (position)",
-                        (false, true) => "◀ chosen (orientation)",
+                        (true, true) => "« chosen",
+                        (true, false) => "« chosen (position)",
+                        (false, true) => "« chosen (orientation)",
                         _ => "",
                     };
                     ui.label(RichText::new(mark).strong().color(widgets::GREEN));
@@ -243,7 +243,7 @@ fn residual_map(ui: &mut egui::Ui, cal: &Calibration) {
         .max(0.5);
     let side = ui.available_width().min(260.0);
     ui.label(format!(
-        "Residual map (x-y, all z): green 0 mm → red {scale:.1} mm"
+        "Residual map (x-y, all z): green 0 mm to red {scale:.1} mm"
     ));
     let (resp, painter) = ui.allocate_painter(vec2(side, side), Sense::hover());
     let rect = resp.rect;

@@ -122,7 +122,15 @@ pub type Estimator = fn(&[Pair], &TargetVolume) -> Option<RunningAccuracy>;
 
 /// The default estimator: core's K-fold running estimate.
 pub fn default_estimator() -> Option<Estimator> {
-    None
+    Some(core_estimate)
+}
+
+fn core_estimate(pairs: &[Pair], volume: &TargetVolume) -> Option<RunningAccuracy> {
+    crate::core::calibration::running_estimate(pairs, volume).map(|e| RunningAccuracy {
+        accuracy_mm: e.accuracy_mm,
+        degree: e.degree,
+        points: e.points,
+    })
 }
 
 /// A capture (latency strokes or one sweep) and everything shown live about it.

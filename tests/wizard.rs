@@ -1,0 +1,259 @@
+//! The wizard state machine driven through a session with the simulated rig
+//! replayed as fast as possible: the full flow to a saved model, skipping
+//! the latency step, discarding a sweep, and a device closing mid-sweep.
+//! Truth comes from the simulator (what the operator's recordings were, and
+//! the static truth grid), not from the wizard itself.
+
+use emcal::app::headless::{Driver, HeadlessOptions, run_simulated, sim_options};
+use emcal::app::session::SimOperator;
+use emcal::app::wizard::{Action, Capture, Cue, Level, RunState, Step, Wizard};
+use emcal::core::pose::Pose;
+use emcal::core::sample::{Recording, Tool};
+use emcal::core::temporal::LatencyMethod;
+use emcal::devices::replay::{Pacing, Replay};
+use emcal::devices::sim::{Pattern, Rig};
+use emcal::io::recording::read_recording;
+use std::sync::Arc;
+use std::time::Duration;
+
+const TIMEOUT: Duration = Duration::from_secs(60);
+
+/// Same samples, in order (poses compared on valid rows only: an invalid
+/// row's pose is meaningless and files may store it as identity).
+fn assert_same(a: &[emcal::core::sample::Sample], b: &[emcal::core::sample::Sample]) {
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(b) {
+        assert_eq!((x.device, x.tool, x.valid), (y.device, y.tool, y.valid));
+        assert_eq!(x.t_host_s, y.t_host_s);
+        if x.valid {
+            assert!(
+                (x.tool_in_device.translation.vector - y.tool_in_device.translation.vector).norm() < 1e-9
+            );
+        }
+    }
+}
+
+fn mean_grid_error(rig: &Rig, correct: impl Fn(&Pose) -> Pose) -> (f64, f64) {
+    let grid = rig.truth_grid(20.0);
+    let n = grid.measured.len() as f64;
+    let mut before = 0.0;
+    let mut after = 0.0;
+    for (m, t) in grid.measured.iter().zip(&grid.truth) {
+        before += (m.translation.vector - t.translation.vector).norm();
+        after += (correct(m).translation.vector - t.translation.vector).norm();
+    }
+    (before / n, after / n)
+}
+
+/// A driver on the simulated rig, set up and at the latency step.
+fn driver_at_latency(
+    dir: &std::path::Path,
+    seed: u64,
+) -> (Driver, Arc<Rig>, emcal::devices::replay::ScriptHandle) {
+    let opts = sim_options(seed);
+    let rig = Arc::new(Rig::new(&opts));
+    let mut d = Driver::new(Wizard::new(opts.volume), dir, TIMEOUT);
+    let script = d
+        .session
+        .add_simulated_rig(rig.clone(), Pattern::C, 40.0, seed, Pacing::AsFastAsPossible);
+    d.session.act(Action::SetSetup(rig.nominal_setup()));
+    d.session.act(Action::Continue);
+    assert_eq!(d.session.step(), Step::Latency);
+    (d, rig, script)
+}
+
+/// What the simulated operator records for `cue` when started now.
+fn expected_recording(d: &Driver, cue: Cue) -> Recording {
+    let op = d.session.sim().unwrap();
+    let t0 = op.script.progress.last_t_s() + 0.1;
+    op.recording_for(cue, t0).unwrap()
+}
+
+#[test]
+fn full_headless_flow_saves_a_model_that_corrects_the_truth_grid() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let mut opts = HeadlessOptions::new(&out);
+    opts.seed = 3;
+    opts.timeout = TIMEOUT;
+    let o = run_simulated(&opts).unwrap();
+    for f in ["model.json", "report.json", "V.csv", "W.csv", "latency.csv"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let model = emcal::io::model::load_model(&o.model).unwrap();
+    // The latency came from the in-place strokes; the simulator's is 28 ms.
+    assert_eq!(model.report.latency.method, LatencyMethod::InPlace);
+    assert!((o.latency_ms - 28.0).abs() < 2.0, "latency {}", o.latency_ms);
+    // The recordings on disk are what the simulated operator did, sample for sample.
+    let rig = Rig::new(&sim_options(3));
+    let v = read_recording(&out.join("V.csv")).unwrap();
+    let (n_rx, _) = v.count(Tool::Receiver);
+    assert!(n_rx > 300, "{n_rx} receiver samples in V");
+    let w = read_recording(&out.join("W.csv")).unwrap();
+    assert_ne!(
+        v.samples.first().map(|s| s.t_host_s),
+        w.samples.first().map(|s| s.t_host_s)
+    );
+    // The model corrects the simulator's static truth grid.
+    let (before, after) = mean_grid_error(&rig, |m| model.model.correct(m).receiver_in_transmitter);
+    assert!(before > 10.0, "uncorrected {before}");
+    assert!(after < before / 4.0, "corrected {after} vs uncorrected {before}");
+    // ... exactly as well as the engine does on the same recordings without the wizard.
+    let latency = read_recording(&out.join("latency.csv")).unwrap();
+    let options = emcal::core::calibration::CalibrationOptions {
+        volume: Some(sim_options(3).volume),
+        ..Default::default()
+    };
+    let direct = emcal::core::calibration::calibrate(
+        &[&v, &w],
+        &rig.nominal_setup(),
+        emcal::core::calibration::LatencySource::Dedicated(&latency),
+        &options,
+    )
+    .unwrap();
+    let (_, after_direct) = mean_grid_error(&rig, |m| direct.model.correct(m).receiver_in_transmitter);
+    assert!(
+        (after - after_direct).abs() < 1e-6,
+        "wizard {after} vs direct {after_direct}"
+    );
+}
+
+#[test]
+fn sweeps_record_exactly_what_the_operator_did_and_show_live_measures() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut d, _rig, script) = driver_at_latency(dir.path(), 5);
+    d.session.act(Action::SkipLatency);
+    assert_eq!(d.session.step(), Step::SweepV);
+    let expected = expected_recording(&d, Cue::Sweep(Capture::V));
+    d.capture(&script).unwrap();
+    assert_eq!(d.session.step(), Step::SweepW);
+    let v = d.session.wizard.capture(Capture::V).unwrap();
+    assert_eq!(v.run, RunState::Finished);
+    assert_eq!(v.recording.samples, expected.samples);
+    let on_disk = read_recording(&d.session.recording_path(Capture::V)).unwrap();
+    assert_same(&on_disk.samples, &expected.samples);
+    // Live measures: elapsed time spans the recording, the speed is near the operator's 40 mm/s,
+    // the volume is covered and a running estimate was made.
+    let span = expected.samples.last().unwrap().t_host_s - expected.samples[0].t_host_s;
+    assert!(
+        (v.elapsed_s - span).abs() < 0.5,
+        "elapsed {} vs {span}",
+        v.elapsed_s
+    );
+    let speed = v.speed.speed_mm_s.unwrap();
+    assert!((15.0..100.0).contains(&speed), "speed {speed}");
+    // Coverage is that of the operator's valid receiver positions in the target volume.
+    let mut grid = emcal::core::coverage::CoverageGrid::new(
+        v.coverage.volume,
+        emcal::core::coverage::CoverageGrid::DEFAULT_CELL_MM,
+    );
+    for s in expected
+        .samples
+        .iter()
+        .filter(|s| s.tool == Tool::Receiver && s.valid)
+    {
+        let p = s.tool_in_device.translation.vector;
+        grid.add([p.x, p.y, p.z]);
+    }
+    assert_eq!(v.coverage.counts, grid.counts);
+    assert!(v.coverage_fraction() > 0.05, "coverage {}", v.coverage_fraction());
+    let est = v.estimate.expect("a running estimate");
+    assert!(est.accuracy_mm > 0.0 && est.accuracy_mm < 10.0, "{est:?}");
+    assert!(v.pairs > 300);
+}
+
+#[test]
+fn skipping_latency_lets_the_sweeps_estimate_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut opts = HeadlessOptions::new(dir.path());
+    opts.seed = 4;
+    opts.skip_latency = true;
+    opts.timeout = TIMEOUT;
+    let o = run_simulated(&opts).unwrap();
+    let model = emcal::io::model::load_model(&o.model).unwrap();
+    assert_eq!(model.report.latency.method, LatencyMethod::FromSweep);
+    assert!(!dir.path().join("latency.csv").exists());
+    assert_eq!(o.recordings.len(), 2);
+}
+
+#[test]
+fn discarding_a_sweep_starts_it_again_with_an_empty_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut d, _rig, script) = driver_at_latency(dir.path(), 6);
+    d.session.act(Action::SkipLatency);
+    // First attempt: record it all, then discard while still running.
+    let before = script.progress.finished_segments();
+    d.session.act(Action::Start);
+    d.until("the first attempt", |_| {
+        script.progress.finished_segments() > before
+    })
+    .unwrap();
+    d.session.drain();
+    assert!(d.session.wizard.capture(Capture::V).unwrap().magnetic_valid > 100);
+    d.session.act(Action::Discard);
+    let v = d.session.wizard.capture(Capture::V).unwrap();
+    assert_eq!(
+        (v.run, v.recording.samples.len(), v.discarded),
+        (RunState::Ready, 0, 1)
+    );
+    let path = d.session.recording_path(Capture::V);
+    assert_eq!(read_recording(&path).unwrap().samples.len(), 0);
+    // Second attempt: the file holds exactly that attempt.
+    let expected = expected_recording(&d, Cue::Sweep(Capture::V));
+    d.capture(&script).unwrap();
+    assert_same(&read_recording(&path).unwrap().samples, &expected.samples);
+    assert_eq!(d.session.step(), Step::SweepW);
+}
+
+#[test]
+fn a_device_closing_mid_sweep_warns_and_keeps_the_samples() {
+    let dir = tempfile::tempdir().unwrap();
+    let opts = sim_options(7);
+    let rig = Rig::new(&opts);
+    let mut d = Driver::new(Wizard::new(opts.volume), dir.path(), TIMEOUT);
+    d.session.act(Action::SetSetup(rig.nominal_setup()));
+    d.session.act(Action::Continue);
+    d.session.act(Action::SkipLatency);
+    d.session.act(Action::Start);
+    // The device delivers half a sweep, then its stream ends (unplugged).
+    let mut rec = rig.sweep(Pattern::C, 40.0, 70, 0.0);
+    rec.samples.truncate(rec.samples.len() / 2);
+    d.session.add_device(Box::new(Replay::recording(
+        "EM + optical replay",
+        rec.clone(),
+        Pacing::AsFastAsPossible,
+    )));
+    d.until("the device to close", |s| !s.any_device_open()).unwrap();
+    let w = &d.session.wizard;
+    assert_eq!(w.step(), Step::SweepV);
+    let v = w.capture(Capture::V).unwrap();
+    assert_eq!(v.run, RunState::Paused);
+    assert_eq!(v.recording.samples, rec.samples);
+    let warning = w
+        .notices
+        .iter()
+        .find(|n| n.level == Level::Error)
+        .expect("a warning");
+    assert!(
+        warning.text.contains("stopped during sweep V"),
+        "{}",
+        warning.text
+    );
+    assert!(warning.text.contains("kept"), "{}", warning.text);
+    let on_disk = read_recording(&d.session.recording_path(Capture::V)).unwrap();
+    assert_same(&on_disk.samples, &rec.samples);
+    // The operator can still finish with what was kept.
+    d.session.act(Action::Stop);
+    assert_eq!(d.session.step(), Step::SweepW);
+}
+
+#[test]
+fn the_operator_seeds_differ_per_cue() {
+    let s = [
+        Cue::LatencyStrokes,
+        Cue::Sweep(Capture::V),
+        Cue::Sweep(Capture::W),
+    ]
+    .map(|c| SimOperator::seed_for(1, c));
+    assert!(s[0] != s[1] && s[1] != s[2] && s[0] != s[2]);
+}
