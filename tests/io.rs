@@ -166,6 +166,16 @@ fn invalid_rows_may_carry_nan_and_a_file_without_a_tool_is_not_an_error_here() {
     );
     let r = read_recording(&p).unwrap();
     assert_eq!(r.samples.len(), 3);
+    // a spreadsheet's byte-order mark before the header is accepted
+    let with_bom = format!("\u{feff}{}", std::fs::read_to_string(&p).unwrap());
+    let q = write_tmp(dir.path(), "bom.csv", &with_bom);
+    assert_eq!(read_recording(&q).unwrap(), r);
+    let q = write_tmp(
+        dir.path(),
+        "bom_poses.csv",
+        "\u{feff}t,valid,x,y,z,qw,qx,qy,qz\n0,1,0,0,0,1,0,0,0\n",
+    );
+    assert_eq!(pose_csv::read_poses(&q).unwrap().len(), 1);
     assert!(
         r.samples
             .iter()
@@ -502,7 +512,7 @@ fn sample_model() -> (DistortionModel, FitReport) {
     let model = DistortionModel {
         position: field(3, 1.5),
         orientation: field(1, 0.01),
-        region: SampledRegion { volume: volume() },
+        region: SampledRegion::whole_volume(volume(), 10.0),
     };
     let report = FitReport {
         latency: LatencyReport {
@@ -531,6 +541,8 @@ fn sample_model() -> (DistortionModel, FitReport) {
             chosen_orientation_degree: 1,
             estimated_accuracy_mm: 0.93,
             estimated_accuracy_deg: 0.4,
+            skipped_degrees: vec![],
+            notes: vec![],
         },
         points: PointCounts {
             per_sweep: vec![1600, 1580],
@@ -801,4 +813,34 @@ fn the_examples_in_formats_md_read_as_documented() {
         assert_eq!(rows.len(), 2);
         assert!(rows[0].valid && !rows[1].valid);
     }
+}
+
+/// A reader that fails once its data is used up, like a device or pipe
+/// that breaks: a streaming reader must hand out the rows before that.
+struct BreaksAfter(std::io::Cursor<Vec<u8>>);
+
+impl std::io::Read for BreaksAfter {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        match self.0.read(buf)? {
+            0 => Err(std::io::Error::other("link lost")),
+            n => Ok(n),
+        }
+    }
+}
+
+#[test]
+fn the_pose_reader_streams_rows_before_the_input_ends() {
+    let data = b"t,valid,x,y,z,qw,qx,qy,qz\n0.5,1,1,2,3,1,0,0,0\n".to_vec();
+    let input = std::io::BufReader::with_capacity(16, BreaksAfter(std::io::Cursor::new(data)));
+    let mut rows = PoseCsvReader::new(input, Path::new("pipe")).unwrap();
+    let first = rows.next().unwrap().unwrap();
+    assert_eq!(first.t_s, 0.5);
+    assert_eq!(
+        first.receiver_in_transmitter.translation.vector.as_slice(),
+        &[1.0, 2.0, 3.0]
+    );
+    let e = rows.next().unwrap().unwrap_err();
+    assert_eq!(e.line, Some(3));
+    assert!(e.message.contains("link lost"), "{e}");
+    assert!(rows.next().is_none());
 }
