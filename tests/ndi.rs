@@ -806,6 +806,48 @@ fn refused_rom_is_a_clear_error() {
     );
 }
 
+#[test]
+fn real_time_replay_gives_one_sample_per_frame_stamped_on_arrival() {
+    // 40 frames at 50 Hz, due 0.3 s after a shared origin; polls before that
+    // see the pre-roll (all tools missing, frame number first_frame - 1).
+    let times: Vec<f64> = (0..40).map(|i| 0.3 + 0.02 * i as f64).collect();
+    let origin = Instant::now();
+    let origin_host_s = emcal::devices::ndi::host_time_s();
+    let opts = EmulatorOptions {
+        frames: frames(40, 2),
+        frame_times_s: Some(times.clone()),
+        origin: Some(origin),
+        first_frame: 1,
+        ..EmulatorOptions::default()
+    };
+    let (emu, mut tracker, _, _) = polaris(opts, ReplyMode::Binary);
+    let r = run(&mut tracker, 40);
+    assert_eq!(r.error, None);
+    drop(emu);
+    let stylus: Vec<&Sample> = r.samples.iter().filter(|s| s.tool == Tool::Stylus).collect();
+    let frames_seen: Vec<u64> = stylus.iter().map(|s| s.frame.unwrap()).collect();
+    // every frame exactly once, after at most one pre-roll sample (frame 0)
+    let start = usize::from(frames_seen.first() == Some(&0));
+    assert_eq!(frames_seen[start..], (1..=40).collect::<Vec<u64>>()[..]);
+    // the host stamp of each frame follows its schedule: never early, and
+    // late only by the poll round trip
+    let mut lag_ms: Vec<f64> = stylus[start..]
+        .iter()
+        .map(|s| (s.t_host_s - origin_host_s - times[(s.frame.unwrap() - 1) as usize]) * 1e3)
+        .collect();
+    lag_ms.sort_by(f64::total_cmp);
+    eprintln!(
+        "arrival lag: min {:.3} ms, median {:.3} ms, max {:.3} ms",
+        lag_ms[0], lag_ms[20], lag_ms[39]
+    );
+    assert!(
+        lag_ms[0] > -0.5,
+        "a frame was stamped before it was due: {lag_ms:?}"
+    );
+    assert!(lag_ms[20] < 5.0, "median lag {} ms", lag_ms[20]);
+    assert!(lag_ms[39] < 60.0, "max lag {} ms", lag_ms[39]);
+}
+
 // ---------------------------------------------------------------- ndicapi peer
 
 #[test]

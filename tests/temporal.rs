@@ -483,27 +483,46 @@ fn a_missing_tool_is_an_error_not_a_panic() {
 }
 
 #[test]
-#[ignore]
-fn debug_conditions() {
-    for (name, em, opt, jit) in [
-        ("clean", 0.0, 0.0, 0.0),
-        ("em", 1.0, 0.0, 0.0),
-        ("opt", 0.0, 0.2, 0.0),
-        ("jit", 0.0, 0.0, 0.001),
-    ] {
-        for seed in 1..=3 {
-            let mut rig = Rig::new(seed);
-            rig.em_noise_mm = em;
-            rig.optical_noise_mm = opt;
-            rig.jitter_s = jit;
-            rig.dropout = 0.0;
-            let rec = rig.record(&varied(seed), 5.0, 12.0);
-            let rep = estimate_dedicated(&rec, &Rig::true_setup(), &opts(false)).unwrap();
+fn from_sweeps_on_3200_points_is_fast_and_pins_a_slow_sweep_loosely() {
+    let mut rig = Rig::new(77);
+    rig.distorted = true;
+    let v = rig.record(&raster(40.0, false, 77), 0.0, 40.0);
+    rig.seed += 1;
+    let w = rig.record(&raster(40.0, true, 78), 50.0, 40.0);
+    let setup = Rig::nominal_setup();
+    let t = Instant::now();
+    let rep = estimate_from_sweeps(&[&v, &w], &setup, &opts(true)).unwrap();
+    let el = t.elapsed().as_secs_f64();
+    println!(
+        "3200-point sweep fit: {:.1} ms, err {:+.2} ms sigma {:.2} ms points {}",
+        el * 1e3,
+        err_ms(&rig, &rep),
+        rep.sigma_ms,
+        rep.points
+    );
+    assert!(rep.points > 2800);
+    // an upper bound only (shared, loaded CI machines, unoptimised test profile)
+    assert!(el < 5.0, "took {el} s");
+    // a very slow sweep: the lag is loose, and the report says so honestly
+    let mut rig = Rig::new(78);
+    rig.distorted = true;
+    let slow = rig.record(&raster(8.0, false, 79), 0.0, 30.0);
+    match estimate_from_sweeps(&[&slow], &setup, &opts(true)) {
+        Err(TemporalError::TooLittleMotion(_)) => {}
+        Ok(rep) => {
             println!(
-                "{name} seed {seed}: err {:+.4} sigma {:.4}",
+                "slow sweep: err {:+.2} ms sigma {:.2} ms ident {} notes {:?}",
                 err_ms(&rig, &rep),
-                rep.sigma_ms
+                rep.sigma_ms,
+                rep.identifiable,
+                rep.notes
             );
+            assert!(err_ms(&rig, &rep).abs() <= rep.sigma_ms || !rep.identifiable);
+            assert!((rep.implied_position_error_mm - rep.speed_mm_s * rep.sigma_ms * 1e-3).abs() < 1e-9);
+            if !rep.identifiable {
+                assert!(rep.notes.iter().any(|n| n.contains("matters little")));
+            }
         }
+        Err(e) => panic!("{e}"),
     }
 }

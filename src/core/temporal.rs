@@ -137,12 +137,27 @@ const LOCAL_SCALE_MM: f64 = 50.0;
 /// weak prior that only steadies directions the strokes do not span.
 const LOCAL_RIDGE: f64 = 1e-3;
 /// Degree of the whole-sweep distortion polynomial of the from-sweep estimator.
-const SWEEP_DEGREE: u32 = 3;
+const SWEEP_DEGREE: u32 = 4;
+/// From a sweep the lag's error is dominated by the polynomial's model
+/// error, which no residual-based variance captures fully (it is
+/// systematic and spatially correlated). The statistical sigma is therefore
+/// expanded by this factor, so that the reported sigma covers the true lag
+/// in at least 9 of 10 runs (checked on seeded synthetic sweeps).
+const SWEEP_COVERAGE_FACTOR: f64 = 2.0;
+/// Degree of the whole-recording polynomial tried on dedicated recordings.
+const DEDICATED_DEGREE: u32 = 3;
+/// The polynomial is adequate when its residual variance is within this
+/// factor of the local windows'.
+const ADEQUATE_VARIANCE_RATIO: f64 = 1.15;
 /// Length of the time blocks of the cluster-robust variance (s), when the
 /// nuisance model does not define blocks itself.
 const CLUSTER_S: f64 = 2.0;
+/// Cell size of the spatial clusters of the cluster-robust variance (mm).
+const CLUSTER_MM: f64 = 50.0;
 /// Coarse grid step of the lag search (s).
 const GRID_STEP_S: f64 = 0.005;
+/// Newton steps at most (each is one pass over the data).
+const MAX_NEWTON_STEPS: usize = 12;
 /// A candidate lag whose distortion model moves the measured points by more
 /// than this fraction of the motion itself is implausible (a fitted
 /// Jacobian near -2 is how a half-period alias of periodic strokes looks).
@@ -151,6 +166,8 @@ const MAX_GAIN: f64 = 1.0;
 const AMBIGUITY_CHI2: f64 = 9.0;
 
 type V3 = [f64; 3];
+/// Mean squared residual, points used and distortion gain of one grid lag.
+type GridEval = Option<(f64, usize, f64)>;
 
 fn sub(a: V3, b: V3) -> V3 {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
@@ -247,7 +264,7 @@ impl Track {
     /// four are usable, which keeps the interpolation error of fast, curved
     /// motion (and the phase-dependent lag bias it causes) far below the
     /// noise; linear otherwise (`cubic` = false).
-    fn at(&self, tau: f64) -> Option<(V3, V3, usize, bool)> {
+    fn at(&self, tau: f64, want_velocity: bool) -> Option<(V3, V3, usize, bool)> {
         let j = self.t.partition_point(|&t| t <= tau);
         if j == 0 || j >= self.t.len() {
             return None;
@@ -270,6 +287,9 @@ impl Track {
                     }
                 }
                 w[i] = prod / denom;
+                if !want_velocity {
+                    continue;
+                }
                 // derivative: sum over l != i of prod_{m != i, l} (tau - t_m) / denom
                 let mut d = 0.0;
                 for l in 0..4 {
@@ -436,7 +456,8 @@ struct Scratch {
     zl: Vec<V3>,
     gc: Vec<[f64; 2]>,
     speed: Vec<f64>,
-    motion: Vec<f64>,
+    beta: Vec<f64>,
+    beta_all: Vec<f64>,
     offset: Vec<f64>,
 }
 
@@ -450,7 +471,6 @@ struct Fit {
     sigma2_mm2: f64,
     points: usize,
     speed_mm_s: f64,
-    motion_mm_s: f64,
     offset_p90_mm: f64,
 }
 
@@ -462,8 +482,6 @@ impl Fit {
         self.var_naive[1].max(self.var_sandwich[1]).max(0.0).sqrt()
     }
 }
-
-const NQ: usize = 5; // a, zL, zD, jL, jD
 
 impl Problem {
     fn new(
@@ -543,7 +561,22 @@ impl Problem {
                 let b = runs(WINDOW_S);
                 (b.clone(), b)
             }
-            Design::Polynomial(_) => (vec![0; t.len()], runs(CLUSTER_S)),
+            Design::Polynomial(_) => {
+                // Spatial cells: the model error of a polynomial fit is
+                // smooth in space, so residuals that share a cell are
+                // correlated whenever the sweep passes it, whatever the time.
+                let mut ids = std::collections::HashMap::new();
+                let cells: Vec<usize> = m
+                    .iter()
+                    .map(|p| {
+                        let key: [i64; 3] = std::array::from_fn(|ax| (p[ax] / CLUSTER_MM).floor() as i64);
+                        let next = ids.len();
+                        *ids.entry(key).or_insert(next)
+                    })
+                    .collect();
+                let _ = runs(CLUSTER_S);
+                (vec![0; t.len()], cells)
+            }
         };
         // Drop windows too short for their local model.
         let nraw = block_raw.last().map_or(0, |b| b + 1);
@@ -553,23 +586,15 @@ impl Problem {
         }
         let keep: Vec<bool> = block_raw.iter().map(|&b| count[b] >= 3 * k).collect();
         let compact = |ids: &[usize]| -> (Vec<usize>, usize) {
+            let mut dense = std::collections::HashMap::new();
             let mut out = Vec::with_capacity(ids.len());
-            let mut last = None;
-            let mut id = 0usize;
             for (i, &raw) in ids.iter().enumerate() {
-                if !keep[i] {
-                    continue;
+                if keep[i] {
+                    let next = dense.len();
+                    out.push(*dense.entry(raw).or_insert(next));
                 }
-                if let Some(l) = last
-                    && l != raw
-                {
-                    id += 1;
-                }
-                last = Some(raw);
-                out.push(id);
             }
-            let n = if out.is_empty() { 0 } else { id + 1 };
-            (out, n)
+            (out, dense.len())
         };
         let (block, nblocks) = compact(&block_raw);
         let (cluster, nclusters) = compact(&cluster_raw);
@@ -687,7 +712,8 @@ impl Problem {
         Scratch {
             g: vec![0.0; nb * k * k],
             fac: vec![0.0; k * k],
-            b: vec![0.0; nb * k * 3 * NQ],
+            b: vec![0.0; nb * k * 15],
+            beta_all: vec![0.0; nb * k * 9],
             s: vec![0.0; nb],
             n: vec![0; nb],
             sm: vec![0.0; nb * 3],
@@ -699,7 +725,7 @@ impl Problem {
             zl: vec![[0.0; 3]; n],
             gc: vec![[0.0; 2]; self.nclusters],
             speed: Vec::with_capacity(n),
-            motion: Vec::with_capacity(n),
+            beta: vec![0.0; k * 3],
             offset: Vec::with_capacity(n),
         }
     }
@@ -745,7 +771,7 @@ impl Problem {
         sc.smm.fill(0.0);
         for i in 0..self.t.len() {
             let tau = self.tau(i, latency_s, drift_ppm);
-            match self.tracks[self.rec[i]].at(tau) {
+            match self.tracks[self.rec[i]].at(tau, false) {
                 Some((p, _, _, _)) => {
                     let bl = self.block[i];
                     let a = sub(self.m[i], p);
@@ -773,10 +799,9 @@ impl Problem {
                 continue;
             }
             let off = bl * k * nrhs;
-            let mut beta = [0.0; 3 * 35];
-            let beta = &mut beta[..k * nrhs];
-            beta.copy_from_slice(&sc.b[off..off + k * nrhs]);
-            chol_solve(&sc.fac, k, beta, nrhs);
+            sc.beta.copy_from_slice(&sc.b[off..off + k * nrhs]);
+            chol_solve(&sc.fac, k, &mut sc.beta, nrhs);
+            let beta = &sc.beta;
             let fit: f64 = (0..k * nrhs).map(|j| sc.b[off + j] * beta[j]).sum();
             cost += (sc.s[bl] - fit).max(0.0);
             n += nb;
@@ -809,18 +834,36 @@ impl Problem {
     }
 
     /// One pass of the estimating equations at `(latency_s, drift_ppm)`:
-    /// the Newton step and the statistics. `p` = 1 (lag) or 2 (lag, drift).
-    fn iv_pass(&self, latency_s: f64, drift_ppm: f64, p: usize, sc: &mut Scratch) -> Option<([f64; 2], Fit)> {
+    /// the Newton step, and with `stats` the statistics. `p` = 1 (lag) or
+    /// 2 (lag, drift).
+    ///
+    /// The residuals are `r = P (m - o(tau))` with `P` the projection off
+    /// the distortion model; the equations are `sum z~ . r = 0` with the
+    /// instrument `z` the optical velocity from the samples outside the
+    /// interpolation bracket (and `z w` for the drift). Sums of projected
+    /// products come from block sums: `z~ . y = z . y - (X^T z)^T G^-1 (X^T y)`.
+    fn iv_pass(
+        &self,
+        latency_s: f64,
+        drift_ppm: f64,
+        p: usize,
+        stats: bool,
+        sc: &mut Scratch,
+    ) -> Option<([f64; 2], Option<Fit>)> {
         let k = self.k;
-        let nrhs = 3 * NQ;
+        let nq = 1 + 2 * p; // a, z_0..z_p, j_0..j_p
+        let nrhs = 3 * nq;
+        let nsol = 3 * (1 + p); // a and z columns are solved
         sc.g.copy_from_slice(&self.g_full);
-        sc.b.fill(0.0);
+        sc.b[..self.nblocks * k * nrhs].fill(0.0);
         sc.n.fill(0);
+        let mut zy = [[0.0; 5]; 2]; // z_u . q for q in (a, z_0, z_1, j_0, j_1)
+        let mut aa = 0.0;
         for i in 0..self.t.len() {
             let tau = self.tau(i, latency_s, drift_ppm);
             let track = &self.tracks[self.rec[i]];
             let hit = track
-                .at(tau)
+                .at(tau, true)
                 .filter(|x| x.3)
                 .and_then(|(pos, slope, a, _)| track.wide_velocity(a).map(|z| (pos, slope, z)));
             sc.inset[i] = hit.is_some();
@@ -833,79 +876,82 @@ impl Problem {
             sc.jl[i] = slope;
             sc.zl[i] = z;
             let w = 1e-6 * (self.t[i] - self.t_ref);
-            let q: [V3; NQ] = [a, z, scale(z, w), slope, scale(slope, w)];
+            let mut q = [[0.0; 3]; 5];
+            q[0] = a;
+            q[1] = z;
+            if p == 2 {
+                q[2] = scale(z, w);
+                q[3] = slope;
+                q[4] = scale(slope, w);
+            } else {
+                q[2] = slope;
+            }
+            for (u, zu) in q[1..=p].iter().enumerate() {
+                for (c, qc) in q[..nq].iter().enumerate() {
+                    zy[u][c] += dot(*zu, *qc);
+                }
+            }
+            aa += dot(a, a);
             let bl = self.block[i];
             sc.n[bl] += 1;
             let xi = &self.x[i * k..(i + 1) * k];
             let bb = &mut sc.b[bl * k * nrhs..(bl + 1) * k * nrhs];
-            for j in 0..k {
-                for (qi, qv) in q.iter().enumerate() {
-                    for ax in 0..3 {
-                        bb[j * nrhs + qi * 3 + ax] += xi[j] * qv[ax];
-                    }
+            for (j, xj) in xi.iter().enumerate() {
+                let row = &mut bb[j * nrhs..(j + 1) * nrhs];
+                for (c, qc) in q[..nq].iter().enumerate() {
+                    row[c * 3] += xj * qc[0];
+                    row[c * 3 + 1] += xj * qc[1];
+                    row[c * 3 + 2] += xj * qc[2];
                 }
             }
         }
         let mut blocks_used = 0usize;
-        for bl in 0..self.nblocks {
-            sc.used[bl] = sc.n[bl] >= 2 * k && self.factor(sc, bl);
-            if sc.used[bl] {
-                blocks_used += 1;
-                let off = bl * k * nrhs;
-                chol_solve(&sc.fac, k, &mut sc.b[off..off + k * nrhs], nrhs);
-            }
-        }
-        // second pass: projected quantities
         let mut g = [0.0; 2];
         let mut mm = [[0.0; 2]; 2];
         let mut qq = [[0.0; 2]; 2];
-        let mut rr = 0.0;
-        let mut n = 0usize;
-        sc.gc.fill([0.0; 2]);
-        sc.speed.clear();
-        sc.motion.clear();
-        sc.offset.clear();
-        for i in 0..self.t.len() {
-            let bl = self.block[i];
-            if !sc.inset[i] || !sc.used[bl] {
+        for u in 0..p {
+            g[u] = zy[u][0];
+            for v in 0..p {
+                qq[u][v] = zy[u][1 + v];
+                mm[u][v] = zy[u][1 + p + v];
+            }
+        }
+        let mut rr = aa;
+        for bl in 0..self.nblocks {
+            sc.used[bl] = sc.n[bl] >= 2 * k && self.factor(sc, bl);
+            if !sc.used[bl] {
                 continue;
             }
-            let xi = &self.x[i * k..(i + 1) * k];
-            let beta = &sc.b[bl * k * nrhs..(bl + 1) * k * nrhs];
-            let mut fit = [0.0; 3 * NQ];
+            blocks_used += 1;
+            let off = bl * k * nrhs;
+            let boff = bl * k * 9;
             for j in 0..k {
-                for c in 0..nrhs {
-                    fit[c] += xi[j] * beta[j * nrhs + c];
-                }
+                sc.beta_all[boff + j * nsol..boff + (j + 1) * nsol]
+                    .copy_from_slice(&sc.b[off + j * nrhs..off + j * nrhs + nsol]);
             }
-            let w = 1e-6 * (self.t[i] - self.t_ref);
-            let raw: [V3; NQ] = [
-                sc.a[i],
-                sc.zl[i],
-                scale(sc.zl[i], w),
-                sc.jl[i],
-                scale(sc.jl[i], w),
-            ];
-            let pr: [V3; NQ] =
-                std::array::from_fn(|q| std::array::from_fn(|ax| raw[q][ax] - fit[q * 3 + ax]));
-            let r = pr[0];
-            let (z, j) = ([pr[1], pr[2]], [pr[3], pr[4]]);
+            chol_solve(&sc.fac, k, &mut sc.beta_all[boff..boff + k * nsol], nsol);
+            let bz = &sc.beta_all[boff..boff + k * nsol];
+            let bb = &sc.b[off..off + k * nrhs];
+            // contract G^-1 X^T y with X^T y'
+            let contract = |sol: usize, col: usize| -> f64 {
+                (0..k)
+                    .map(|j| {
+                        (0..3)
+                            .map(|ax| bz[j * nsol + sol * 3 + ax] * bb[j * nrhs + col * 3 + ax])
+                            .sum::<f64>()
+                    })
+                    .sum()
+            };
+            rr -= contract(0, 0);
             for u in 0..p {
-                let zr = dot(z[u], r);
-                g[u] += zr;
-                sc.gc[self.cluster[i]][u] += zr;
+                g[u] -= contract(1 + u, 0);
                 for v in 0..p {
-                    mm[u][v] += dot(z[u], j[v]);
-                    qq[u][v] += dot(z[u], z[v]);
+                    qq[u][v] -= contract(1 + u, 1 + v);
+                    mm[u][v] -= contract(1 + u, 1 + p + v);
                 }
             }
-            rr += dot(r, r);
-            n += 1;
-            sc.speed.push(dot(sc.jl[i], sc.jl[i]).sqrt());
-            sc.motion.push(dot(sc.zl[i], sc.zl[i]).sqrt());
-            sc.offset
-                .push((fit[0] * fit[0] + fit[1] * fit[1] + fit[2] * fit[2]).sqrt());
         }
+        let n: usize = (0..self.nblocks).filter(|&b| sc.used[b]).map(|b| sc.n[b]).sum();
         let dof = (3 * n) as f64 - (k * blocks_used + p) as f64;
         if n < MIN_POINTS || dof < 1.0 {
             return None;
@@ -917,7 +963,43 @@ impl Problem {
                 step[u] -= inv[u][v] * g[v];
             }
         }
-        let sigma2 = rr / dof;
+        if !stats {
+            return Some((step, None));
+        }
+        // Per-point projected residuals and instruments for the
+        // cluster-robust variance and the summaries.
+        sc.gc.fill([0.0; 2]);
+        sc.speed.clear();
+        sc.offset.clear();
+        for i in 0..self.t.len() {
+            let bl = self.block[i];
+            if !sc.inset[i] || !sc.used[bl] {
+                continue;
+            }
+            let xi = &self.x[i * k..(i + 1) * k];
+            let beta = &sc.beta_all[bl * k * 9..bl * k * 9 + k * nsol];
+            let mut fit = [0.0; 9];
+            for (j, xj) in xi.iter().enumerate() {
+                for c in 0..nsol {
+                    fit[c] += xj * beta[j * nsol + c];
+                }
+            }
+            let w = 1e-6 * (self.t[i] - self.t_ref);
+            let r = sub(sc.a[i], [fit[0], fit[1], fit[2]]);
+            let z0 = sub(sc.zl[i], [fit[3], fit[4], fit[5]]);
+            let z1 = if p == 2 {
+                sub(scale(sc.zl[i], w), [fit[6], fit[7], fit[8]])
+            } else {
+                [0.0; 3]
+            };
+            let c = &mut sc.gc[self.cluster[i]];
+            c[0] += dot(z0, r);
+            c[1] += dot(z1, r);
+            sc.speed.push(dot(sc.jl[i], sc.jl[i]).sqrt());
+            sc.offset
+                .push((fit[0] * fit[0] + fit[1] * fit[1] + fit[2] * fit[2]).sqrt());
+        }
+        let sigma2 = rr.max(0.0) / dof;
         let mut meat = [[0.0; 2]; 2];
         let used_clusters = sc.gc.iter().filter(|c| c[0] != 0.0).count();
         for c in &sc.gc {
@@ -933,7 +1015,7 @@ impl Problem {
             f64::INFINITY
         };
         let sand = |q: &[[f64; 2]; 2], f: f64| -> [f64; 2] {
-            // diag of inv * q * inv^T
+            // diagonal of inv * q * inv^T
             std::array::from_fn(|u| {
                 if u >= p {
                     return 0.0;
@@ -955,27 +1037,35 @@ impl Problem {
             sigma2_mm2: sigma2,
             points: n,
             speed_mm_s: median(&mut sc.speed),
-            motion_mm_s: median(&mut sc.motion),
             offset_p90_mm: quantile(&mut sc.offset, 0.9),
         };
-        Some((step, fit))
+        Some((step, Some(fit)))
     }
 
     /// Newton iterations of the estimating equations from `latency_s`.
     fn refine(&self, latency_s: f64, drift: bool, sc: &mut Scratch) -> Option<Fit> {
         let p = if drift { 2 } else { 1 };
         let (mut lat, mut dr) = (latency_s, 0.0);
-        for _ in 0..40 {
-            let (step, _) = self.iv_pass(lat, dr, p, sc)?;
-            let sl = step[0].clamp(-GRID_STEP_S, GRID_STEP_S);
-            let sd = step[1].clamp(-500.0, 500.0);
+        // The usable set changes as samples cross gap edges, which can make
+        // plain Newton cycle by a few tens of microseconds: halve the step
+        // whenever it reverses.
+        let mut damp = 1.0;
+        let mut prev = 0.0;
+        for _ in 0..MAX_NEWTON_STEPS {
+            let (step, _) = self.iv_pass(lat, dr, p, false, sc)?;
+            if step[0] * prev < 0.0 {
+                damp *= 0.5;
+            }
+            prev = step[0];
+            let sl = (damp * step[0]).clamp(-GRID_STEP_S, GRID_STEP_S);
+            let sd = (damp * step[1]).clamp(-500.0, 500.0);
             lat += sl;
             dr += sd;
-            if sl.abs() < 1e-8 && sd.abs() < 1e-3 {
+            if sl.abs() < 1e-6 && sd.abs() < 0.2 {
                 break;
             }
         }
-        self.iv_pass(lat, dr, p, sc).map(|(_, f)| f)
+        self.iv_pass(lat, dr, p, true, sc).and_then(|(_, f)| f)
     }
 }
 
@@ -1010,22 +1100,34 @@ fn median_track_speed(problem: &Problem) -> f64 {
 /// Grid search of the profile cost, then Newton refinement, drift, and the
 /// ambiguity check shared by both estimators.
 fn search(problem: &Problem, options: &LatencyOptions) -> Result<Outcome, TemporalError> {
+    search_with(problem, problem, GRID_STEP_S, options)
+}
+
+/// As [`search`], with the coarse grid run on a cheaper `grid_problem`
+/// (same points, simpler distortion model) at `grid_step_s`.
+fn search_with(
+    problem: &Problem,
+    grid_problem: &Problem,
+    grid_step_s: f64,
+    options: &LatencyOptions,
+) -> Result<Outcome, TemporalError> {
     let mut notes = vec![];
     let speed = median_track_speed(problem);
-    if !(speed >= MIN_SPEED_MM_S) {
+    if speed.is_nan() || speed < MIN_SPEED_MM_S {
         return Err(TemporalError::TooLittleMotion(format!(
             "median tool speed {speed:.1} mm/s (need >= {MIN_SPEED_MM_S} mm/s)"
         )));
     }
-    let max_s = (options.max_abs_latency_ms.abs() * 1e-3).max(GRID_STEP_S);
-    let steps = (max_s / GRID_STEP_S).ceil() as i64;
-    let mut sc = problem.scratch();
-    let grid: Vec<(f64, Option<(f64, usize, f64)>)> = (-steps..=steps)
+    let max_s = (options.max_abs_latency_ms.abs() * 1e-3).max(grid_step_s);
+    let steps = (max_s / grid_step_s).ceil() as i64;
+    let mut gsc = grid_problem.scratch();
+    let grid: Vec<(f64, GridEval)> = (-steps..=steps)
         .map(|j| {
-            let l = j as f64 * GRID_STEP_S;
-            (l, problem.grid_eval(l, 0.0, &mut sc))
+            let l = j as f64 * grid_step_s;
+            (l, grid_problem.grid_eval(l, 0.0, &mut gsc))
         })
         .collect();
+    let mut sc = problem.scratch();
     let plausible =
         |e: &Option<(f64, usize, f64)>| e.is_some_and(|(_, n, gain)| n >= MIN_POINTS && gain < MAX_GAIN);
     let best = grid
@@ -1155,8 +1257,28 @@ pub fn estimate_dedicated(
     options: &LatencyOptions,
 ) -> Result<LatencyReport, TemporalError> {
     let max_s = options.max_abs_latency_ms.abs() * 1e-3;
-    let problem = Problem::new(&[recording], setup, Design::Windowed, max_s)?;
-    let mut o = search(&problem, options)?;
+    // Local windows cope with anything smooth but throw away the lag signal
+    // of slow components; one low-degree polynomial keeps it when it fits
+    // as well (residual variance within 15% of the windows').
+    let windowed = Problem::new(&[recording], setup, Design::Windowed, max_s)?;
+    let ow = search(&windowed, options)?;
+    let poly = Problem::new(&[recording], setup, Design::Polynomial(DEDICATED_DEGREE), max_s)
+        .and_then(|p| search(&p, options));
+    let mut o = match poly {
+        Ok(op) if op.fit.sigma2_mm2 <= ADEQUATE_VARIANCE_RATIO * ow.fit.sigma2_mm2 => {
+            let mut op = op;
+            op.notes.push(format!(
+                "distortion modelled by one degree-{DEDICATED_DEGREE} polynomial (fits as well as 1 s local models)"
+            ));
+            op
+        }
+        _ => {
+            let mut ow = ow;
+            ow.notes
+                .push("distortion modelled per 1 s window (offset + linear term)".into());
+            ow
+        }
+    };
     let off = o.fit.offset_p90_mm;
     let method = if off >= IN_PLACE_OFFSET_MM {
         o.notes.push(format!(
@@ -1176,10 +1298,10 @@ pub fn estimate_dedicated(
 /// distortion. Reports `identifiable = false` with an honest sigma when the
 /// sweep is too slow for the lag to matter or be seen.
 ///
-/// The distortion is a polynomial of degree 3 in the measured position over
+/// The distortion is a polynomial of degree 4 in the measured position over
 /// all sweeps (one field, one transmitter frame); the lag is shared. Sigma
 /// is cluster-robust over 2 s blocks and includes how much the lag moves
-/// when the distortion model changes (degree 3 against degree 4), since
+/// when the distortion model changes (degree 4 against degree 3), since
 /// the field is not a polynomial.
 pub fn estimate_from_sweeps(
     sweeps: &[&Recording],
@@ -1191,10 +1313,15 @@ pub fn estimate_from_sweeps(
     }
     let max_s = options.max_abs_latency_ms.abs() * 1e-3;
     let problem = Problem::new(sweeps, setup, Design::Polynomial(SWEEP_DEGREE), max_s)?;
-    let mut o = search(&problem, options)?;
+    // Slow sweeps make a broad cost valley: a 20 ms grid on a degree-2
+    // model finds it; the Newton steps then use the full model.
+    let coarse = Problem::new(sweeps, setup, Design::Polynomial(2), max_s)?;
+    let mut o = search_with(&problem, &coarse, 4.0 * GRID_STEP_S, options)?;
     // Model dependence: the same refinement with one degree more.
     let mut extra = 0.0;
-    if let Ok(p4) = Problem::new(sweeps, setup, Design::Polynomial(SWEEP_DEGREE + 1), max_s) {
+    o.fit.var_naive[0] *= SWEEP_COVERAGE_FACTOR.powi(2);
+    o.fit.var_sandwich[0] *= SWEEP_COVERAGE_FACTOR.powi(2);
+    if let Ok(p4) = Problem::new(sweeps, setup, Design::Polynomial(SWEEP_DEGREE - 1), max_s) {
         let mut sc = p4.scratch();
         if let Some(f4) = p4.refine(o.fit.latency_s, o.drift_estimated, &mut sc) {
             extra = f4.latency_s - o.fit.latency_s;
@@ -1204,7 +1331,7 @@ pub fn estimate_from_sweeps(
         "lag from the sweep jointly with a degree-{SWEEP_DEGREE} distortion polynomial \
          ({:.2} ms away at degree {})",
         extra * 1e3,
-        SWEEP_DEGREE + 1
+        SWEEP_DEGREE - 1
     ));
     Ok(report(LatencyMethod::FromSweep, o, extra))
 }

@@ -64,8 +64,13 @@ pub struct EmulatorOptions {
     /// Frame number of frame 0.
     pub first_frame: u32,
     /// If set, frame `i` becomes current `frame_times_s[i]` seconds after
-    /// TSTART (real-time replay); otherwise every poll serves the next frame.
+    /// TSTART (or after `origin`) for a real-time replay; before frame 0 is
+    /// due every tool is reported MISSING with frame number
+    /// `first_frame - 1`. Otherwise every poll serves the next frame.
     pub frame_times_s: Option<Vec<f64>>,
+    /// Shared time origin of `frame_times_s`, so several emulators replay
+    /// one session in step.
+    pub origin: Option<Instant>,
     /// COMM to a faster rate than this answers ERROR06.
     pub max_baud: Option<u32>,
     /// RMS error reported with every transform.
@@ -470,10 +475,17 @@ impl DeviceState {
             }
         }
         let n_frames = self.options.frames.len();
-        let idx = match (&self.options.frame_times_s, self.started) {
+        let mut pre_roll = false;
+        let idx = match (&self.options.frame_times_s, self.options.origin.or(self.started)) {
             (Some(times), Some(t0)) => {
-                let el = t0.elapsed().as_secs_f64();
-                times.iter().rposition(|t| *t <= el).unwrap_or(0)
+                let el = Instant::now().saturating_duration_since(t0).as_secs_f64();
+                match times.iter().rposition(|t| *t <= el) {
+                    Some(i) => i,
+                    None => {
+                        pre_roll = true;
+                        0
+                    }
+                }
             }
             _ => self.frame_index,
         };
@@ -482,9 +494,14 @@ impl DeviceState {
             // Past the end the last frame is repeated with its frame number.
             self.frame_index = (self.frame_index + 1).min(n_frames);
         }
-        let frame_number = self.options.first_frame.wrapping_add(idx as u32);
-        let empty = Vec::new();
-        let frame = self.options.frames.get(idx).unwrap_or(&empty);
+        let (frame_number, frame) = if pre_roll {
+            (self.options.first_frame.wrapping_sub(1), None)
+        } else {
+            (
+                self.options.first_frame.wrapping_add(idx as u32),
+                self.options.frames.get(idx),
+            )
+        };
         let report_oov = option & codec::OPTION_OUT_OF_VOLUME != 0;
         let base = port_status::TOOL_IN_PORT | port_status::INITIALIZED | port_status::ENABLED;
         let handles: Vec<HandleRecord> = self
@@ -492,7 +509,10 @@ impl DeviceState {
             .iter()
             .filter(|(_, h)| h.enabled)
             .map(|(n, h)| {
-                let pose = frame.get(h.slot).cloned().unwrap_or(EmulatedPose::Missing);
+                let pose = frame
+                    .and_then(|f| f.get(h.slot))
+                    .cloned()
+                    .unwrap_or(EmulatedPose::Missing);
                 let transform = |p: &Pose| {
                     let (t, q) = pose_to_parts(p);
                     Transform {
