@@ -340,3 +340,181 @@ fn unusable_arguments_fail_clearly() {
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("unknown device kind"), "{}", stderr(&o));
 }
+
+fn run_ok(args: &[&str]) -> Output {
+    let o = emcal().args(args).output().unwrap();
+    assert!(o.status.success(), "emcal {args:?}: {}", stderr(&o));
+    o
+}
+
+/// Mean corrected position error on the truth-grid nodes inside the fitted
+/// region (outside it a one-sweep model only extrapolates) and the CV
+/// accuracy estimate.
+fn fit_and_evaluate(dir: &Path, name: &str, sim: &Path, recording: &Path, latency_ms: f64) -> (f64, f64) {
+    let model = dir.join(format!("{name}.model.json"));
+    let report = dir.join(format!("{name}.report.json"));
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    run_ok(&[
+        "fit",
+        "--setup",
+        &s(&sim.join("setup.json")),
+        "--recording",
+        &s(recording),
+        "--latency-ms",
+        &format!("{latency_ms}"),
+        "--out",
+        &s(&model),
+        "--report",
+        &s(&report),
+    ]);
+    let r = emcal::io::model::read_report(&report).unwrap();
+    let o = run_ok(&[
+        "evaluate",
+        "--model",
+        &s(&model),
+        "--truth",
+        &s(&sim.join("truth")),
+    ]);
+    let e: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    (
+        e["position_mm"]["after"]["mean"].as_f64().unwrap(),
+        r.estimated_accuracy_mm,
+    )
+}
+
+#[test]
+fn simulated_sweep_served_by_the_ndi_emulator_fits_like_the_simulators_own_file() {
+    use emcal::core::sample::{Device, Recording, Tool};
+    use emcal::devices::ndi::emulator::frames_from_recording;
+    use emcal::io::recording::{read_recording, write_recording};
+    // Replay K times faster than real time so the test stays short; host
+    // stamps are mapped back to the simulator's clock by the same factor.
+    const K: f64 = 3.0;
+    const LEAD_S: f64 = 0.8;
+    let dir = tempfile::tempdir().unwrap();
+    let sim = dir.path().join("sim");
+    run_ok(&[
+        "simulate",
+        "--pattern",
+        "C",
+        "--speed",
+        "40",
+        "--seed",
+        "5",
+        "--out",
+        sim.to_str().unwrap(),
+    ]);
+    let sweep = read_recording(&sim.join("V.csv")).unwrap();
+    let tools = [Tool::Stylus, Tool::Generator];
+    let (times, frames) = frames_from_recording(&sweep, Device::Optical, &tools);
+    let t_sim0 = sweep
+        .samples
+        .iter()
+        .find(|s| s.device == Device::Optical)
+        .unwrap()
+        .t_host_s;
+    let schedule: Vec<f64> = times.iter().map(|t| LEAD_S + t / K).collect();
+    let n_frames = frames.len();
+    let origin = Instant::now();
+    let origin_host_s = emcal::devices::ndi::host_time_s();
+    let optical = Emulator::start(EmulatorOptions {
+        frames,
+        frame_times_s: Some(schedule.clone()),
+        origin: Some(origin),
+        first_frame: 1,
+        ..EmulatorOptions::default()
+    })
+    .unwrap();
+    let (stylus, generator) = write_roms(dir.path());
+    let rec_path = dir.path().join("optical.csv");
+    let duration = schedule.last().unwrap() + 0.5;
+    let o = run_ok(&[
+        "record",
+        "--optical",
+        &format!("ndi:{}", optical.path()),
+        "--rom",
+        &stylus,
+        "--rom",
+        &generator,
+        "--duration",
+        &format!("{duration}"),
+        "--out",
+        rec_path.to_str().unwrap(),
+    ]);
+    drop(optical);
+    eprintln!("{}", stderr(&o));
+    let recorded = read_recording(&rec_path).unwrap();
+    // every frame arrived once (after the pre-roll, frame 0), stamped on arrival
+    let mut lag_ms = Vec::new();
+    let mut optical_samples = Vec::new();
+    for s in recorded
+        .samples
+        .iter()
+        .filter(|s| s.frame.is_some_and(|f| f >= 1))
+    {
+        let i = (s.frame.unwrap() - 1) as usize;
+        let t_sim = t_sim0 + (s.t_host_s - origin_host_s - LEAD_S) * K;
+        lag_ms.push((t_sim - (t_sim0 + times[i])) * 1e3);
+        let mut s = s.clone();
+        s.t_host_s = t_sim;
+        optical_samples.push(s);
+    }
+    // Each frame that arrived is there once, for both tools. A host that
+    // stalls longer than a frame period (this machine is shared) misses
+    // frames of a real-time replay (gaps up to NdiConfig::max_frame_step
+    // are normal for a polled tracker and not warned about); few, here.
+    let missing: Vec<u64> = (1..=n_frames as u64)
+        .filter(|f| !optical_samples.iter().any(|s| s.frame == Some(*f)))
+        .collect();
+    for f in 1..=n_frames as u64 {
+        let n = optical_samples.iter().filter(|s| s.frame == Some(f)).count();
+        assert!(n == 0 || n == 2, "frame {f} appears {n} times");
+    }
+    assert!(
+        missing.len() * 100 <= 3 * n_frames,
+        "missed frames {missing:?} of {n_frames}"
+    );
+    eprintln!("frames not seen: {missing:?} of {n_frames}");
+    lag_ms.sort_by(f64::total_cmp);
+    let median = lag_ms[lag_ms.len() / 2];
+    eprintln!(
+        "optical stamps vs schedule (simulator clock): min {:.2} ms, median {median:.2} ms, max {:.2} ms",
+        lag_ms[0],
+        lag_ms[lag_ms.len() - 1]
+    );
+    assert!(
+        lag_ms[0] > -2.0 && median < 10.0 * K,
+        "lag (ms, simulator clock): {lag_ms:?}"
+    );
+    // the same session with the optical side as recorded and the magnetic side from the simulator
+    let mut merged = Recording {
+        samples: sweep
+            .samples
+            .iter()
+            .filter(|s| s.device == Device::Magnetic)
+            .cloned()
+            .chain(optical_samples)
+            .collect(),
+    };
+    merged.samples.sort_by(|a, b| a.t_host_s.total_cmp(&b.t_host_s));
+    let merged_path = dir.path().join("merged.csv");
+    write_recording(&merged_path, &merged).unwrap();
+    // The simulator's EM latency is 28 ms. In the recorded file the optical
+    // stamps also carry the polling lag (times K, from the replay speed-up);
+    // a temporal calibration would measure the sum, here it is known from
+    // the schedule, so both fits get the latency that holds for their file.
+    let (sim_after, sim_acc) = fit_and_evaluate(dir.path(), "sim", &sim, &sim.join("V.csv"), 28.0);
+    let (rec_after, rec_acc) = fit_and_evaluate(dir.path(), "rec", &sim, &merged_path, 28.0 - median);
+    eprintln!(
+        "grid mean error after correction (inside the region): simulator file {sim_after:.3} mm, recorded {rec_after:.3} mm; \
+         CV accuracy estimate {sim_acc:.3} vs {rec_acc:.3} mm"
+    );
+    assert!(
+        (rec_after - sim_after).abs() <= 0.05 * sim_after + 0.05,
+        "{rec_after} vs {sim_after}"
+    );
+    assert!(
+        (rec_acc - sim_acc).abs() <= 0.05 * sim_acc + 0.05,
+        "{rec_acc} vs {sim_acc}"
+    );
+}

@@ -4,10 +4,13 @@
 //!
 //! Syntax: `KIND:ADDRESS[?key=value&...]`. NDI keys: `baud` (rate after
 //! `COMM`, default 115200) and `reply` (`bx`, the default, or `tx`).
-//! OpenIGTLink keys: `map` (`StylusToTracker=stylus,...`) and `clock`
+//! Flock of Birds keys: `baud` (the unit's DIP-switch rate, default
+//! 115200), `mode` (`stream`, the default, or `point`) and `reset` (`rts`,
+//! the default, or `none`). OpenIGTLink keys: `map` (`StylusToTracker=stylus,...`) and `clock`
 //! (`host`, the default, or `device`).
 
 use crate::core::sample::{Device, Tool};
+use crate::devices::fob::{FobMode, FobOptions, FobTracker};
 use crate::devices::igtl::{IgtlClock, IgtlOptions, IgtlTracker};
 use crate::devices::ndi::codec::Baud;
 use crate::devices::ndi::{NdiConfig, NdiTracker, ReplyMode};
@@ -23,7 +26,12 @@ pub enum DeviceSpec {
         mode: ReplyMode,
     },
     /// Ascension Flock of Birds / miniBIRD on a serial port.
-    Fob { path: String },
+    Fob {
+        path: String,
+        baud: u32,
+        point_mode: bool,
+        rts_reset: bool,
+    },
     /// OpenIGTLink server (e.g. PLUS) at host:port; `map` is an optional
     /// `Name=tool,...` transform map, `device_clock` stamps samples with the
     /// sender's time stamps.
@@ -94,11 +102,43 @@ pub fn parse_spec(spec: &str) -> Result<DeviceSpec, SpecError> {
             })
         }
         "fob" => {
-            if let Some((k, _)) = params.first() {
-                return Err(fail(&format!("unknown Flock of Birds option {k:?}")));
+            let defaults = FobOptions::default();
+            let (mut baud, mut point_mode, mut rts_reset) = (
+                defaults.baud_rate,
+                defaults.mode == FobMode::Point,
+                defaults.rts_reset,
+            );
+            for (k, v) in params {
+                match k {
+                    "baud" => {
+                        baud = v
+                            .parse::<u32>()
+                            .ok()
+                            .filter(|b| *b > 0)
+                            .ok_or_else(|| fail(&format!("baud {v:?} is not a baud rate")))?;
+                    }
+                    "mode" => {
+                        point_mode = match v {
+                            "stream" => false,
+                            "point" => true,
+                            _ => return Err(fail(&format!("mode {v:?} must be stream or point"))),
+                        }
+                    }
+                    "reset" => {
+                        rts_reset = match v {
+                            "rts" => true,
+                            "none" => false,
+                            _ => return Err(fail(&format!("reset {v:?} must be rts or none"))),
+                        }
+                    }
+                    _ => return Err(fail(&format!("unknown Flock of Birds option {k:?}"))),
+                }
             }
             Ok(DeviceSpec::Fob {
                 path: address.to_string(),
+                baud,
+                point_mode,
+                rts_reset,
             })
         }
         "igtl" => {
@@ -172,9 +212,29 @@ pub fn open_tracker(
             }
             Ok(Box::new(NdiTracker::open(config)?))
         }
-        DeviceSpec::Fob { path } => Err(DeviceError::Device(format!(
-            "Flock of Birds driver is not available in this build yet (asked for {path})"
-        ))),
+        DeviceSpec::Fob {
+            path,
+            baud,
+            point_mode,
+            rts_reset,
+        } => {
+            if device != Device::Magnetic {
+                return Err(DeviceError::Protocol(
+                    "a Flock of Birds is a magnetic tracker; give it as --magnetic".into(),
+                ));
+            }
+            let options = FobOptions {
+                baud_rate: *baud,
+                mode: if *point_mode {
+                    FobMode::Point
+                } else {
+                    FobMode::Stream
+                },
+                rts_reset: *rts_reset,
+                ..FobOptions::default()
+            };
+            Ok(Box::new(FobTracker::open(path, &options)?))
+        }
         DeviceSpec::Igtl {
             host,
             port,
@@ -229,9 +289,22 @@ mod tests {
         assert_eq!(
             parse_spec("fob:/dev/ttyUSB0").unwrap(),
             DeviceSpec::Fob {
-                path: "/dev/ttyUSB0".into()
+                path: "/dev/ttyUSB0".into(),
+                baud: 115_200,
+                point_mode: false,
+                rts_reset: true
             }
         );
+        assert_eq!(
+            parse_spec("fob:/dev/ttyS1?baud=38400&mode=point&reset=none").unwrap(),
+            DeviceSpec::Fob {
+                path: "/dev/ttyS1".into(),
+                baud: 38_400,
+                point_mode: true,
+                rts_reset: false
+            }
+        );
+        assert!(parse_spec("fob:/dev/ttyS1?mode=fast").is_err());
         assert_eq!(
             parse_spec("igtl:localhost:18944").unwrap(),
             DeviceSpec::Igtl {
