@@ -518,3 +518,75 @@ fn simulated_sweep_served_by_the_ndi_emulator_fits_like_the_simulators_own_file(
         "{rec_acc} vs {sim_acc}"
     );
 }
+
+#[test]
+fn record_from_the_flock_of_birds_and_ndi_emulators_keeps_every_record() {
+    use emcal::devices::fob::emulator::{EmulatorConfig, FobEmulator};
+    let dir = tempfile::tempdir().unwrap();
+    let (stylus, generator) = write_roms(dir.path());
+    let optical = Emulator::start(EmulatorOptions {
+        frames: frames(40, 2),
+        ..EmulatorOptions::default()
+    })
+    .unwrap();
+    let bird = FobEmulator::start(EmulatorConfig::default()).unwrap();
+    // within the bird's 36-inch (914 mm) range
+    let want: Vec<Pose> = (0..120)
+        .map(|i| {
+            let a = 0.01 * i as f64;
+            pose_from_parts(
+                [50.0 + i as f64, -20.0, 300.0],
+                [(a / 2.0).cos(), (a / 2.0).sin(), 0.0, 0.0],
+            )
+            .unwrap()
+        })
+        .collect();
+    bird.push_poses(want.clone());
+    let out = dir.path().join("rec.csv");
+    let o = emcal()
+        .args(["record", "--magnetic"])
+        .arg(format!("fob:{}?reset=none", bird.path()))
+        .arg("--optical")
+        .arg(format!("ndi:{}", optical.path()))
+        .args(["--rom", &stylus, "--rom", &generator, "--duration", "3", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let served = bird.served();
+    drop(bird);
+    let ol = optical.stop();
+    let rows = read_rows(&out);
+    assert_rows_match(
+        &rows,
+        "optical",
+        &delivered(&ol, &[(0x0A, "stylus"), (0x0B, "generator")]),
+    );
+    let magnetic: Vec<&Row> = rows.iter().filter(|r| r.device == "magnetic").collect();
+    // Every row is a record the bird put on the wire, in order, at its 14-bit
+    // resolution; every pose of the pushed sweep is among them. (A record the
+    // bird answers to the driver's recovery poll right as the duration ends
+    // may be on the wire but not yet read.)
+    let close = |r: &Row, p: &Pose| {
+        let (ta, qa) = pose_to_parts(&r.pose);
+        let (tb, qb) = pose_to_parts(p);
+        (0..3).all(|i| (ta[i] - tb[i]).abs() < 0.06) && (0..4).all(|i| (qa[i] - qb[i]).abs() < 5e-4)
+    };
+    assert!(magnetic.iter().all(|r| r.tool == "receiver"));
+    let mut it = served.iter();
+    for (k, r) in magnetic.iter().enumerate() {
+        assert!(it.any(|p| close(r, p)), "row {k} is no served record (in order)");
+    }
+    let mut rows_it = magnetic.iter();
+    for (i, p) in want.iter().enumerate() {
+        assert!(rows_it.any(|r| close(r, p)), "pushed pose {i} is not in the file");
+    }
+    assert!(
+        magnetic.len() + 1 >= served.len(),
+        "{} rows, {} served: {}",
+        magnetic.len(),
+        served.len(),
+        stderr(&o)
+    );
+    assert!(magnetic.windows(2).all(|w| w[0].t <= w[1].t));
+}
