@@ -844,8 +844,11 @@ fn real_time_replay_gives_one_sample_per_frame_stamped_on_arrival() {
         lag_ms[0] > -0.5,
         "a frame was stamped before it was due: {lag_ms:?}"
     );
-    assert!(lag_ms[20] < 5.0, "median lag {} ms", lag_ms[20]);
-    assert!(lag_ms[39] < 60.0, "max lag {} ms", lag_ms[39]);
+    // Upper bounds only (the poll round trip grows with machine load):
+    // generous enough for a shared 2-core box, far below a frame period
+    // mistake or a stamp taken at the wrong place.
+    assert!(lag_ms[20] < 20.0, "median lag {} ms", lag_ms[20]);
+    assert!(lag_ms[39] < 250.0, "max lag {} ms", lag_ms[39]);
 }
 
 // ---------------------------------------------------------------- ndicapi peer

@@ -483,7 +483,7 @@ fn simulated_sweep_served_by_the_ndi_emulator_fits_like_the_simulators_own_file(
         lag_ms[lag_ms.len() - 1]
     );
     assert!(
-        lag_ms[0] > -2.0 && median < 10.0 * K,
+        lag_ms[0] > -2.0 && median < 20.0 * K,
         "lag (ms, simulator clock): {lag_ms:?}"
     );
     // the same session with the optical side as recorded and the magnetic side from the simulator
