@@ -1028,3 +1028,111 @@ fn emcal_serve_streams_corrected_poses_that_pyigtl_decodes() {
 fn common_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_emcal"))
 }
+
+#[test]
+fn client_marks_omitted_tdata_tools_and_bad_status_invalid_and_survives_garbage() {
+    use std::net::TcpListener;
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = listener.local_addr().unwrap().port();
+    let ts = |s: f64| Timestamp::from_secs_f64(s);
+    let elem = |name: &str, x: f32| TrackingElement {
+        name: name.into(),
+        kind: 2,
+        transform: Transform {
+            elements: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, x, 0.0, 0.0],
+        },
+    };
+    let server = std::thread::spawn(move || {
+        // first connection: TDATA with both tools, then only the stylus,
+        // then a STATUS "not found" naming the generator, then garbage
+        let (mut s, _) = listener.accept().unwrap();
+        let mut out = Vec::new();
+        out.extend(
+            Message::v1(
+                "TDATA_2Elem",
+                ts(10.0),
+                Body::TrackingData(vec![
+                    elem("StylusToTracker", 1.0),
+                    elem("GeneratorToTracker", 2.0),
+                ]),
+            )
+            .encode()
+            .unwrap(),
+        );
+        out.extend(
+            Message::v1(
+                "TDATA_1Elem",
+                ts(10.1),
+                Body::TrackingData(vec![elem("StylusToTracker", 3.0)]),
+            )
+            .encode()
+            .unwrap(),
+        );
+        out.extend(
+            Message::v1(
+                "GeneratorToTracker",
+                ts(10.2),
+                Body::Status(Status {
+                    code: 4,
+                    subcode: 0,
+                    error_name: "NOT_FOUND".into(),
+                    message: "marker not visible".into(),
+                }),
+            )
+            .encode()
+            .unwrap(),
+        );
+        out.extend(b"\x00\x09this is not OpenIGTLink at all, just bytes to desynchronise the stream");
+        s.write_all(&out).unwrap();
+        // the client must drop this connection and come back
+        let (mut s2, _) = listener.accept().unwrap();
+        s2.write_all(
+            &Message::v1(
+                "TDATA_1Elem",
+                ts(11.0),
+                Body::TrackingData(vec![elem("GeneratorToTracker", 4.0)]),
+            )
+            .encode()
+            .unwrap(),
+        )
+        .unwrap();
+        let mut sink = Vec::new();
+        let _ = s2.read_to_end(&mut sink);
+        let _ = s.read_to_end(&mut sink);
+    });
+    // PLUS names TDATA frames after their element count (TDATA_<n>Elem), so
+    // "omitted" must follow the tools, not the frame's device name
+    let options = IgtlOptions {
+        clock: IgtlClock::Device,
+        announce_v3: false,
+        ..IgtlOptions::default()
+    };
+    let mut t = IgtlTracker::connect(&format!("127.0.0.1:{port}"), &options).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(15);
+    let mut got = Vec::new();
+    let mut warnings = Vec::new();
+    while got.len() < 6 && Instant::now() < deadline {
+        got.extend(t.read().unwrap());
+        warnings.extend(t.take_warnings());
+    }
+    t.shutdown();
+    server.join().unwrap();
+    let summary: Vec<(Tool, bool, f64, f64)> = got
+        .iter()
+        .map(|s| (s.tool, s.valid, s.t_host_s, s.tool_in_device.translation.x))
+        .collect();
+    assert_eq!(
+        summary,
+        vec![
+            (Tool::Stylus, true, 10.0, 1.0),
+            (Tool::Generator, true, 10.0, 2.0),
+            (Tool::Stylus, true, 10.1, 3.0),
+            (Tool::Generator, false, 10.1, 0.0), // omitted from the frame: not visible
+            (Tool::Generator, false, 10.2, 0.0), // STATUS says not found
+            (Tool::Generator, true, 11.0, 4.0),  // after the reconnect
+        ],
+        "warnings: {warnings:?}"
+    );
+    let w = warnings.join("\n");
+    assert!(w.contains("not OpenIGTLink"), "{w}");
+}

@@ -151,8 +151,9 @@ pub struct IgtlTracker {
     last_seen: BTreeMap<Tool, (Instant, bool)>,
     rate_window: (Instant, u32),
     rate_hz: f64,
-    // TDATA tools seen in the previous frame, per TDATA device name
-    tdata_tools: BTreeMap<String, BTreeSet<Tool>>,
+    // tools expected in TDATA frames (seen in one since connecting); PLUS
+    // names frames TDATA_<n>Elem, so this is not keyed by device name
+    tdata_tools: BTreeSet<Tool>,
     unmapped: BTreeSet<String>,
     buf: Vec<u8>,
 }
@@ -185,7 +186,7 @@ impl IgtlTracker {
             last_seen: BTreeMap::new(),
             rate_window: (now, 0),
             rate_hz: 0.0,
-            tdata_tools: BTreeMap::new(),
+            tdata_tools: BTreeSet::new(),
             unmapped: BTreeSet::new(),
             buf: vec![0u8; 64 * 1024],
         };
@@ -372,19 +373,13 @@ impl IgtlTracker {
                     let s = self.sample(tool, valid, pose, &msg, arrival_s);
                     out.push(s);
                 }
-                let before = self
-                    .tdata_tools
-                    .insert(msg.device_name.clone(), seen.clone())
-                    .unwrap_or_default();
-                for &tool in before.difference(&seen) {
-                    // was in the previous frame, now omitted: not visible
+                let missing: Vec<Tool> = self.tdata_tools.difference(&seen).copied().collect();
+                for tool in missing {
+                    // seen in an earlier frame, omitted now: not visible
                     let s = self.sample(tool, false, Pose::identity(), &msg, arrival_s);
                     out.push(s);
-                    // keep expecting it
-                    if let Some(set) = self.tdata_tools.get_mut(&msg.device_name) {
-                        set.insert(tool);
-                    }
                 }
+                self.tdata_tools.extend(seen);
             }
             Body::Status(st) if st.code != STATUS_OK => {
                 if let Some(&tool) = self.map.get(&msg.device_name) {
