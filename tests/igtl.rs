@@ -923,7 +923,6 @@ fn write_constant_model(path: &std::path::Path) -> emcal::core::model::Distortio
 }
 
 #[test]
-#[ignore = "needs core::model::DistortionModel::correct (engine helper's todo!)"]
 fn emcal_serve_streams_corrected_poses_that_pyigtl_decodes() {
     use emcal::core::sample::{Device, Recording, Sample};
     if !pyigtl_available() {
@@ -1064,7 +1063,7 @@ fn client_marks_omitted_tdata_tools_and_bad_status_invalid_and_survives_garbage(
         out.extend(
             Message::v1(
                 "TDATA_1Elem",
-                ts(10.1),
+                ts(10.25),
                 Body::TrackingData(vec![elem("StylusToTracker", 3.0)]),
             )
             .encode()
@@ -1073,7 +1072,7 @@ fn client_marks_omitted_tdata_tools_and_bad_status_invalid_and_survives_garbage(
         out.extend(
             Message::v1(
                 "GeneratorToTracker",
-                ts(10.2),
+                ts(10.5),
                 Body::Status(Status {
                     code: 4,
                     subcode: 0,
@@ -1128,10 +1127,10 @@ fn client_marks_omitted_tdata_tools_and_bad_status_invalid_and_survives_garbage(
         vec![
             (Tool::Stylus, true, 10.0, 1.0),
             (Tool::Generator, true, 10.0, 2.0),
-            (Tool::Stylus, true, 10.1, 3.0),
-            (Tool::Generator, false, 10.1, 0.0), // omitted from the frame: not visible
-            (Tool::Generator, false, 10.2, 0.0), // STATUS says not found
-            (Tool::Generator, true, 11.0, 4.0),  // after the reconnect
+            (Tool::Stylus, true, 10.25, 3.0),
+            (Tool::Generator, false, 10.25, 0.0), // omitted from the frame: not visible
+            (Tool::Generator, false, 10.5, 0.0),  // STATUS says not found
+            (Tool::Generator, true, 11.0, 4.0),   // after the reconnect
         ],
         "warnings: {warnings:?}"
     );
