@@ -275,7 +275,7 @@ fn write_small_model(path: &Path) {
             coefficients: vec![[0.0; 3]],
             ..field
         },
-        region: SampledRegion { volume },
+        region: SampledRegion::whole(volume),
     };
     let report = FitReport {
         latency: LatencyReport {

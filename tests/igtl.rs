@@ -880,7 +880,7 @@ fn write_constant_model(path: &std::path::Path) -> emcal::core::model::Distortio
             coefficients: vec![[0.01, 0.0, -0.02]],
             ..field
         },
-        region: SampledRegion { volume },
+        region: SampledRegion::whole(volume),
     };
     let report = FitReport {
         latency: LatencyReport {

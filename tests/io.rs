@@ -502,7 +502,7 @@ fn sample_model() -> (DistortionModel, FitReport) {
     let model = DistortionModel {
         position: field(3, 1.5),
         orientation: field(1, 0.01),
-        region: SampledRegion { volume: volume() },
+        region: SampledRegion::whole(volume()),
     };
     let report = FitReport {
         latency: LatencyReport {

@@ -2,16 +2,12 @@
 
 mod cli;
 mod common;
+mod core_fit;
 mod fob;
-mod io;
-mod temporal;
 mod igtl;
 mod io;
 mod ndi;
-mod sim;
-mod core_fit;
-mod record;
-mod temporal;
 mod plus;
-mod igtl;
-mod io;
+mod record;
+mod sim;
+mod temporal;

@@ -196,5 +196,6 @@ pub fn sim_options(seed: u64) -> SimOptions {
         em_rate_hz: 40.0,
         optical_rate_hz: 20.0,
         volume: crate::app::wizard::default_volume(),
+        ..SimOptions::default()
     }
 }

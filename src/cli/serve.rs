@@ -294,6 +294,7 @@ impl SimReceiver {
                 centre_mm: [0.0, 0.0, 250.0],
                 size_mm: crate::core::coverage::TargetVolume::DEFAULT_SIZE_MM,
             },
+            ..SimOptions::default()
         };
         let rig = Rig::new(&options);
         let t0_s = crate::devices::igtl::client::host_now_s();

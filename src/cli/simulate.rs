@@ -86,6 +86,7 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
             centre_mm: [0.0, 0.0, 200.0],
             size_mm: crate::core::coverage::TargetVolume::DEFAULT_SIZE_MM,
         },
+        ..SimOptions::default()
     };
     let pb = progress::bar(6, "simulating");
     let rig = Rig::new(&options);

@@ -365,7 +365,7 @@ pub fn fit_pairs(
     if sweeps_for_cv.len() != per_sweep.len() {
         warnings.push("one sweep had too few points; both were pooled and cross-validated by blocks".into());
     }
-    warnings.extend(cv.notes.iter().cloned());
+    warnings.extend(selection.notes.iter().cloned());
 
     let report = FitReport {
         latency: latency_report,

@@ -285,6 +285,34 @@ impl SampledRegion {
         r
     }
 
+    /// The whole target volume counted as sampled (every voxel inside):
+    /// for models built by hand or from other tools, where no point set is
+    /// known. `inside` is then "within the volume's box".
+    pub fn whole(volume: TargetVolume) -> Self {
+        let voxel = RegionOptions::default().voxel_mm;
+        let dims = volume
+            .size_mm
+            .map(|s| ((s / voxel).ceil().max(1.0) as usize).min(100));
+        let voxel_mm: [f64; 3] = std::array::from_fn(|a| volume.size_mm[a].max(1e-9) / dims[a] as f64);
+        // cubic voxels: the largest per-axis size covers every axis
+        let edge = voxel_mm.iter().cloned().fold(0.0, f64::max);
+        let dims = volume.size_mm.map(|s| ((s / edge).ceil().max(1.0)) as usize);
+        let lo: [f64; 3] = std::array::from_fn(|a| volume.centre_mm[a] - 0.5 * volume.size_mm[a]);
+        let hi: [f64; 3] = std::array::from_fn(|a| volume.centre_mm[a] + 0.5 * volume.size_mm[a]);
+        let mut r = SampledRegion {
+            volume,
+            voxel_mm: edge,
+            origin_mm: lo,
+            dims,
+            occupancy: vec![1; dims[0] * dims[1] * dims[2]],
+            bounds_min_mm: lo,
+            bounds_max_mm: hi,
+            nearest: vec![],
+        };
+        r.nearest = r.nearest_table();
+        r
+    }
+
     /// Voxel edge (mm).
     pub fn voxel_mm(&self) -> f64 {
         self.voxel_mm
@@ -622,6 +650,16 @@ mod tests {
         let mut data = RegionData::from(r);
         data.dims = [usize::MAX, 2, 2];
         assert!(SampledRegion::try_from(data).is_err());
+    }
+
+    #[test]
+    fn the_whole_volume_region_is_its_box() {
+        let r = SampledRegion::whole(VOL);
+        assert!(r.inside([99.0, -99.0, 9.0]) && r.inside([0.0; 3]));
+        assert!(!r.inside([101.0, 0.0, 0.0]) && !r.inside([0.0, 0.0, -10.5]));
+        let (inside, at) = r.limit([300.0, 0.0, 0.0]);
+        assert!(!inside && at[0] < 100.0 && at[0] > 99.0);
+        assert!(r.validate().is_ok());
     }
 
     #[test]

@@ -50,13 +50,6 @@ pub struct CvReport {
     pub estimated_accuracy_mm: f64,
     /// Same for orientation (deg).
     pub estimated_accuracy_deg: f64,
-    /// Candidate degrees not tried because a training fold had fewer than
-    /// `min_points_per_term` points per basis term.
-    #[serde(default)]
-    pub skipped_degrees: Vec<u32>,
-    /// Plain-language remarks (skipped degrees, under-determined fits).
-    #[serde(default)]
-    pub notes: Vec<String>,
 }
 
 /// Options of [`select`].
@@ -92,6 +85,11 @@ impl Default for SelectionOptions {
 pub struct Selection {
     pub report: CvReport,
     pub folds: Vec<LeastSquares>,
+    /// Candidate degrees not tried because a training fold had fewer than
+    /// `min_points_per_term` points per basis term (or could not be solved).
+    pub skipped_degrees: Vec<u32>,
+    /// Plain-language remarks (skipped degrees, under-determined fits).
+    pub notes: Vec<String>,
 }
 
 impl Selection {
@@ -353,9 +351,9 @@ pub fn select(
             chosen_orientation_degree: ori.degree,
             estimated_accuracy_mm: pos.position_mm,
             estimated_accuracy_deg: ori.orientation_deg,
-            skipped_degrees: skipped,
-            notes,
         },
         folds: systems,
+        skipped_degrees: skipped,
+        notes,
     })
 }
