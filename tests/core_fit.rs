@@ -910,3 +910,77 @@ fn pair_error_helpers_agree_with_the_synthetic_truth() {
     };
     assert!((Vector3::from(q) - w.vector()).norm() < 1e-12);
 }
+
+// ------------------------------------------------------------ with the simulator
+
+mod with_sim {
+    use emcal::core::calibration::{CalibrationOptions, LatencySource, calibrate};
+    use emcal::devices::sim::{Pattern, Rig, SimOptions};
+
+    /// Mean position error (mm) of the corrected truth grid: (before, after, inside fraction).
+    fn grid_errors(rig: &Rig, model: &emcal::core::model::DistortionModel) -> (f64, f64, f64, f64, f64) {
+        let g = rig.truth_grid(20.0);
+        let (mut b, mut a, mut n_in, mut a_in, mut a_out) = (0.0, 0.0, 0usize, 0.0, 0.0);
+        for (m, t) in g.measured.iter().zip(&g.truth) {
+            let c = model.correct(m);
+            b += (m.translation.vector - t.translation.vector).norm();
+            let e = (c.receiver_in_transmitter.translation.vector - t.translation.vector).norm();
+            a += e;
+            if c.inside {
+                n_in += 1;
+                a_in += e;
+            } else {
+                a_out += e;
+            }
+        }
+        let n = g.measured.len() as f64;
+        let n_out = (g.measured.len() - n_in).max(1) as f64;
+        (
+            b / n,
+            a / n,
+            n_in as f64 / n,
+            a_in / n_in.max(1) as f64,
+            a_out / n_out,
+        )
+    }
+
+    #[test]
+    #[ignore = "diagnostic: prints grid errors per pattern and degree"]
+    fn sim_patterns_diagnostic() {
+        let rig = Rig::new(&SimOptions::default());
+        let setup = rig.nominal_setup();
+        for pattern in [Pattern::B, Pattern::C, Pattern::D, Pattern::E] {
+            let v = rig.sweep(pattern, 40.0, 10, 0.0);
+            let w = rig.sweep(pattern, 40.0, 11, 200.0);
+            let cal = calibrate(
+                &[&v, &w],
+                &setup,
+                LatencySource::FixedMs(28.0),
+                &CalibrationOptions::default(),
+            )
+            .unwrap();
+            let (before, after, inside, a_in, a_out) = grid_errors(&rig, &cal.model);
+            let r = &cal.report;
+            eprintln!(
+                "{pattern:?} 2-fold: grid {before:.2} -> {after:.3} mm (inside {inside:.2}: {a_in:.3}, outside \
+                 {a_out:.3}); est {:.3}; degrees {} {}; pts {:?}",
+                r.cv.estimated_accuracy_mm,
+                r.cv.chosen_position_degree,
+                r.cv.chosen_orientation_degree,
+                r.points.per_sweep,
+            );
+            let opts = CalibrationOptions {
+                pool_two_sweeps: true,
+                ..Default::default()
+            };
+            let cal = calibrate(&[&v, &w], &setup, LatencySource::FixedMs(28.0), &opts).unwrap();
+            let (before, after, inside, a_in, a_out) = grid_errors(&rig, &cal.model);
+            let r = &cal.report;
+            eprintln!(
+                "{pattern:?} pooled: grid {before:.2} -> {after:.3} mm (inside {inside:.2}: {a_in:.3}, outside \
+                 {a_out:.3}); est {:.3}; degrees {} {}",
+                r.cv.estimated_accuracy_mm, r.cv.chosen_position_degree, r.cv.chosen_orientation_degree,
+            );
+        }
+    }
+}

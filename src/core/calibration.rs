@@ -38,6 +38,12 @@ pub struct CalibrationOptions {
     pub hybrid: HybridOptions,
     /// How the extrapolation guard is built.
     pub region: RegionOptions,
+    /// With two sweeps, select the degrees by spatial K-fold on their union
+    /// instead of the paper's 2-fold scheme. The 2-fold scheme judges models
+    /// fitted on one sweep alone, which is very pessimistic for the higher
+    /// degrees when each sweep is sparse (a few rows); the pooled estimate
+    /// judges models close to the final one. Default false (the paper's).
+    pub pool_two_sweeps: bool,
 }
 
 impl Default for CalibrationOptions {
@@ -49,6 +55,7 @@ impl Default for CalibrationOptions {
             latency: LatencyOptions::default(),
             hybrid: HybridOptions::default(),
             region: RegionOptions::default(),
+            pool_two_sweeps: false,
         }
     }
 }
@@ -265,9 +272,10 @@ pub fn fit_pairs(
     let all: Vec<Pair> = per_sweep.iter().flatten().copied().collect();
     let points: Vec<[f64; 3]> = all.iter().map(measured_position).collect();
     check_coverage(&points)?;
-    // two sweeps, one of them too small to fit on: pool them (K-fold)
-    let sweeps_for_cv: Vec<&[Pair]> = if per_sweep.len() == 2 && per_sweep.iter().any(|s| s.len() < MIN_PAIRS)
-    {
+    // two sweeps, one of them too small to fit on (or pooling asked for):
+    // pool them (spatial K-fold)
+    let too_small = per_sweep.iter().any(|s| s.len() < MIN_PAIRS);
+    let sweeps_for_cv: Vec<&[Pair]> = if per_sweep.len() == 2 && (too_small || options.pool_two_sweeps) {
         vec![&all[..]]
     } else {
         per_sweep.iter().map(Vec::as_slice).collect()
@@ -362,7 +370,7 @@ pub fn fit_pairs(
             all.len()
         ));
     }
-    if sweeps_for_cv.len() != per_sweep.len() {
+    if sweeps_for_cv.len() != per_sweep.len() && too_small {
         warnings.push("one sweep had too few points; both were pooled and cross-validated by blocks".into());
     }
     warnings.extend(selection.notes.iter().cloned());
