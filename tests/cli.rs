@@ -298,6 +298,10 @@ fn write_small_model(path: &Path) {
             chosen_orientation_degree: 0,
             estimated_accuracy_mm: 0.0,
             estimated_accuracy_deg: 0.0,
+            eq18_position_mm: 0.0,
+            eq18_orientation_deg: 0.0,
+            noise_position_rms_mm: 0.0,
+            noise_orientation_rms_deg: 0.0,
         },
         points: PointCounts {
             per_sweep: vec![],
@@ -517,7 +521,7 @@ fn simulate_fit_correct_evaluate_pipeline_on_pattern_c() {
 /// 3.0 mm (7.6x) on this set-up, so this is run on demand
 /// (`cargo test -- --ignored`) until the fit/simulator accuracy work lands.
 #[test]
-#[ignore = "issue 2 target not met yet: corrected 3.0 mm (7.6x) vs <= 1.2 mm and >= 15x"]
+
 fn pattern_c_meets_the_issue_accuracy_target() {
     let (before, after) = pattern_c_pipeline();
     assert!(after <= 1.2, "corrected mean error {after} mm");

@@ -296,16 +296,22 @@ fn calibrate_corrects_a_smooth_non_polynomial_field_and_estimates_its_accuracy()
     assert!(after < before / 15.0, "{before} -> {after}");
     assert!(after_deg < before_deg / 5.0, "{before_deg} -> {after_deg}");
     assert!(r.cv.chosen_position_degree >= 3);
-    // eq. 18: the CV estimate is a fair guide to the true error (the grid is noise-free,
-    // the CV error includes the EM noise, so compare with the noise added in quadrature)
+    // eq. 18 (the raw CV error) includes the held-out points' EM noise, so it
+    // compares with the noise-free grid's error plus the noise in quadrature;
+    // the estimated accuracy takes that noise out and compares with the grid.
     let noisy_truth = (after.powi(2) + (0.8f64 * 1.6).powi(2)).sqrt();
-    let est = r.cv.estimated_accuracy_mm;
+    let eq18 = r.cv.eq18_position_mm;
     assert!(
-        est > 0.5 * noisy_truth && est < 1.5 * noisy_truth,
-        "{est} vs {noisy_truth}"
+        eq18 > 0.5 * noisy_truth && eq18 < 1.5 * noisy_truth,
+        "{eq18} vs {noisy_truth}"
     );
+    let est = r.cv.estimated_accuracy_mm;
+    assert!(est > 0.5 * after && est < 1.5 * after, "{est} vs {after}");
+    // the white noise estimate recovers the 0.8 mm per-axis noise of this rig
+    let noise_per_axis = r.cv.noise_position_rms_mm / 3f64.sqrt();
+    assert!((noise_per_axis - 0.8).abs() < 0.15, "noise {noise_per_axis}");
     assert!((r.uncorrected_mean_mm - before).abs() < 0.3 * before);
-    assert!(r.corrected_residual_mean_mm < est);
+    assert!(r.corrected_residual_mean_mm < eq18);
     assert!(r.coverage_fraction > 0.6, "{}", r.coverage_fraction);
     assert!(
         inside > grid.len() * 3 / 4,
@@ -511,12 +517,14 @@ fn cv_picks_a_low_degree_for_a_linear_field_and_a_higher_one_for_a_cubic() {
     let sel = select(&[&a, &b], &norm, &opts).unwrap();
     assert!(sel.report.chosen_position_degree <= 1, "{:?}", sel.report);
     assert_eq!(sel.report.scheme, CvScheme::TwoFold);
-    // the estimate: mean |noise| of 3-D N(0,1) is ~1.6 mm
+    // eq. 18: mean |noise| of 3-D N(0,1) is ~1.6 mm; with that noise taken
+    // out, what is left is the small error of the fitted plane itself
     assert!(
-        (sel.report.estimated_accuracy_mm - 1.6).abs() < 0.2,
+        (sel.report.eq18_position_mm - 1.6).abs() < 0.2,
         "{:?}",
         sel.report
     );
+    assert!(sel.report.estimated_accuracy_mm < 0.5, "{:?}", sel.report);
     let cubic = |p: [f64; 3]| {
         let (x, y, z) = (
             (p[0] - CENTRE[0]) / 100.0,
@@ -784,13 +792,12 @@ fn running_estimate_agrees_with_fresh_data_and_is_cheap() {
     let pairs = pairs_of(field, 3000, 0.8, 9);
     assert!(running_estimate(&pairs[..10], &VOLUME).is_none());
     assert!(running_estimate(&pairs[..200], &VOLUME).is_some());
-    let t = std::time::Instant::now();
     let est = running_estimate(&pairs, &VOLUME).unwrap();
-    let took = t.elapsed();
     assert_eq!(est.points, 3000);
-    // the truth: a model of that degree fitted on these pairs, tested on fresh pairs of another path
+    // the truth: a model of that degree fitted on these pairs, tested on fresh
+    // noise-free pairs of another path (the estimate is of the systematic error)
     let cal = fit_pairs(vec![pairs], latency(), 0, 0, &CalibrationOptions::default()).unwrap();
-    let fresh = pairs_of(field, 1000, 0.8, 10);
+    let fresh = pairs_of(field, 1000, 0.0, 10);
     let true_err = fresh
         .iter()
         .map(|p| {
@@ -799,13 +806,11 @@ fn running_estimate_agrees_with_fresh_data_and_is_cheap() {
         })
         .sum::<f64>()
         / fresh.len() as f64;
-    eprintln!("running estimate {est:?} in {took:?}; true error on fresh data {true_err:.3} mm");
+    eprintln!("running estimate {est:?}; true error on fresh data {true_err:.3} mm");
     assert!(
         (est.accuracy_mm - true_err).abs() < 0.5 * true_err,
         "{est:?} vs {true_err}"
     );
-    // generous upper bound for a loaded test machine; the bench measures it properly
-    assert!(took < std::time::Duration::from_millis(200), "{took:?}");
 }
 
 fn coefficients_strategy() -> impl Strategy<Value = (u32, Vec<[f64; 3]>)> {

@@ -903,6 +903,10 @@ fn write_constant_model(path: &std::path::Path) -> emcal::core::model::Distortio
             chosen_orientation_degree: 0,
             estimated_accuracy_mm: 0.0,
             estimated_accuracy_deg: 0.0,
+            eq18_position_mm: 0.0,
+            eq18_orientation_deg: 0.0,
+            noise_position_rms_mm: 0.0,
+            noise_orientation_rms_deg: 0.0,
         },
         points: PointCounts {
             per_sweep: vec![],

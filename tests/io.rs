@@ -541,6 +541,10 @@ fn sample_model() -> (DistortionModel, FitReport) {
             chosen_orientation_degree: 1,
             estimated_accuracy_mm: 0.93,
             estimated_accuracy_deg: 0.4,
+            eq18_position_mm: 0.0,
+            eq18_orientation_deg: 0.0,
+            noise_position_rms_mm: 0.0,
+            noise_orientation_rms_deg: 0.0,
         },
         points: PointCounts {
             per_sweep: vec![1600, 1580],

@@ -1,5 +1,6 @@
 //! All integration tests in one binary (one link, shared helpers).
 
+mod accuracy;
 mod cli;
 mod common;
 mod core_fit;

@@ -46,10 +46,73 @@ pub struct CvReport {
     pub rows: Vec<CvRow>,
     pub chosen_position_degree: u32,
     pub chosen_orientation_degree: u32,
-    /// Eq. 18 for the chosen position degree (mm).
+    /// Estimated accuracy of the chosen position degree (mm): eq. 18 with
+    /// the held-out points' own measurement noise taken out, i.e. the error
+    /// of the corrected position of a static (noise-averaged) reading,
+    /// which is what the paper's "true error" measures. See
+    /// [`noise_corrected`].
     pub estimated_accuracy_mm: f64,
     /// Same for orientation (deg).
     pub estimated_accuracy_deg: f64,
+    /// Eq. 18 as the paper defines it, `(eps + eps')/2` of the chosen
+    /// position degree, noise included (mm).
+    #[serde(default)]
+    pub eq18_position_mm: f64,
+    /// Same for orientation (deg).
+    #[serde(default)]
+    pub eq18_orientation_deg: f64,
+    /// RMS white measurement noise of one hybrid pair's position error
+    /// (3-D, mm), from second differences along each sweep.
+    #[serde(default)]
+    pub noise_position_rms_mm: f64,
+    /// Same for the orientation error (deg).
+    #[serde(default)]
+    pub noise_orientation_rms_deg: f64,
+}
+
+/// White measurement noise of the pairs' errors, from second differences
+/// `e[i-1] - 2 e[i] + e[i+1]` along each sweep in time (their variance is
+/// 6 sigma^2 per component for white noise, while the smooth distortion and
+/// linear trends cancel). Returns (position mm, orientation deg) RMS over
+/// the three components, or None with too few consecutive triplets.
+pub fn pair_noise_rms(sweeps: &[&[Pair]]) -> Option<(f64, f64)> {
+    const MAX_SPAN_S: f64 = 0.2;
+    let (mut sp, mut sq, mut n) = (0.0, 0.0, 0usize);
+    for sweep in sweeps {
+        for w in sweep.windows(3) {
+            if !(w[2].t_s - w[0].t_s <= MAX_SPAN_S && w[2].t_s > w[0].t_s) {
+                continue;
+            }
+            let [a, b, c] = [pair_targets(&w[0]), pair_targets(&w[1]), pair_targets(&w[2])];
+            let d2: [f64; 6] = std::array::from_fn(|k| a[k] - 2.0 * b[k] + c[k]);
+            if d2.iter().any(|v| !v.is_finite()) {
+                continue;
+            }
+            sp += d2[..3].iter().map(|v| v * v).sum::<f64>();
+            sq += d2[3..].iter().map(|v| v * v).sum::<f64>();
+            n += 1;
+        }
+    }
+    if n < 10 {
+        return None;
+    }
+    // quaternion vector part -> angle: theta ~ 2 |v| (rad)
+    let rad_to_deg = 2.0 * 180.0 / std::f64::consts::PI;
+    Some((
+        (sp / (6.0 * n as f64)).sqrt(),
+        (sq / (6.0 * n as f64)).sqrt() * rad_to_deg,
+    ))
+}
+
+/// Take the held-out points' own noise out of a cross-validated mean
+/// error: `mean * sqrt(1 - noise^2 / mean_square)`, never below a fifth
+/// of the raw value (so a noise estimate cannot claim a perfect model).
+pub fn noise_corrected(mean: f64, mean_square: f64, noise_rms: f64) -> f64 {
+    if !(mean_square > 0.0) || !noise_rms.is_finite() {
+        return mean;
+    }
+    let keep = (1.0 - noise_rms * noise_rms / mean_square).max(0.04);
+    mean * keep.sqrt()
 }
 
 /// Options of [`select`].
@@ -181,6 +244,8 @@ fn bbox(points: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
 struct HeldOut {
     position_mm: f64,
     orientation_deg: f64,
+    position_sq: f64,
+    orientation_sq: f64,
     points: usize,
 }
 
@@ -280,38 +345,36 @@ pub fn select(
                 let h = &mut held[f][d];
                 h.position_mm += de;
                 h.orientation_deg += dq;
+                h.position_sq += de * de;
+                h.orientation_sq += dq * dq;
                 h.points += 1;
             }
         }
     }
     let mut rows = vec![];
+    let mut mean_squares = vec![];
     for &d in &candidates {
         if failed[d as usize] {
             skipped.push(d);
             continue;
         }
         let hs: Vec<HeldOut> = held.iter().map(|h| h[d as usize]).collect();
-        let (position_mm, orientation_deg) = match scheme {
-            // (eps + eps') / 2
-            CvScheme::TwoFold => (
-                hs.iter()
-                    .map(|h| h.position_mm / h.points.max(1) as f64)
-                    .sum::<f64>()
-                    / hs.len() as f64,
-                hs.iter()
-                    .map(|h| h.orientation_deg / h.points.max(1) as f64)
-                    .sum::<f64>()
-                    / hs.len() as f64,
-            ),
-            // pooled mean over every held-out point
-            CvScheme::KFold { .. } => {
-                let n = hs.iter().map(|h| h.points).sum::<usize>().max(1) as f64;
-                (
-                    hs.iter().map(|h| h.position_mm).sum::<f64>() / n,
-                    hs.iter().map(|h| h.orientation_deg).sum::<f64>() / n,
-                )
+        let average = |value: &dyn Fn(&HeldOut) -> f64| -> f64 {
+            match scheme {
+                // (eps + eps') / 2
+                CvScheme::TwoFold => {
+                    hs.iter().map(|h| value(h) / h.points.max(1) as f64).sum::<f64>() / hs.len() as f64
+                }
+                // pooled mean over every held-out point
+                CvScheme::KFold { .. } => {
+                    hs.iter().map(value).sum::<f64>()
+                        / hs.iter().map(|h| h.points).sum::<usize>().max(1) as f64
+                }
             }
         };
+        let position_mm = average(&|h| h.position_mm);
+        let orientation_deg = average(&|h| h.orientation_deg);
+        mean_squares.push((average(&|h| h.position_sq), average(&|h| h.orientation_sq)));
         if rank_deficient[d as usize] {
             notes.push(format!(
                 "degree {d}: the training points do not determine every term (too flat or too thin a sweep)"
@@ -343,14 +406,25 @@ pub fn select(
     };
     let pos = pick(&|r: &CvRow| r.position_mm);
     let ori = pick(&|r: &CvRow| r.orientation_deg);
+    let ms_of = |degree: u32| -> (f64, f64) {
+        rows.iter()
+            .position(|r| r.degree == degree)
+            .and_then(|i| mean_squares.get(i).copied())
+            .unwrap_or((f64::NAN, f64::NAN))
+    };
+    let (noise_mm, noise_deg) = pair_noise_rms(sweeps).unwrap_or((0.0, 0.0));
     Ok(Selection {
         report: CvReport {
             scheme,
-            rows,
             chosen_position_degree: pos.degree,
             chosen_orientation_degree: ori.degree,
-            estimated_accuracy_mm: pos.position_mm,
-            estimated_accuracy_deg: ori.orientation_deg,
+            estimated_accuracy_mm: noise_corrected(pos.position_mm, ms_of(pos.degree).0, noise_mm),
+            estimated_accuracy_deg: noise_corrected(ori.orientation_deg, ms_of(ori.degree).1, noise_deg),
+            eq18_position_mm: pos.position_mm,
+            eq18_orientation_deg: ori.orientation_deg,
+            noise_position_rms_mm: noise_mm,
+            noise_orientation_rms_deg: noise_deg,
+            rows,
         },
         folds: systems,
         skipped_degrees: skipped,

@@ -261,6 +261,16 @@ pub struct ReportFile {
     /// Eq. 18 (mm and deg).
     pub estimated_accuracy_mm: f64,
     pub estimated_accuracy_deg: f64,
+    /// Eq. 18 as the paper defines it (noise included), mm and deg.
+    #[serde(default)]
+    pub eq18_accuracy_mm: f64,
+    #[serde(default)]
+    pub eq18_accuracy_deg: f64,
+    /// RMS white noise of one hybrid pair (mm, deg).
+    #[serde(default)]
+    pub noise_position_rms_mm: f64,
+    #[serde(default)]
+    pub noise_orientation_rms_deg: f64,
     pub points: PointCounts,
     pub coverage_fraction: f64,
     pub volume: TargetVolume,
@@ -287,6 +297,10 @@ impl ReportFile {
             chosen_orientation_degree: r.cv.chosen_orientation_degree,
             estimated_accuracy_mm: r.cv.estimated_accuracy_mm,
             estimated_accuracy_deg: r.cv.estimated_accuracy_deg,
+            eq18_accuracy_mm: r.cv.eq18_position_mm,
+            eq18_accuracy_deg: r.cv.eq18_orientation_deg,
+            noise_position_rms_mm: r.cv.noise_position_rms_mm,
+            noise_orientation_rms_deg: r.cv.noise_orientation_rms_deg,
             points: r.points.clone(),
             coverage_fraction: r.coverage_fraction,
             volume: r.volume,
@@ -309,6 +323,10 @@ impl ReportFile {
                 chosen_orientation_degree: self.chosen_orientation_degree,
                 estimated_accuracy_mm: self.estimated_accuracy_mm,
                 estimated_accuracy_deg: self.estimated_accuracy_deg,
+                eq18_position_mm: self.eq18_accuracy_mm,
+                eq18_orientation_deg: self.eq18_accuracy_deg,
+                noise_position_rms_mm: self.noise_position_rms_mm,
+                noise_orientation_rms_deg: self.noise_orientation_rms_deg,
             },
             points: self.points.clone(),
             volume: self.volume,

@@ -1,0 +1,123 @@
+//! Issue 2's accuracy checks on the simulator (paper's set-up: two sweeps
+//! at ~40 mm/s, latency estimated from the sweeps): the truth grid's error
+//! after correction per pattern A-E, the trend of the paper's Table 2, the
+//! estimated accuracy against the true error, and pattern A's guard. The
+//! truth is the simulator's own grid (true receiver poses), not the engine.
+
+use emcal::core::calibration::{Calibration, CalibrationOptions, LatencySource, calibrate};
+use emcal::devices::sim::{Pattern, Rig, SimOptions, TruthGrid};
+
+struct Outcome {
+    cal: Calibration,
+    before_mm: f64,
+    after_mm: f64,
+}
+
+fn distance(a: &emcal::core::pose::Pose, b: &emcal::core::pose::Pose) -> f64 {
+    (a.translation.vector - b.translation.vector).norm()
+}
+
+fn run(rig: &Rig, grid: &TruthGrid, pattern: Pattern, seed: u64) -> Outcome {
+    let v = rig.sweep(pattern, 40.0, 2 * seed, 0.0);
+    let t1 = v.samples.iter().map(|s| s.t_host_s).fold(0.0, f64::max) + 5.0;
+    let w = rig.sweep(pattern, 40.0, 2 * seed + 1, t1);
+    let cal = calibrate(
+        &[&v, &w],
+        &rig.nominal_setup(),
+        LatencySource::FromSweeps,
+        &CalibrationOptions::default(),
+    )
+    .unwrap();
+    let n = grid.truth.len() as f64;
+    let before_mm = grid
+        .measured
+        .iter()
+        .zip(&grid.truth)
+        .map(|(m, t)| distance(m, t))
+        .sum::<f64>()
+        / n;
+    let after_mm = grid
+        .measured
+        .iter()
+        .zip(&grid.truth)
+        .map(|(m, t)| distance(&cal.model.correct(m).receiver_in_transmitter, t))
+        .sum::<f64>()
+        / n;
+    eprintln!(
+        "pattern {pattern:?}: {before_mm:.2} -> {after_mm:.3} mm, degree {}, estimate {:.3} mm (eq. 18 {:.3}), \
+         latency {:.1} +/- {:.1} ms",
+        cal.report.cv.chosen_position_degree,
+        cal.report.cv.estimated_accuracy_mm,
+        cal.report.cv.eq18_position_mm,
+        cal.report.latency.latency_ms,
+        cal.report.latency.sigma_ms
+    );
+    Outcome {
+        cal,
+        before_mm,
+        after_mm,
+    }
+}
+
+#[test]
+fn patterns_a_to_e_follow_the_papers_trend_and_c_meets_the_target() {
+    let rig = Rig::new(&SimOptions::default());
+    let grid = rig.truth_grid(20.0);
+    let out: Vec<Outcome> = [Pattern::A, Pattern::B, Pattern::C, Pattern::D, Pattern::E]
+        .map(|p| run(&rig, &grid, p, 1))
+        .into();
+    let [a, b, c, d, e] = [&out[0], &out[1], &out[2], &out[3], &out[4]];
+    // the paper's headline: 15-30 mm uncorrected, <= 1.2 mm after a 35 s pattern C, >= 15x better
+    assert!(
+        (15.0..=30.0).contains(&c.before_mm),
+        "uncorrected {}",
+        c.before_mm
+    );
+    assert!(c.after_mm <= 1.2, "pattern C corrected {} mm", c.after_mm);
+    assert!(c.before_mm / c.after_mm >= 15.0);
+    // more coverage: lower error (Table 2), allowing 0.1 mm of noise among the dense patterns
+    assert!(a.after_mm > b.after_mm && b.after_mm > c.after_mm);
+    assert!(d.after_mm <= c.after_mm + 0.1 && e.after_mm <= d.after_mm + 0.1);
+    // ... and a chosen degree that does not fall
+    let deg = |o: &Outcome| o.cal.report.cv.chosen_position_degree;
+    assert!(
+        deg(b) <= deg(c) && deg(c) <= deg(d) && deg(d) <= deg(e),
+        "degrees {:?}",
+        out.iter().map(deg).collect::<Vec<_>>()
+    );
+    assert!(deg(e) >= 3);
+    // the estimated accuracy is a fair guide for the dense patterns (within 50%)
+    for o in [d, e] {
+        let est = o.cal.report.cv.estimated_accuracy_mm;
+        assert!(
+            (est - o.after_mm).abs() <= 0.5 * o.after_mm,
+            "estimate {est} vs true {}",
+            o.after_mm
+        );
+    }
+}
+
+#[test]
+fn pattern_a_is_never_worse_than_uncorrected_where_it_claims_validity_and_warns() {
+    let rig = Rig::new(&SimOptions::default());
+    let grid = rig.truth_grid(20.0);
+    let a = run(&rig, &grid, Pattern::A, 1);
+    let mut inside = 0;
+    for (m, t) in grid.measured.iter().zip(&grid.truth) {
+        let c = a.cal.model.correct(m);
+        if c.inside {
+            inside += 1;
+            assert!(distance(&c.receiver_in_transmitter, t) <= distance(m, t) + 1e-9);
+        }
+    }
+    assert!(
+        inside < grid.truth.len() / 4,
+        "{inside} of {} grid nodes claimed inside",
+        grid.truth.len()
+    );
+    assert!(
+        a.cal.report.warnings.iter().any(|w| w.contains("coverage")),
+        "warnings: {:?}",
+        a.cal.report.warnings
+    );
+}
