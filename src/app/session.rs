@@ -241,10 +241,7 @@ impl Session {
         }
         for i in 0..self.devices.len() {
             let mut batches = 0;
-            loop {
-                let Some(h) = self.devices.get(i).and_then(|d| d.handle.as_ref()) else {
-                    break;
-                };
+            while let Some(h) = self.devices.get(i).and_then(|d| d.handle.as_ref()) {
                 let Ok(ev) = h.events.try_recv() else { break };
                 let name = self.devices[i].name.clone();
                 n += 1;

@@ -108,7 +108,7 @@ pub fn pair_noise_rms(sweeps: &[&[Pair]]) -> Option<(f64, f64)> {
 /// error: `mean * sqrt(1 - noise^2 / mean_square)`, never below a fifth
 /// of the raw value (so a noise estimate cannot claim a perfect model).
 pub fn noise_corrected(mean: f64, mean_square: f64, noise_rms: f64) -> f64 {
-    if !(mean_square > 0.0) || !noise_rms.is_finite() {
+    if mean_square.is_nan() || mean_square <= 0.0 || !noise_rms.is_finite() {
         return mean;
     }
     let keep = (1.0 - noise_rms * noise_rms / mean_square).max(0.04);

@@ -417,6 +417,9 @@ impl EmcalApp {
     }
 
     /// Demo mode: walk the wizard to the screen to show.
+    // The nested `if`s stay: as match guards they would let a step fall
+    // through to the general arm below.
+    #[allow(clippy::collapsible_match)]
     fn run_demo(&mut self) {
         let Some(demo) = self.config.demo else { return };
         let Some(s) = self.session.as_mut() else { return };
