@@ -241,11 +241,12 @@ impl Session {
         }
         for i in 0..self.devices.len() {
             let mut batches = 0;
-            loop {
-                let Some(h) = self.devices.get(i).and_then(|d| d.handle.as_ref()) else {
-                    break;
-                };
-                let Ok(ev) = h.events.try_recv() else { break };
+            while let Some(Ok(ev)) = self
+                .devices
+                .get(i)
+                .and_then(|d| d.handle.as_ref())
+                .map(|h| h.events.try_recv())
+            {
                 let name = self.devices[i].name.clone();
                 n += 1;
                 let ev = match ev {

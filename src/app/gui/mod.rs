@@ -423,15 +423,13 @@ impl EmcalApp {
         let finished = s.sim().map_or(0, |o| o.script.progress.finished_segments());
         let step = s.step();
         let run = s.wizard.current_capture().map(|c| c.run);
+        let has_latency = s.wizard.latency_report.is_some();
         match step {
-            Step::SetUp => {
-                if self.apply_setup_form() {
-                    self.act(Action::Continue);
-                }
-            }
+            Step::SetUp if self.apply_setup_form() => self.act(Action::Continue),
             Step::Latency if demo == Demo::Sweep => self.act(Action::SkipLatency),
             Step::SweepV if demo == Demo::Sweep => {
-                if run == Some(RunState::Ready) {
+                let start = run == Some(RunState::Ready);
+                if start {
                     self.act(Action::Start);
                 }
             }
@@ -447,10 +445,8 @@ impl EmcalApp {
                     self.demo_mark = None;
                     self.act(Action::Stop);
                 }
-                Some(RunState::Finished) if step == Step::Latency => {
-                    if s.wizard.latency_report.is_some() {
-                        self.act(Action::Continue);
-                    }
+                Some(RunState::Finished) if step == Step::Latency && has_latency => {
+                    self.act(Action::Continue);
                 }
                 _ => {}
             },
