@@ -17,7 +17,7 @@ use crate::devices::ndi::{NdiConfig, NdiTracker, ReplyMode};
 use crate::devices::{DeviceError, Tracker};
 
 /// A parsed device spec.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum DeviceSpec {
     /// NDI Combined API (Polaris, Vega, Aurora) on a serial port.
     Ndi {
@@ -26,12 +26,9 @@ pub enum DeviceSpec {
         mode: ReplyMode,
     },
     /// Ascension Flock of Birds / miniBIRD on a serial port.
-    Fob {
-        path: String,
-        baud: u32,
-        point_mode: bool,
-        rts_reset: bool,
-    },
+    /// Flock of Birds / miniBIRD on a serial port; the query options are
+    /// those of [`FobOptions::set`] (baud, range, hemisphere, mode, rotation, reset).
+    Fob { path: String, options: FobOptions },
     /// OpenIGTLink server (e.g. PLUS) at host:port; `map` is an optional
     /// `Name=tool,...` transform map, `device_clock` stamps samples with the
     /// sender's time stamps.
@@ -102,43 +99,13 @@ pub fn parse_spec(spec: &str) -> Result<DeviceSpec, SpecError> {
             })
         }
         "fob" => {
-            let defaults = FobOptions::default();
-            let (mut baud, mut point_mode, mut rts_reset) = (
-                defaults.baud_rate,
-                defaults.mode == FobMode::Point,
-                defaults.rts_reset,
-            );
+            let mut options = FobOptions::default();
             for (k, v) in params {
-                match k {
-                    "baud" => {
-                        baud = v
-                            .parse::<u32>()
-                            .ok()
-                            .filter(|b| *b > 0)
-                            .ok_or_else(|| fail(&format!("baud {v:?} is not a baud rate")))?;
-                    }
-                    "mode" => {
-                        point_mode = match v {
-                            "stream" => false,
-                            "point" => true,
-                            _ => return Err(fail(&format!("mode {v:?} must be stream or point"))),
-                        }
-                    }
-                    "reset" => {
-                        rts_reset = match v {
-                            "rts" => true,
-                            "none" => false,
-                            _ => return Err(fail(&format!("reset {v:?} must be rts or none"))),
-                        }
-                    }
-                    _ => return Err(fail(&format!("unknown Flock of Birds option {k:?}"))),
-                }
+                options.set(k, v).map_err(|m| fail(&m))?;
             }
             Ok(DeviceSpec::Fob {
                 path: address.to_string(),
-                baud,
-                point_mode,
-                rts_reset,
+                options,
             })
         }
         "igtl" => {
@@ -212,28 +179,13 @@ pub fn open_tracker(
             }
             Ok(Box::new(NdiTracker::open(config)?))
         }
-        DeviceSpec::Fob {
-            path,
-            baud,
-            point_mode,
-            rts_reset,
-        } => {
+        DeviceSpec::Fob { path, options } => {
             if device != Device::Magnetic {
                 return Err(DeviceError::Protocol(
                     "a Flock of Birds is a magnetic tracker; give it as --magnetic".into(),
                 ));
             }
-            let options = FobOptions {
-                baud_rate: *baud,
-                mode: if *point_mode {
-                    FobMode::Point
-                } else {
-                    FobMode::Stream
-                },
-                rts_reset: *rts_reset,
-                ..FobOptions::default()
-            };
-            Ok(Box::new(FobTracker::open(path, &options)?))
+            Ok(Box::new(FobTracker::open(path, options)?))
         }
         DeviceSpec::Igtl {
             host,
@@ -290,18 +242,19 @@ mod tests {
             parse_spec("fob:/dev/ttyUSB0").unwrap(),
             DeviceSpec::Fob {
                 path: "/dev/ttyUSB0".into(),
-                baud: 115_200,
-                point_mode: false,
-                rts_reset: true
+                options: FobOptions::default()
             }
         );
         assert_eq!(
             parse_spec("fob:/dev/ttyS1?baud=38400&mode=point&reset=none").unwrap(),
             DeviceSpec::Fob {
                 path: "/dev/ttyS1".into(),
-                baud: 38_400,
-                point_mode: true,
-                rts_reset: false
+                options: FobOptions {
+                    baud_rate: 38_400,
+                    mode: FobMode::Point,
+                    rts_reset: false,
+                    ..FobOptions::default()
+                }
             }
         );
         assert!(parse_spec("fob:/dev/ttyS1?mode=fast").is_err());
