@@ -248,81 +248,11 @@ fn missing_and_malformed_files_exit_with_1_naming_the_file_and_line() {
     assert!(stderr(&o).contains("model.json"), "{}", stderr(&o));
 }
 
-/// A small model file written through the library (the engine's fit is
-/// not needed to test the streaming and error paths of `correct`).
-fn write_small_model(path: &Path) {
-    use emcal::core::basis::Normalisation;
-    use emcal::core::calibration::{FitReport, PointCounts};
-    use emcal::core::coverage::{SampledRegion, TargetVolume};
-    use emcal::core::model::{DistortionModel, FieldFamily, VectorField};
-    use emcal::core::selection::{CvReport, CvScheme};
-    use emcal::core::temporal::{LatencyMethod, LatencyReport};
-    let volume = TargetVolume {
-        centre_mm: [0.0; 3],
-        size_mm: TargetVolume::DEFAULT_SIZE_MM,
-    };
-    let field = VectorField {
-        family: FieldFamily::Polynomial { degree: 0 },
-        normalisation: Normalisation {
-            centre_mm: [0.0; 3],
-            half_extent_mm: [100.0, 100.0, 10.0],
-        },
-        coefficients: vec![[1.0, 2.0, 3.0]],
-    };
-    let model = DistortionModel {
-        position: field.clone(),
-        orientation: VectorField {
-            coefficients: vec![[0.0; 3]],
-            ..field
-        },
-        region: SampledRegion::whole(volume),
-    };
-    let report = FitReport {
-        latency: LatencyReport {
-            method: LatencyMethod::Fixed,
-            latency_ms: 28.0,
-            sigma_ms: 0.0,
-            drift_ppm: 0.0,
-            drift_sigma_ppm: 0.0,
-            t_ref_s: 0.0,
-            identifiable: true,
-            speed_mm_s: 0.0,
-            implied_position_error_mm: 0.0,
-            points: 0,
-            notes: vec![],
-        },
-        cv: CvReport {
-            scheme: CvScheme::TwoFold,
-            rows: vec![],
-            chosen_position_degree: 0,
-            chosen_orientation_degree: 0,
-            estimated_accuracy_mm: 0.0,
-            estimated_accuracy_deg: 0.0,
-            eq18_position_mm: 0.0,
-            eq18_orientation_deg: 0.0,
-            noise_position_rms_mm: 0.0,
-            noise_orientation_rms_deg: 0.0,
-        },
-        points: PointCounts {
-            per_sweep: vec![],
-            total: 0,
-            dropped: 0,
-            invalid: 0,
-        },
-        volume,
-        coverage_fraction: 0.0,
-        uncorrected_mean_mm: 0.0,
-        corrected_residual_mean_mm: 0.0,
-        warnings: vec![],
-    };
-    emcal::io::model::save_model(path, &model, &report).unwrap();
-}
-
 #[test]
 fn correct_passes_invalid_rows_through_and_stops_at_a_bad_line_without_output() {
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("m.json");
-    write_small_model(&model);
+    crate::common::write_constant_model(&model, [0.0; 3], [1.0, 2.0, 3.0], [0.0; 3]);
     let poses = dir.path().join("poses.csv");
     std::fs::write(
         &poses,

@@ -427,19 +427,7 @@ fn point_order_does_not_change_the_fit() {
 }
 
 fn latency() -> emcal::core::temporal::LatencyReport {
-    emcal::core::temporal::LatencyReport {
-        method: emcal::core::temporal::LatencyMethod::Fixed,
-        latency_ms: 0.0,
-        sigma_ms: 0.0,
-        drift_ppm: 0.0,
-        drift_sigma_ppm: 0.0,
-        t_ref_s: 0.0,
-        identifiable: true,
-        speed_mm_s: 0.0,
-        implied_position_error_mm: 0.0,
-        points: 0,
-        notes: vec![],
-    }
+    emcal::core::temporal::LatencyReport::fixed(0.0)
 }
 
 /// Pairs at random true positions in the volume (time-ordered along a

@@ -853,77 +853,6 @@ fn pyigtl_clients_decode_the_servers_stream_v1_and_v3() {
     }
 }
 
-/// A degree-0 model (constant displacement and rotation) written through
-/// the library, fitted on a 200 x 200 x 20 mm box around (0, 0, 250).
-fn write_constant_model(path: &std::path::Path) -> emcal::core::model::DistortionModel {
-    use emcal::core::basis::Normalisation;
-    use emcal::core::calibration::{FitReport, PointCounts};
-    use emcal::core::coverage::{SampledRegion, TargetVolume};
-    use emcal::core::model::{DistortionModel, FieldFamily, VectorField};
-    use emcal::core::selection::{CvReport, CvScheme};
-    use emcal::core::temporal::{LatencyMethod, LatencyReport};
-    let volume = TargetVolume {
-        centre_mm: [0.0, 0.0, 250.0],
-        size_mm: TargetVolume::DEFAULT_SIZE_MM,
-    };
-    let field = VectorField {
-        family: FieldFamily::Polynomial { degree: 0 },
-        normalisation: Normalisation {
-            centre_mm: [0.0, 0.0, 250.0],
-            half_extent_mm: [100.0, 100.0, 10.0],
-        },
-        coefficients: vec![[1.5, -2.0, 0.75]],
-    };
-    let model = DistortionModel {
-        position: field.clone(),
-        orientation: VectorField {
-            coefficients: vec![[0.01, 0.0, -0.02]],
-            ..field
-        },
-        region: SampledRegion::whole(volume),
-    };
-    let report = FitReport {
-        latency: LatencyReport {
-            method: LatencyMethod::Fixed,
-            latency_ms: 28.0,
-            sigma_ms: 0.0,
-            drift_ppm: 0.0,
-            drift_sigma_ppm: 0.0,
-            t_ref_s: 0.0,
-            identifiable: true,
-            speed_mm_s: 0.0,
-            implied_position_error_mm: 0.0,
-            points: 0,
-            notes: vec![],
-        },
-        cv: CvReport {
-            scheme: CvScheme::TwoFold,
-            rows: vec![],
-            chosen_position_degree: 0,
-            chosen_orientation_degree: 0,
-            estimated_accuracy_mm: 0.0,
-            estimated_accuracy_deg: 0.0,
-            eq18_position_mm: 0.0,
-            eq18_orientation_deg: 0.0,
-            noise_position_rms_mm: 0.0,
-            noise_orientation_rms_deg: 0.0,
-        },
-        points: PointCounts {
-            per_sweep: vec![],
-            total: 0,
-            dropped: 0,
-            invalid: 0,
-        },
-        volume,
-        coverage_fraction: 1.0,
-        uncorrected_mean_mm: 0.0,
-        corrected_residual_mean_mm: 0.0,
-        warnings: vec![],
-    };
-    emcal::io::model::save_model(path, &model, &report).unwrap();
-    model
-}
-
 #[test]
 fn emcal_serve_streams_corrected_poses_that_pyigtl_decodes() {
     use emcal::core::sample::{Device, Recording, Sample};
@@ -933,7 +862,12 @@ fn emcal_serve_streams_corrected_poses_that_pyigtl_decodes() {
     let deadline = Instant::now() + Duration::from_secs(20);
     let dir = tempfile::tempdir().unwrap();
     let model_path = dir.path().join("model.json");
-    let model = write_constant_model(&model_path);
+    let model = crate::common::write_constant_model(
+        &model_path,
+        [0.0, 0.0, 250.0],
+        [1.5, -2.0, 0.75],
+        [0.01, 0.0, -0.02],
+    );
     // receiver rows inside and outside the fitted box, one invalid, and
     // optical rows that serve must ignore
     let mut samples = Vec::new();

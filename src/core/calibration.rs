@@ -154,17 +154,9 @@ pub fn median_speed_mm_s(pairs: &[Pair]) -> f64 {
 
 fn fixed_latency_report(latency_ms: f64, pairs: usize, speed_mm_s: f64) -> LatencyReport {
     LatencyReport {
-        method: LatencyMethod::Fixed,
-        latency_ms,
-        sigma_ms: 0.0,
-        drift_ppm: 0.0,
-        drift_sigma_ppm: 0.0,
-        t_ref_s: 0.0,
-        identifiable: true,
-        speed_mm_s,
-        implied_position_error_mm: 0.0,
         points: pairs,
-        notes: vec!["latency given by the user".into()],
+        speed_mm_s,
+        ..LatencyReport::fixed(latency_ms)
     }
 }
 

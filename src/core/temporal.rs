@@ -81,6 +81,23 @@ pub struct LatencyReport {
 }
 
 impl LatencyReport {
+    /// A latency given by the user: exact, no drift, nothing measured yet.
+    pub fn fixed(latency_ms: f64) -> Self {
+        Self {
+            method: LatencyMethod::Fixed,
+            latency_ms,
+            sigma_ms: 0.0,
+            drift_ppm: 0.0,
+            drift_sigma_ppm: 0.0,
+            t_ref_s: 0.0,
+            identifiable: true,
+            speed_mm_s: 0.0,
+            implied_position_error_mm: 0.0,
+            points: 0,
+            notes: vec!["latency given by the user".into()],
+        }
+    }
+
     pub fn clock(&self) -> ClockCorrection {
         ClockCorrection {
             latency_s: self.latency_ms * 1e-3,

@@ -10,7 +10,7 @@
 //! (`host`, the default, or `device`).
 
 use crate::core::sample::{Device, Tool};
-use crate::devices::fob::{FobMode, FobOptions, FobTracker};
+use crate::devices::fob::{FobOptions, FobTracker};
 use crate::devices::igtl::{IgtlClock, IgtlOptions, IgtlTracker};
 use crate::devices::ndi::codec::Baud;
 use crate::devices::ndi::{NdiConfig, NdiTracker, ReplyMode};
@@ -219,6 +219,7 @@ pub fn open_tracker(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::devices::fob::FobMode;
 
     #[test]
     fn specs_parse_and_bad_ones_say_why() {

@@ -1,9 +1,72 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code)]
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Path of the built `emcal` binary.
 pub fn emcal_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_emcal"))
+}
+
+/// Save a model file whose fields are constant (degree 0): the displacement
+/// `position_mm` and the correcting rotation's vector part `orientation`,
+/// valid over the default-size volume centred at `centre_mm`. For tests of
+/// the paths that apply a model (correct, serve) without running a fit.
+pub fn write_constant_model(
+    path: &Path,
+    centre_mm: [f64; 3],
+    position_mm: [f64; 3],
+    orientation: [f64; 3],
+) -> emcal::core::model::DistortionModel {
+    use emcal::core::basis::Normalisation;
+    use emcal::core::calibration::{FitReport, PointCounts};
+    use emcal::core::coverage::{SampledRegion, TargetVolume};
+    use emcal::core::model::{DistortionModel, FieldFamily, VectorField};
+    use emcal::core::selection::{CvReport, CvScheme};
+    use emcal::core::temporal::LatencyReport;
+    let volume = TargetVolume {
+        centre_mm,
+        size_mm: TargetVolume::DEFAULT_SIZE_MM,
+    };
+    let field = |c: [f64; 3]| VectorField {
+        family: FieldFamily::Polynomial { degree: 0 },
+        normalisation: Normalisation {
+            centre_mm,
+            half_extent_mm: [100.0, 100.0, 10.0],
+        },
+        coefficients: vec![c],
+    };
+    let model = DistortionModel {
+        position: field(position_mm),
+        orientation: field(orientation),
+        region: SampledRegion::whole(volume),
+    };
+    let report = FitReport {
+        latency: LatencyReport::fixed(28.0),
+        cv: CvReport {
+            scheme: CvScheme::TwoFold,
+            rows: vec![],
+            chosen_position_degree: 0,
+            chosen_orientation_degree: 0,
+            estimated_accuracy_mm: 0.0,
+            estimated_accuracy_deg: 0.0,
+            eq18_position_mm: 0.0,
+            eq18_orientation_deg: 0.0,
+            noise_position_rms_mm: 0.0,
+            noise_orientation_rms_deg: 0.0,
+        },
+        points: PointCounts {
+            per_sweep: vec![],
+            total: 0,
+            dropped: 0,
+            invalid: 0,
+        },
+        volume,
+        coverage_fraction: 1.0,
+        uncorrected_mean_mm: 0.0,
+        corrected_residual_mean_mm: 0.0,
+        warnings: vec![],
+    };
+    emcal::io::model::save_model(path, &model, &report).unwrap();
+    model
 }
