@@ -4,7 +4,7 @@
 //! step call [`calibrate`].
 
 use crate::core::basis::Normalisation;
-use crate::core::coverage::{CoverageGrid, RegionOptions, SampledRegion, TargetVolume};
+use crate::core::coverage::{RegionOptions, SampledRegion, TargetVolume};
 use crate::core::hybrid::{HybridOptions, Pair, Setup, build_pairs};
 use crate::core::model::{
     DistortionModel, VectorField, measured_position, orientation_error, position_error,
@@ -80,7 +80,9 @@ pub struct FitReport {
     pub cv: CvReport,
     pub points: PointCounts,
     pub volume: TargetVolume,
-    /// Fraction of the target volume's cells that hold data.
+    /// Fraction of the target volume inside the sampled region: voxels that
+    /// hold data or lie between data on every side (the model interpolates
+    /// there). A raster of 3 rows over 200 mm (pattern C) covers ~0.8.
     pub coverage_fraction: f64,
     /// Mean |e_p| of the pairs before correction (mm).
     pub uncorrected_mean_mm: f64,
@@ -323,14 +325,13 @@ pub fn fit_pairs(
     let n = residuals.len().max(1) as f64;
     let uncorrected_mean_mm = residuals.iter().map(|r| r.before_mm).sum::<f64>() / n;
     let corrected_residual_mean_mm = residuals.iter().map(|r| r.after_mm).sum::<f64>() / n;
-    let coverage_fraction =
-        CoverageGrid::from_points(volume, CoverageGrid::DEFAULT_CELL_MM, &points).fraction_covered(1);
     let inside_fraction = model.region.fraction_inside(&volume);
+    let coverage_fraction = inside_fraction;
 
     let mut warnings = vec![];
     if coverage_fraction < POOR_COVERAGE {
         warnings.push(format!(
-            "poor coverage: only {:.0}% of the target volume's cells hold data; sweep the missing parts",
+            "poor coverage: only {:.0}% of the target volume is surrounded by data; sweep the missing parts",
             100.0 * coverage_fraction
         ));
     }
