@@ -145,6 +145,26 @@ fn bench_fit(c: &mut Criterion) {
         let one = record(false, 3200);
         b.iter(|| calibrate(&[black_box(&one)], &setup(), LatencySource::FixedMs(28.0), &opts).unwrap())
     });
+    {
+        // the default of `emcal fit`: latency from the sweeps themselves, on
+        // the simulator's two pattern C sweeps (~3,200 EM samples in all)
+        use emcal::devices::sim::{Pattern, Rig, SimOptions};
+        let rig = Rig::new(&SimOptions::default());
+        let sv = rig.sweep(Pattern::C, 40.0, 2, 0.0);
+        let sw = rig.sweep(Pattern::C, 40.0, 3, 60.0);
+        let setup = rig.nominal_setup();
+        g.bench_function("calibrate_sim_c_2_sweeps_latency_from_sweeps", |b| {
+            b.iter(|| {
+                calibrate(
+                    &[black_box(&sv), black_box(&sw)],
+                    &setup,
+                    LatencySource::FromSweeps,
+                    &opts,
+                )
+                .unwrap()
+            })
+        });
+    }
     g.bench_function("build_pairs_2x1600", |b| {
         b.iter(|| (pairs(black_box(&v)), pairs(black_box(&w))))
     });
