@@ -270,3 +270,36 @@ fn the_theme_toggles_and_the_keyboard_drives_a_sweep() {
     let run = h.state().wizard().unwrap().capture(Capture::V).unwrap().run;
     assert_eq!(run, RunState::Paused);
 }
+
+fn type_into(h: &mut Harness<'static, EmcalApp>, label: &str, text: &str) {
+    h.get_by_label(label).focus();
+    h.step();
+    h.get_by_label(label).set_text_value_accesskit(text);
+    h.step();
+}
+
+#[test]
+fn real_trackers_are_chosen_by_spec_and_a_missing_port_is_reported_without_blocking() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(config(dir.path()));
+    h.step();
+    h.get_by_label("Real trackers (serial or OpenIGTLink)").click();
+    h.step();
+    h.step();
+    // a typo in a spec is caught at once, before any device is touched
+    type_into(&mut h, "Magnetic tracker", "flock:/dev/ttyUSB0");
+    click(&mut h, "Connect");
+    assert!(shows(&h, "unknown device kind"), "no spec error shown");
+    // a port that does not exist: the open fails on the device thread and
+    // the status says why; the window kept drawing frames meanwhile
+    let port = dir.path().join("no-such-port");
+    type_into(&mut h, "Magnetic tracker", &format!("fob:{}", port.display()));
+    type_into(&mut h, "Optical tracker", &format!("ndi:{}", port.display()));
+    click(&mut h, "Connect");
+    until(&mut h, "both devices to report the missing port", |app| {
+        app.wizard()
+            .is_some_and(|w| w.devices.len() == 2 && w.devices.iter().all(|d| d.closed.is_some()))
+    });
+    assert!(shows(&h, "stopped:"));
+    assert_eq!(step(h.state()), Step::SetUp);
+}

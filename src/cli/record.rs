@@ -7,7 +7,7 @@
 //! mid-run is reported; the other keeps recording.
 
 use crate::core::sample::{Device, Sample, Tool};
-use crate::devices::open::{open_tracker, parse_spec};
+use crate::devices::open::{load_roms, open_tracker, parse_spec};
 use crate::devices::{DeviceEvent, StreamHandle, spawn_stream};
 use crate::io::recording::RecordingWriter;
 use anyhow::{Context, bail};
@@ -60,28 +60,6 @@ fn install_stop_signals() {
     }
 }
 
-/// `--rom` arguments resolved to (tool, file bytes) in loading order.
-fn load_roms(args: &[String]) -> anyhow::Result<Vec<(Tool, Vec<u8>)>> {
-    let mut out: Vec<(Tool, Vec<u8>)> = Vec::new();
-    let mut default_order = [Tool::Stylus, Tool::Generator].into_iter();
-    for a in args {
-        let (tool, path) = match a.split_once('=') {
-            Some(("stylus", p)) => (Tool::Stylus, p),
-            Some(("generator", p)) => (Tool::Generator, p),
-            _ => match default_order.next() {
-                Some(t) => (t, a.as_str()),
-                None => bail!("--rom {a}: only two tools (stylus, generator) are tracked optically"),
-            },
-        };
-        if out.iter().any(|(t, _)| *t == tool) {
-            bail!("--rom {a}: the {} already has a tool definition", tool.as_str());
-        }
-        let bytes = std::fs::read(path).with_context(|| format!("cannot read tool definition {path}"))?;
-        out.push((tool, bytes));
-    }
-    Ok(out)
-}
-
 struct Running {
     device: Device,
     stream: Option<StreamHandle>,
@@ -97,7 +75,7 @@ pub fn run(args: RecordArgs) -> anyhow::Result<()> {
     {
         bail!("--duration must be a positive number of seconds");
     }
-    let roms = load_roms(&args.roms)?;
+    let roms = load_roms(&args.roms).map_err(|e| anyhow::anyhow!("--rom {e}"))?;
     if !roms.is_empty() && args.optical.is_none() {
         bail!("--rom is for the optical tracker, but no --optical device was given");
     }

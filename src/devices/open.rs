@@ -216,6 +216,101 @@ pub fn open_tracker(
     }
 }
 
+/// `[stylus=|generator=]FILE` tool-definition arguments resolved to
+/// (tool, file bytes) in loading order; a bare file name takes the next of
+/// stylus, generator.
+pub fn load_roms(args: &[String]) -> Result<Vec<(Tool, Vec<u8>)>, String> {
+    let mut out: Vec<(Tool, Vec<u8>)> = Vec::new();
+    let mut default_order = [Tool::Stylus, Tool::Generator].into_iter();
+    for a in args.iter().map(|a| a.trim()).filter(|a| !a.is_empty()) {
+        let (tool, path) = match a.split_once('=') {
+            Some(("stylus", p)) => (Tool::Stylus, p),
+            Some(("generator", p)) => (Tool::Generator, p),
+            _ => match default_order.next() {
+                Some(t) => (t, a),
+                None => {
+                    return Err(format!(
+                        "{a}: only two tools (stylus, generator) are tracked optically"
+                    ));
+                }
+            },
+        };
+        if out.iter().any(|(t, _)| *t == tool) {
+            return Err(format!(
+                "{a}: the {} already has a tool definition",
+                tool.as_str()
+            ));
+        }
+        let bytes = std::fs::read(path).map_err(|e| format!("cannot read tool definition {path}: {e}"))?;
+        out.push((tool, bytes));
+    }
+    Ok(out)
+}
+
+/// A tracker that opens its device on the stream thread, at its first
+/// `read`, so whoever starts it (the GUI) never waits for a serial
+/// initialisation or a TCP connect. A failure to open ends the stream with
+/// the reason, like any device failure.
+pub struct DeferredTracker {
+    spec_text: String,
+    spec: DeviceSpec,
+    device: Device,
+    roms: Vec<(Tool, Vec<u8>)>,
+    inner: Option<Box<dyn Tracker>>,
+}
+
+impl DeferredTracker {
+    /// Check the spec now (a typo is reported at once); open later.
+    pub fn new(spec: &str, device: Device, roms: Vec<(Tool, Vec<u8>)>) -> Result<Self, SpecError> {
+        Ok(Self {
+            spec_text: spec.to_string(),
+            spec: parse_spec(spec)?,
+            device,
+            roms,
+            inner: None,
+        })
+    }
+}
+
+impl Tracker for DeferredTracker {
+    fn describe(&self) -> String {
+        match &self.inner {
+            Some(t) => t.describe(),
+            None => format!("{} ({})", self.spec_text, self.device.as_str()),
+        }
+    }
+
+    fn read(&mut self) -> Result<Vec<crate::core::sample::Sample>, DeviceError> {
+        if self.inner.is_none() {
+            self.inner = Some(open_tracker(&self.spec, self.device, &self.roms)?);
+        }
+        match self.inner.as_mut() {
+            Some(t) => t.read(),
+            None => Ok(vec![]),
+        }
+    }
+
+    fn take_warnings(&mut self) -> Vec<String> {
+        self.inner.as_mut().map(|t| t.take_warnings()).unwrap_or_default()
+    }
+
+    fn status(&self) -> crate::devices::DeviceStatus {
+        match &self.inner {
+            Some(t) => t.status(),
+            None => crate::devices::DeviceStatus {
+                message: "opening".into(),
+                ..Default::default()
+            },
+        }
+    }
+
+    fn shutdown(&mut self) {
+        if let Some(t) = self.inner.as_mut() {
+            t.shutdown();
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -107,6 +107,13 @@ impl AppConfig {
 pub enum Source {
     Simulated,
     Replay(PathBuf),
+    /// Real trackers by device spec (`ndi:PORT`, `fob:PORT`, `igtl:HOST:PORT`;
+    /// empty = none) and optical tool definitions (`[stylus=|generator=]FILE`).
+    Devices {
+        magnetic: String,
+        optical: String,
+        roms: Vec<String>,
+    },
 }
 
 /// The wizard window.
@@ -220,6 +227,16 @@ impl EmcalApp {
                 }
                 Err(e) => self.source_error = Some(e.to_string()),
             },
+            Source::Devices {
+                magnetic,
+                optical,
+                roms,
+            } => {
+                self.rig = None;
+                if let Err(e) = add_real_devices(&mut session, &magnetic, &optical, &roms) {
+                    self.source_error = Some(e);
+                }
+            }
         }
         self.session = Some(session);
     }
@@ -520,4 +537,34 @@ pub fn run_gui() -> anyhow::Result<()> {
         Box::new(move |_cc| Ok(Box::new(EmcalApp::new(config)))),
     )
     .map_err(|e| anyhow::anyhow!("could not open the window: {e}"))
+}
+
+/// Add the real trackers of the set-up form; each opens on its own device
+/// thread (`DeferredTracker`), so the window never waits for a port.
+fn add_real_devices(
+    session: &mut Session,
+    magnetic: &str,
+    optical: &str,
+    roms: &[String],
+) -> Result<(), String> {
+    use crate::core::sample::Device;
+    use crate::devices::open::{DeferredTracker, load_roms};
+    let (magnetic, optical) = (magnetic.trim(), optical.trim());
+    if magnetic.is_empty() && optical.is_empty() {
+        return Err(
+            "give a magnetic and an optical tracker, e.g. fob:/dev/ttyUSB0 and ndi:/dev/ttyUSB1".into(),
+        );
+    }
+    let roms = load_roms(roms)?;
+    let mut trackers = vec![];
+    if !magnetic.is_empty() {
+        trackers.push(DeferredTracker::new(magnetic, Device::Magnetic, vec![]).map_err(|e| e.to_string())?);
+    }
+    if !optical.is_empty() {
+        trackers.push(DeferredTracker::new(optical, Device::Optical, roms).map_err(|e| e.to_string())?);
+    }
+    for t in trackers {
+        session.add_device(Box::new(t));
+    }
+    Ok(())
 }

@@ -15,6 +15,10 @@ use egui::RichText;
 pub struct SetupForm {
     pub source: Source,
     pub replay_path: String,
+    /// Device specs and tool definitions for real trackers.
+    pub magnetic_spec: String,
+    pub optical_spec: String,
+    pub rom_files: String,
     pub pattern: Pattern,
     pub speed_mm_s: f64,
     pub setup_path: String,
@@ -73,6 +77,9 @@ impl SetupForm {
         Self {
             source: Source::Simulated,
             replay_path: String::new(),
+            magnetic_spec: String::new(),
+            optical_spec: String::new(),
+            rom_files: String::new(),
             pattern: config.pattern,
             speed_mm_s: config.speed_mm_s,
             setup_path: String::new(),
@@ -122,6 +129,20 @@ impl SetupForm {
     }
 }
 
+/// The real-tracker choice as the form states it now.
+fn real_source(f: &SetupForm) -> Source {
+    Source::Devices {
+        magnetic: f.magnetic_spec.trim().to_string(),
+        optical: f.optical_spec.trim().to_string(),
+        roms: f
+            .rom_files
+            .split(',')
+            .map(|r| r.trim().to_string())
+            .filter(|r| !r.is_empty())
+            .collect(),
+    }
+}
+
 pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
     ui.heading("Set up the trackers");
     ui.add_space(6.0);
@@ -132,13 +153,46 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
         ui.label(RichText::new("Trackers").strong().size(20.0));
         let f = &mut app.setup;
         let sim = matches!(f.source, Source::Simulated);
+        let replay = matches!(f.source, Source::Replay(_));
+        let real = matches!(f.source, Source::Devices { .. });
         if ui.radio(sim, "Simulated hybrid rig").clicked() {
             f.source = Source::Simulated;
         }
-        if ui.radio(!sim, "Replay a recording file").clicked() {
+        if ui.radio(replay, "Replay a recording file").clicked() {
             f.source = Source::Replay(f.replay_path.clone().into());
         }
-        if sim {
+        if ui.radio(real, "Real trackers (serial or OpenIGTLink)").clicked() {
+            f.source = real_source(f);
+        }
+        if real {
+            for (label, text, hint) in [
+                (
+                    "Magnetic tracker",
+                    &mut f.magnetic_spec,
+                    "fob:/dev/ttyUSB0, ndi:/dev/ttyUSB0 (Aurora), igtl:host:18944",
+                ),
+                (
+                    "Optical tracker",
+                    &mut f.optical_spec,
+                    "ndi:/dev/ttyUSB1, igtl:host:18944",
+                ),
+                (
+                    "Tool definitions",
+                    &mut f.rom_files,
+                    "stylus=stylus.rom, generator=generator.rom",
+                ),
+            ] {
+                ui.horizontal(|ui| {
+                    let l = ui.label(label);
+                    ui.add(
+                        egui::TextEdit::singleline(text)
+                            .hint_text(hint)
+                            .desired_width(320.0),
+                    )
+                    .labelled_by(l.id);
+                });
+            }
+        } else if sim {
             ui.horizontal(|ui| {
                 let l = ui.label("Sweep pattern");
                 egui::ComboBox::from_id_salt("pattern")
@@ -171,6 +225,7 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
             connect = Some(match &f.source {
                 Source::Simulated => Source::Simulated,
                 Source::Replay(_) => Source::Replay(f.replay_path.trim().into()),
+                Source::Devices { .. } => real_source(f),
             });
         }
         if let Some(e) = &app.source_error {
