@@ -121,3 +121,39 @@ fn pattern_a_is_never_worse_than_uncorrected_where_it_claims_validity_and_warns(
         a.cal.report.warnings
     );
 }
+
+#[test]
+fn latency_from_the_sweeps_alone_costs_under_ten_percent_of_accuracy() {
+    let rig = Rig::new(&SimOptions::default());
+    let grid = rig.truth_grid(20.0);
+    let v = rig.sweep(Pattern::C, 40.0, 2, 0.0);
+    let t1 = v.samples.iter().map(|s| s.t_host_s).fold(0.0, f64::max) + 5.0;
+    let w = rig.sweep(Pattern::C, 40.0, 3, t1);
+    let error_with = |latency: LatencySource| {
+        let cal = calibrate(
+            &[&v, &w],
+            &rig.nominal_setup(),
+            latency,
+            &CalibrationOptions::default(),
+        )
+        .unwrap();
+        let after = grid
+            .measured
+            .iter()
+            .zip(&grid.truth)
+            .map(|(m, t)| distance(&cal.model.correct(m).receiver_in_transmitter, t))
+            .sum::<f64>()
+            / grid.truth.len() as f64;
+        (after, cal.report.latency)
+    };
+    // the simulator's true latency (28 ms, no drift) against the sweeps' own estimate
+    let (truth_mm, _) = error_with(LatencySource::FixedMs(28.0));
+    let (sweep_mm, report) = error_with(LatencySource::FromSweeps);
+    eprintln!(
+        "true latency: {truth_mm:.3} mm; from the sweeps ({:.1} +/- {:.1} ms): {sweep_mm:.3} mm",
+        report.latency_ms, report.sigma_ms
+    );
+    assert!(sweep_mm <= 1.1 * truth_mm, "{sweep_mm} vs {truth_mm}");
+    // and the reported uncertainty covers the truth
+    assert!((report.latency_ms - 28.0).abs() <= 2.0 * report.sigma_ms.max(0.5));
+}
