@@ -689,7 +689,7 @@ impl Wizard {
             if t_o > latest_optical {
                 break; // wait for the optical data that brackets it
             }
-            let m = v.pending.pop_front().expect("front exists");
+            let Some(m) = v.pending.pop_front() else { break };
             let Some(truth) = optical.receiver_in_transmitter_at(&setup, t_o, 0.1) else {
                 continue;
             };
