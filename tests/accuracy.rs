@@ -157,3 +157,25 @@ fn latency_from_the_sweeps_alone_costs_under_ten_percent_of_accuracy() {
     // and the reported uncertainty covers the truth
     assert!((report.latency_ms - 28.0).abs() <= 2.0 * report.sigma_ms.max(0.5));
 }
+
+#[test]
+fn a_long_metal_free_recording_recovers_a_50_ppm_clock_drift_within_10_ppm() {
+    use emcal::core::temporal::{LatencyOptions, estimate_dedicated};
+    use emcal::devices::sim::LatencyKind;
+    // drift needs a long baseline: 90 s of fast varied motion without metal
+    let rig = Rig::new(&SimOptions {
+        drift_ppm: 50.0,
+        metal_free_latency_s: 90.0,
+        ..SimOptions::default()
+    });
+    let rec = rig.latency_recording(LatencyKind::MetalFree, 7, 0.0);
+    let r = estimate_dedicated(&rec, &rig.nominal_setup(), &LatencyOptions::default()).unwrap();
+    eprintln!(
+        "drift {:.1} +/- {:.1} ppm, latency {:.3} ms at t_ref {:.1} s",
+        r.drift_ppm, r.drift_sigma_ppm, r.latency_ms, r.t_ref_s
+    );
+    assert!((r.drift_ppm - 50.0).abs() <= 10.0, "drift {}", r.drift_ppm);
+    // the lag at t = 0, the simulator's reference time, is the true 28 ms
+    let lag_at_0_ms = r.latency_ms - r.drift_ppm * 1e-6 * r.t_ref_s * 1e3;
+    assert!((lag_at_0_ms - 28.0).abs() <= 0.5, "{lag_at_0_ms}");
+}

@@ -24,6 +24,7 @@ const GROUP: RecordLayout = RecordLayout {
 
 #[test]
 fn worked_example_decodes_to_the_stated_values() {
+    let _serial = crate::common::serial_devices();
     let r = PqRecord::decode(&WORKED, GROUP).unwrap();
     assert_eq!(r.position, [8192, -4096, 1024]);
     assert_eq!(r.quaternion, [23168, 0, 23168, 0]);
@@ -44,6 +45,7 @@ fn worked_example_decodes_to_the_stated_values() {
 
 #[test]
 fn worked_example_through_the_streaming_decoder_one_byte_at_a_time() {
+    let _serial = crate::common::serial_devices();
     let mut d = RecordDecoder::new(GROUP);
     let mut out = Vec::new();
     // garbage first (no phasing bit), then the record byte by byte
@@ -65,6 +67,7 @@ fn worked_example_through_the_streaming_decoder_one_byte_at_a_time() {
 
 #[test]
 fn bit_layout_by_hand() {
+    let _serial = crate::common::serial_devices();
     // -4 = 0xFFFC: all 14 bits set.
     assert_eq!(pack_word(-4), [0x7F, 0x7F]);
     assert_eq!(unpack_word(0x7F, 0x7F), -4);
@@ -77,6 +80,7 @@ fn bit_layout_by_hand() {
 
 #[test]
 fn commands_are_the_documented_bytes() {
+    let _serial = crate::common::serial_devices();
     let enc = |c: Command| c.encode().unwrap();
     assert_eq!(enc(Command::Point), vec![0x42]);
     assert_eq!(enc(Command::Stream), vec![0x40]);
@@ -108,6 +112,7 @@ fn commands_are_the_documented_bytes() {
 
 #[test]
 fn garbage_inside_a_record_loses_only_that_record() {
+    let _serial = crate::common::serial_devices();
     let layout = RecordLayout::default();
     let rec = |x: i16| PqRecord {
         position: [x, 0, 0],
@@ -246,6 +251,7 @@ proptest! {
 
 #[test]
 fn rotation_convention_transmitter_to_sensor_is_the_inverse_rotation() {
+    let _serial = crate::common::serial_devices();
     // 90 deg about z: receiver x axis points along transmitter y.
     let h = std::f64::consts::FRAC_PI_4;
     let pose = pose_from_parts([1.0, 2.0, 3.0], [h.cos(), 0.0, 0.0, h.sin()]).unwrap();
@@ -379,6 +385,7 @@ fn assert_nothing_lost(run: &Run, emu: &FobEmulator, want: &[Pose], range: Posit
 
 #[test]
 fn streams_the_served_poses_with_frames_and_ordered_timestamps() {
+    let _serial = crate::common::serial_devices();
     let emu = FobEmulator::start(EmulatorConfig::default()).unwrap();
     let opts = FobOptions {
         hemisphere: Hemisphere::Lower,
@@ -426,6 +433,7 @@ fn streams_the_served_poses_with_frames_and_ordered_timestamps() {
 
 #[test]
 fn long_range_and_point_mode() {
+    let _serial = crate::common::serial_devices();
     let emu = FobEmulator::start(EmulatorConfig::default()).unwrap();
     let opts = FobOptions {
         range: PositionRange::Inches72,
@@ -449,6 +457,7 @@ fn long_range_and_point_mode() {
 
 #[test]
 fn garbage_mid_stream_is_skipped_and_no_sample_is_lost() {
+    let _serial = crate::common::serial_devices();
     let emu = FobEmulator::start(EmulatorConfig::default()).unwrap();
     let mut t = FobTracker::open(emu.path(), &fast_options()).unwrap();
     let want = poses(120, 300.0);
@@ -475,6 +484,7 @@ fn garbage_mid_stream_is_skipped_and_no_sample_is_lost() {
 
 #[test]
 fn silence_is_recovered_without_losing_samples() {
+    let _serial = crate::common::serial_devices();
     let emu = FobEmulator::start(EmulatorConfig::default()).unwrap();
     let mut t = FobTracker::open(emu.path(), &fast_options()).unwrap();
     let want = poses(100, 300.0);
@@ -495,6 +505,7 @@ fn silence_is_recovered_without_losing_samples() {
 
 #[test]
 fn recoverable_error_code_is_reported_in_words_and_tracking_resumes() {
+    let _serial = crate::common::serial_devices();
     let emu = FobEmulator::start(EmulatorConfig::default()).unwrap();
     let mut t = FobTracker::open(emu.path(), &fast_options()).unwrap();
     let want = poses(60, 200.0);
@@ -517,6 +528,7 @@ fn recoverable_error_code_is_reported_in_words_and_tracking_resumes() {
 
 #[test]
 fn fatal_error_code_ends_the_stream_with_a_clear_message_after_the_samples() {
+    let _serial = crate::common::serial_devices();
     let emu = FobEmulator::start(EmulatorConfig::default()).unwrap();
     let mut t = FobTracker::open(emu.path(), &fast_options()).unwrap();
     let want = poses(20, 200.0);
@@ -535,6 +547,7 @@ fn fatal_error_code_ends_the_stream_with_a_clear_message_after_the_samples() {
 
 #[test]
 fn port_closing_mid_stream_keeps_every_sample_then_reports() {
+    let _serial = crate::common::serial_devices();
     let emu = FobEmulator::start(EmulatorConfig::default()).unwrap();
     let mut t = FobTracker::open(emu.path(), &fast_options()).unwrap();
     let want = poses(80, 250.0);
@@ -566,6 +579,7 @@ fn port_closing_mid_stream_keeps_every_sample_then_reports() {
 
 #[test]
 fn muted_bird_leads_to_reconnect_which_succeeds_once_it_answers() {
+    let _serial = crate::common::serial_devices();
     let emu = FobEmulator::start(EmulatorConfig::default()).unwrap();
     let opts = FobOptions {
         max_reconnects: 1000,
@@ -602,6 +616,7 @@ fn muted_bird_leads_to_reconnect_which_succeeds_once_it_answers() {
 
 #[test]
 fn open_errors_are_clear() {
+    let _serial = crate::common::serial_devices();
     let e = FobTracker::open("/dev/does-not-exist-fob", &fast_options())
         .err()
         .unwrap();
@@ -615,6 +630,7 @@ fn open_errors_are_clear() {
 
 #[test]
 fn paced_stream_is_stamped_on_arrival() {
+    let _serial = crate::common::serial_devices();
     let emu = FobEmulator::start(EmulatorConfig {
         rate_hz: Some(100.0),
         ..EmulatorConfig::default()
@@ -637,6 +653,7 @@ fn paced_stream_is_stamped_on_arrival() {
 
 #[test]
 fn runs_on_the_device_stream_thread_and_reports_closing() {
+    let _serial = crate::common::serial_devices();
     use emcal::devices::{DeviceEvent, spawn_stream};
     let emu = FobEmulator::start(EmulatorConfig::default()).unwrap();
     let t = FobTracker::open(emu.path(), &fast_options()).unwrap();

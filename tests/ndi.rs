@@ -21,6 +21,7 @@ use std::time::{Duration, Instant};
 
 #[test]
 fn precomputed_command_strings_of_the_spec() {
+    let _serial = crate::common::serial_devices();
     let table: [(Command, &[u8]); 12] = [
         (Command::Init, b"INIT:E3A5\r"),
         (Command::Tstart, b"TSTART:5423\r"),
@@ -104,6 +105,7 @@ fn assert_example_values(reply: &TrackingReply, tol: f64) {
 
 #[test]
 fn worked_tx_example_decodes_to_the_stated_values() {
+    let _serial = crate::common::serial_devices();
     assert_eq!(TX_EXAMPLE.len(), 102);
     assert_eq!(codec::crc16(TX_EXAMPLE.as_bytes()), 0xEEE1);
     let mut wire = TX_EXAMPLE.as_bytes().to_vec();
@@ -122,6 +124,7 @@ fn worked_tx_example_decodes_to_the_stated_values() {
 
 #[test]
 fn worked_bx_example_decodes_to_the_stated_values() {
+    let _serial = crate::common::serial_devices();
     assert_eq!(codec::crc16(&BX_EXAMPLE[..4]), 0x233B);
     assert_eq!(codec::crc16(&BX_EXAMPLE[6..61]), 0x11AF);
     let mut d = ReplyDecoder::new();
@@ -146,6 +149,7 @@ fn worked_bx_example_decodes_to_the_stated_values() {
 
 #[test]
 fn error_replies_map_to_the_spec_messages() {
+    let _serial = crate::common::serial_devices();
     let mut d = ReplyDecoder::new();
     d.feed(b"ERROR016BC2\rOKAYA896\rRESETBE6F\r");
     let mut payloads = Vec::new();
@@ -174,6 +178,7 @@ fn error_replies_map_to_the_spec_messages() {
 
 #[test]
 fn pvwr_sends_a_rom_as_sixteen_64_byte_chunks() {
+    let _serial = crate::common::serial_devices();
     let rom: Vec<u8> = b"NDI\0"
         .iter()
         .copied()
@@ -201,6 +206,7 @@ fn pvwr_sends_a_rom_as_sixteen_64_byte_chunks() {
 
 #[test]
 fn phsr_and_phrq_replies() {
+    let _serial = crate::common::serial_devices();
     assert_eq!(
         codec::parse_phsr("020A0310B031").unwrap(),
         vec![(0x0A, 0x031), (0x0B, 0x031)]
@@ -561,6 +567,7 @@ fn polaris_tools() -> BTreeMap<u8, Tool> {
 
 #[test]
 fn polaris_bx_initialises_uploads_roms_and_tracks_every_frame() {
+    let _serial = crate::common::serial_devices();
     let n = 30;
     let opts = EmulatorOptions {
         frames: frames(n, 2),
@@ -600,6 +607,7 @@ fn polaris_bx_initialises_uploads_roms_and_tracks_every_frame() {
 
 #[test]
 fn polaris_tx_gives_the_same_samples_at_tx_resolution() {
+    let _serial = crate::common::serial_devices();
     let n = 20;
     let opts = EmulatorOptions {
         frames: frames(n, 2),
@@ -619,6 +627,7 @@ fn polaris_tx_gives_the_same_samples_at_tx_resolution() {
 
 #[test]
 fn aurora_wired_sensor_becomes_the_magnetic_receiver() {
+    let _serial = crate::common::serial_devices();
     let n = 15;
     let opts = EmulatorOptions {
         wired_handles: 1,
@@ -641,6 +650,7 @@ fn aurora_wired_sensor_becomes_the_magnetic_receiver() {
 
 #[test]
 fn bad_crc_error_replies_garbage_and_drops_are_survived_and_reported() {
+    let _serial = crate::common::serial_devices();
     let n = 25;
     let opts = EmulatorOptions {
         frames: frames(n, 2),
@@ -688,6 +698,7 @@ fn bad_crc_error_replies_garbage_and_drops_are_survived_and_reported() {
 
 #[test]
 fn short_silence_leads_to_a_reconnect_and_no_repeated_or_lost_frames() {
+    let _serial = crate::common::serial_devices();
     let n = 20;
     let opts = EmulatorOptions {
         frames: frames(n, 2),
@@ -715,6 +726,7 @@ fn short_silence_leads_to_a_reconnect_and_no_repeated_or_lost_frames() {
 
 #[test]
 fn a_device_gone_silent_for_good_is_reported_and_earlier_samples_kept() {
+    let _serial = crate::common::serial_devices();
     let opts = EmulatorOptions {
         frames: frames(30, 2),
         faults: vec![(8, Fault::SilentForever)],
@@ -733,6 +745,7 @@ fn a_device_gone_silent_for_good_is_reported_and_earlier_samples_kept() {
 
 #[test]
 fn the_port_closing_mid_stream_is_reported_and_earlier_samples_kept() {
+    let _serial = crate::common::serial_devices();
     let opts = EmulatorOptions {
         frames: frames(30, 2),
         faults: vec![(5, Fault::ClosePort)],
@@ -752,6 +765,7 @@ fn the_port_closing_mid_stream_is_reported_and_earlier_samples_kept() {
 
 #[test]
 fn stream_thread_delivers_samples_then_a_closed_event() {
+    let _serial = crate::common::serial_devices();
     use emcal::devices::{DeviceEvent, spawn_stream};
     let opts = EmulatorOptions {
         frames: frames(12, 2),
@@ -785,6 +799,7 @@ fn stream_thread_delivers_samples_then_a_closed_event() {
 
 #[test]
 fn refused_rom_is_a_clear_error() {
+    let _serial = crate::common::serial_devices();
     let emu = Emulator::start(EmulatorOptions {
         frames: frames(2, 1),
         ..EmulatorOptions::default()
@@ -808,6 +823,7 @@ fn refused_rom_is_a_clear_error() {
 
 #[test]
 fn real_time_replay_gives_one_sample_per_frame_stamped_on_arrival() {
+    let _serial = crate::common::serial_devices();
     // 40 frames at 50 Hz, due 0.3 s after a shared origin; polls before that
     // see the pre-roll (all tools missing, frame number first_frame - 1).
     let times: Vec<f64> = (0..40).map(|i| 0.3 + 0.02 * i as f64).collect();
@@ -855,6 +871,7 @@ fn real_time_replay_gives_one_sample_per_frame_stamped_on_arrival() {
 
 #[test]
 fn ndicapi_parses_the_emulators_bx_and_tx_replies() {
+    let _serial = crate::common::serial_devices();
     let require = std::env::var("EMCAL_REQUIRE_PEERS").is_ok_and(|v| v == "1");
     let have = std::process::Command::new("python3")
         .args(["-c", "import ndicapy"])

@@ -134,6 +134,7 @@ fn stderr(o: &Output) -> String {
 
 #[test]
 fn devices_lists_the_serial_ports_or_says_there_are_none() {
+    let _serial = crate::common::serial_devices();
     let out = emcal().arg("devices").output().unwrap();
     assert!(out.status.success(), "{}", stderr(&out));
     let ports = serialport::available_ports().unwrap();
@@ -150,6 +151,7 @@ fn devices_lists_the_serial_ports_or_says_there_are_none() {
 
 #[test]
 fn record_writes_every_frame_of_both_ndi_devices() {
+    let _serial = crate::common::serial_devices();
     let dir = tempfile::tempdir().unwrap();
     let (stylus, generator) = write_roms(dir.path());
     let optical = Emulator::start(EmulatorOptions {
@@ -199,6 +201,7 @@ fn record_writes_every_frame_of_both_ndi_devices() {
 
 #[test]
 fn a_device_failing_mid_run_is_reported_and_all_data_kept() {
+    let _serial = crate::common::serial_devices();
     let dir = tempfile::tempdir().unwrap();
     let (stylus, generator) = write_roms(dir.path());
     let optical = Emulator::start(EmulatorOptions {
@@ -252,6 +255,7 @@ fn a_device_failing_mid_run_is_reported_and_all_data_kept() {
 #[cfg(unix)]
 #[test]
 fn ctrl_c_stops_the_recording_cleanly() {
+    let _serial = crate::common::serial_devices();
     let dir = tempfile::tempdir().unwrap();
     let (stylus, generator) = write_roms(dir.path());
     let optical = Emulator::start(EmulatorOptions {
@@ -293,6 +297,7 @@ fn ctrl_c_stops_the_recording_cleanly() {
 
 #[test]
 fn unusable_arguments_fail_clearly() {
+    let _serial = crate::common::serial_devices();
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("rec.csv");
     let o = emcal().args(["record", "--out"]).arg(&out).output().unwrap();
@@ -384,6 +389,7 @@ fn fit_and_evaluate(dir: &Path, name: &str, sim: &Path, recording: &Path, latenc
 
 #[test]
 fn simulated_sweep_served_by_the_ndi_emulator_fits_like_the_simulators_own_file() {
+    let _serial = crate::common::serial_devices();
     use emcal::core::sample::{Device, Recording, Tool};
     use emcal::devices::ndi::emulator::frames_from_recording;
     use emcal::io::recording::{read_recording, write_recording};
@@ -521,6 +527,7 @@ fn simulated_sweep_served_by_the_ndi_emulator_fits_like_the_simulators_own_file(
 
 #[test]
 fn record_from_the_flock_of_birds_and_ndi_emulators_keeps_every_record() {
+    let _serial = crate::common::serial_devices();
     use emcal::devices::fob::emulator::{EmulatorConfig, FobEmulator};
     let dir = tempfile::tempdir().unwrap();
     let (stylus, generator) = write_roms(dir.path());

@@ -70,3 +70,12 @@ pub fn write_constant_model(
     emcal::io::model::save_model(path, &model, &report).unwrap();
     model
 }
+
+/// Held by every test that opens pseudo-terminals (device emulators): the
+/// kernel reuses `/dev/pts/N` numbers as soon as one is closed, so a driver
+/// that reconnects after its emulator "unplugged" could otherwise open the
+/// next test's emulator. Poisoning (a failed test) does not block the rest.
+pub fn serial_devices() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}

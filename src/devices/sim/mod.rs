@@ -104,6 +104,10 @@ pub struct SimOptions {
     pub max_tilt_deg: f64,
     /// Largest roll of the rod about the vertical (deg); 20.
     pub max_roll_deg: f64,
+    /// Length of the metal-free latency recording (s); 20.
+    pub metal_free_latency_s: f64,
+    /// Length of the in-place latency strokes (s); 8.
+    pub in_place_latency_s: f64,
 }
 
 impl Default for SimOptions {
@@ -133,6 +137,8 @@ impl Default for SimOptions {
             static_averaging: 50,
             max_tilt_deg: 25.0,
             max_roll_deg: 20.0,
+            metal_free_latency_s: 20.0,
+            in_place_latency_s: 8.0,
         }
     }
 }
@@ -472,7 +478,7 @@ impl Rig {
                 let hand = Hand::random(&mut rng, self.inner.base_rotation, 30.0, 25.0, (0.1, 0.3));
                 (
                     motion::varied(&mut rng, centre, o.volume.size_mm, hand),
-                    20.0,
+                    o.metal_free_latency_s,
                     false,
                 )
             }
@@ -480,7 +486,7 @@ impl Rig {
                 let hand = Hand::random(&mut rng, self.inner.base_rotation, 15.0, 15.0, (0.1, 0.25));
                 (
                     motion::strokes(&mut rng, centre, o.volume.size_mm, hand),
-                    8.0,
+                    o.in_place_latency_s,
                     true,
                 )
             }
