@@ -15,7 +15,16 @@ pub const WELL_SAMPLED: u32 = 6;
 
 /// A prominent frame for warnings (red for errors, amber otherwise).
 pub fn alert_frame(ui: &mut egui::Ui, error: bool, add: impl FnOnce(&mut egui::Ui)) {
-    let c = if error { RED } else { AMBER };
+    tinted_frame(ui, if error { RED } else { AMBER }, add);
+}
+
+/// A frame for good news (saved, done).
+pub fn alert_frame_ok(ui: &mut egui::Ui, add: impl FnOnce(&mut egui::Ui)) {
+    tinted_frame(ui, GREEN, add);
+}
+
+/// A full-width frame tinted and outlined in `c`.
+fn tinted_frame(ui: &mut egui::Ui, c: egui::Color32, add: impl FnOnce(&mut egui::Ui)) {
     egui::Frame::new()
         .fill(c.gamma_multiply(0.15))
         .stroke(Stroke::new(2.0, c))
@@ -225,18 +234,4 @@ pub fn error_colour(err_mm: f64, scale_mm: f64) -> Color32 {
     } else {
         lerp_colour(AMBER, RED, (f - 0.5) * 2.0)
     }
-}
-
-/// A frame for good news (saved, done).
-pub fn alert_frame_ok(ui: &mut egui::Ui, add: impl FnOnce(&mut egui::Ui)) {
-    egui::Frame::new()
-        .fill(GREEN.gamma_multiply(0.15))
-        .stroke(Stroke::new(2.0, GREEN))
-        .corner_radius(6.0)
-        .inner_margin(10.0)
-        .show(ui, |ui| {
-            ui.set_width(ui.available_width());
-            add(ui);
-        });
-    ui.add_space(6.0);
 }

@@ -20,7 +20,7 @@ use crate::core::pose::Pose;
 use crate::core::sample::{Sample, Tool};
 use crate::devices::{DeviceError, DeviceStatus, Tracker};
 use std::collections::{BTreeMap, BTreeSet};
-use std::io::{ErrorKind, Read, Write};
+use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -442,12 +442,7 @@ impl Tracker for IgtlTracker {
                 return Ok(out);
             }
             Ok(n) => n,
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted
-                ) =>
-            {
+            Err(e) if crate::devices::igtl::is_quiet_read_error(&e) => {
                 self.update_rate(0);
                 return Ok(out);
             }

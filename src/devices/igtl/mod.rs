@@ -8,3 +8,12 @@ pub mod server;
 
 pub use client::{IgtlClock, IgtlOptions, IgtlTracker};
 pub use server::{CorrectedPose, IgtlServer, ServerOptions, VersionPolicy};
+
+/// Whether a socket read error only means "no data yet" (timeout, would
+/// block, interrupted), as opposed to a broken connection.
+pub fn is_quiet_read_error(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut | std::io::ErrorKind::Interrupted
+    )
+}

@@ -526,12 +526,7 @@ fn reader_loop(shared: &Shared, c: &Client, mut stream: TcpStream) {
         let n = match stream.read(&mut buf) {
             Ok(0) => return remove(shared, c, "closed by the client"),
             Ok(n) => n,
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted
-                ) =>
-            {
+            Err(e) if crate::devices::igtl::is_quiet_read_error(&e) => {
                 continue;
             }
             Err(e) => return remove(shared, c, &format!("read failed: {e}")),
