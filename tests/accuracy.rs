@@ -87,7 +87,7 @@ fn patterns_a_to_e_follow_the_papers_trend_and_c_meets_the_target() {
     );
     assert!(deg(e) >= 3);
     // the estimated accuracy is a fair guide for the dense patterns (within 50%)
-    for o in [d, e] {
+    for o in [c, d, e] {
         let est = o.cal.report.cv.estimated_accuracy_mm;
         assert!(
             (est - o.after_mm).abs() <= 0.5 * o.after_mm,

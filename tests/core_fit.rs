@@ -12,7 +12,7 @@ use emcal::core::basis::{Normalisation, exponents, n_terms};
 use emcal::core::calibration::{
     CalibrationError, CalibrationOptions, LatencySource, calibrate, fit_pairs, running_estimate,
 };
-use emcal::core::coverage::TargetVolume;
+use emcal::core::coverage::{SampledRegion, TargetVolume};
 use emcal::core::hybrid::{Pair, Setup};
 use emcal::core::model::{VectorField, orientation_error, position_error};
 use emcal::core::pose::{Pose, pose_from_parts};
@@ -533,6 +533,76 @@ fn cv_picks_a_low_degree_for_a_linear_field_and_a_higher_one_for_a_cubic() {
     let sel = select(&[&a], &norm, &opts).unwrap();
     assert!(matches!(sel.report.scheme, CvScheme::KFold { k: 5 }));
     assert!(sel.report.chosen_position_degree >= 3, "{:?}", sel.report);
+}
+
+#[test]
+fn held_out_points_outside_their_training_region_are_not_scored() {
+    // V samples only the half x < centre; W the whole volume. The field is
+    // linear where V is and bends sharply beyond it, so a plane fitted on
+    // V is right on V's half and wrong on the other, where the deployed
+    // model would flag inside=0 and limit, not extrapolate.
+    let norm = Normalisation::from_volume(&VOLUME);
+    let v: Vec<[f64; 3]> = sweep_points(2400, false)
+        .into_iter()
+        .filter(|p| p[0] < CENTRE[0])
+        .collect();
+    let w = sweep_points(1200, true);
+    let field = |p: [f64; 3]| {
+        let dx = p[0] - CENTRE[0];
+        [
+            1.0 + 0.02 * dx + 0.002 * dx.max(0.0).powi(2),
+            0.5,
+            -0.01 * (p[1] - CENTRE[1]),
+        ]
+    };
+    let a = pairs_with_error(&v, field, 0.0, 1);
+    let b = pairs_with_error(&w, field, 0.0, 2);
+    let paper = select(&[&a, &b], &norm, &SelectionOptions::default()).unwrap();
+    assert_eq!(paper.report.held_out_inside_fraction, 1.0);
+    for row in &paper.report.rows {
+        assert_eq!(row.position_mm, row.all_position_mm);
+    }
+    let opts = SelectionOptions {
+        held_out_region: Some((VOLUME, Default::default())),
+        ..SelectionOptions::default()
+    };
+    let scored = select(&[&a, &b], &norm, &opts).unwrap();
+    // scored: the held-out points inside the region of the other sweep's
+    // points (the region type is tested on its own in coverage tests);
+    // about half of W lies where V sampled
+    let region_of = |pairs: &[Pair]| {
+        let pts: Vec<[f64; 3]> = pairs.iter().map(emcal::core::model::measured_position).collect();
+        SampledRegion::from_points(&pts, VOLUME, &Default::default())
+    };
+    let inside_of = |held: &[Pair], train: &[Pair]| {
+        let r = region_of(train);
+        held.iter()
+            .filter(|p| r.inside(emcal::core::model::measured_position(p)))
+            .count()
+    };
+    let expected = (inside_of(&a, &b) + inside_of(&b, &a)) as f64 / (a.len() + b.len()) as f64;
+    let f = scored.report.held_out_inside_fraction;
+    assert!((f - expected).abs() < 1e-12, "fraction {f} vs {expected}");
+    assert!((0.5..0.8).contains(&f), "fraction {f}");
+    assert!(inside_of(&b, &a) < b.len() * 6 / 10);
+    let row1 = |s: &emcal::core::selection::Selection| *s.report.rows.iter().find(|r| r.degree == 1).unwrap();
+    // same all-points eq. 18 either way; the scored error leaves out W's
+    // bent half, where V's plane is off by up to 0.002 * 100^2 = 20 mm
+    assert!((row1(&scored).all_position_mm - row1(&paper).all_position_mm).abs() < 1e-9);
+    assert!(
+        row1(&scored).position_mm < 0.7 * row1(&scored).all_position_mm,
+        "{:?}",
+        row1(&scored)
+    );
+    // a training sweep with almost no overlap: that fold is scored on all
+    // of its points, and the report says so
+    let tiny: Vec<Pair> = a.iter().take(40).copied().collect();
+    let sel = select(&[&tiny, &b], &norm, &opts).unwrap();
+    assert!(
+        sel.notes.iter().any(|n| n.contains("scored on all")),
+        "{:?}",
+        sel.notes
+    );
 }
 
 #[test]

@@ -535,6 +535,8 @@ fn sample_model() -> (DistortionModel, FitReport) {
                     degree: d,
                     position_mm: 20.0 / (d as f64 + 1.0),
                     orientation_deg: 2.0 / (d as f64 + 1.0),
+                    all_position_mm: 25.0 / (d as f64 + 1.0),
+                    all_orientation_deg: 2.5 / (d as f64 + 1.0),
                 })
                 .collect(),
             chosen_position_degree: 3,
@@ -545,6 +547,7 @@ fn sample_model() -> (DistortionModel, FitReport) {
             eq18_orientation_deg: 0.0,
             noise_position_rms_mm: 0.0,
             noise_orientation_rms_deg: 0.0,
+            held_out_inside_fraction: 0.8,
         },
         points: PointCounts {
             per_sweep: vec![1600, 1580],

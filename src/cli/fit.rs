@@ -136,16 +136,21 @@ pub fn summary(report: &FitReport) -> String {
         report.volume.size_mm[1],
         report.volume.size_mm[2]
     ));
-    s.push_str("degree  CV position (mm)  CV orientation (deg)\n");
+    s.push_str(&format!(
+        "degree  CV position (mm)  CV orientation (deg)  eq. 18 all points (mm)\n\
+         (CV scores the {:.0}% of held-out points inside their training sweep's region)\n",
+        100.0 * report.cv.held_out_inside_fraction
+    ));
     for r in &report.cv.rows {
         let mark = |chosen: u32| if chosen == r.degree { "*" } else { " " };
         s.push_str(&format!(
-            "{:>6}  {:>15.3}{} {:>19.3}{}\n",
+            "{:>6}  {:>15.3}{} {:>19.3}{} {:>23.3}\n",
             r.degree,
             r.position_mm,
             mark(report.cv.chosen_position_degree),
             r.orientation_deg,
-            mark(report.cv.chosen_orientation_degree)
+            mark(report.cv.chosen_orientation_degree),
+            r.all_position_mm
         ));
     }
     s.push_str(&format!(

@@ -284,6 +284,7 @@ pub fn fit_pairs(
     let sel_options = SelectionOptions {
         max_degree: options.max_degree,
         k_folds: options.k_folds,
+        held_out_region: Some((volume, options.region)),
         ..SelectionOptions::default()
     };
     let selection = select(&sweeps_for_cv, &normalisation, &sel_options).map_err(|e| match e {
@@ -426,6 +427,7 @@ pub fn running_estimate(pairs: &[Pair], volume: &TargetVolume) -> Option<Running
         &SelectionOptions {
             max_degree: 4,
             k_folds: k,
+            held_out_region: Some((*volume, RegionOptions::default())),
             ..SelectionOptions::default()
         },
     )

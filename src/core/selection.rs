@@ -4,7 +4,17 @@
 //!
 //! Two sweeps V, V': fit every degree on V, take the mean held-out error
 //! `eps` on V'; swap for `eps'`; pick the degree with least `eps + eps'`;
-//! `(eps + eps')/2` is the estimated accuracy. One sweep: the points are
+//! `(eps + eps')/2` is the estimated accuracy.
+//!
+//! Held-out points count where the model would be used on them: with
+//! [`SelectionOptions::held_out_region`] set (as [`crate::core::calibration`]
+//! does), a held-out point is scored only if it lies inside the region
+//! sampled by its fold's training points. Outside it, the deployed model
+//! flags a pose `inside=0` and limits its correction, so a polynomial's
+//! extrapolation there is not what the operator gets, and scoring it both
+//! misjudges the degree (it punishes degrees that interpolate best) and
+//! makes the estimate pessimistic by the extrapolated part of a half-data
+//! fit. The paper's all-points eq. 18 stays in every row and the report. One sweep: the points are
 //! split into cubic blocks (about 20-40 mm, i.e. about a second of hand
 //! motion) assigned to K folds in an interleaved pattern, so each held-out
 //! fold is whole pieces of the volume rather than random samples, whose
@@ -14,6 +24,7 @@
 //! tolerance of the best, the lower one wins (the paper's preference).
 
 use crate::core::basis::{self, MAX_DEGREE, Normalisation, n_terms};
+use crate::core::coverage::{RegionOptions, SampledRegion, TargetVolume};
 use crate::core::hybrid::Pair;
 use crate::core::model::{
     LeastSquares, Solution, measured_position, pair_targets, vector_rotation_angle_deg,
@@ -34,10 +45,18 @@ pub enum CvScheme {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct CvRow {
     pub degree: u32,
-    /// Mean held-out position error (mm), `(eps + eps')/2` for two sweeps.
+    /// Mean held-out position error (mm), `(eps + eps')/2` for two sweeps,
+    /// over the held-out points inside their training region when a region
+    /// is used (the selection criterion).
     pub position_mm: f64,
-    /// Mean held-out orientation error (deg).
+    /// Mean held-out orientation error (deg), same points.
     pub orientation_deg: f64,
+    /// The paper's eq. 18 over every held-out point (mm).
+    #[serde(default)]
+    pub all_position_mm: f64,
+    /// Same for orientation (deg).
+    #[serde(default)]
+    pub all_orientation_deg: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -54,8 +73,8 @@ pub struct CvReport {
     pub estimated_accuracy_mm: f64,
     /// Same for orientation (deg).
     pub estimated_accuracy_deg: f64,
-    /// Eq. 18 as the paper defines it, `(eps + eps')/2` of the chosen
-    /// position degree, noise included (mm).
+    /// Eq. 18 as the paper defines it, `(eps + eps')/2` over every
+    /// held-out point, of the chosen position degree, noise included (mm).
     #[serde(default)]
     pub eq18_position_mm: f64,
     /// Same for orientation (deg).
@@ -68,6 +87,15 @@ pub struct CvReport {
     /// Same for the orientation error (deg).
     #[serde(default)]
     pub noise_orientation_rms_deg: f64,
+    /// Fraction of the held-out points that were scored (inside their
+    /// training region; 1 without a region).
+    #[serde(default = "one")]
+    pub held_out_inside_fraction: f64,
+}
+
+/// Serde default of a fraction that is 1 unless stated (older files).
+pub fn one() -> f64 {
+    1.0
 }
 
 /// White measurement noise of the pairs' errors, from second differences
@@ -128,7 +156,18 @@ pub struct SelectionOptions {
     /// A lower degree whose CV error is within this fraction of the best
     /// one is preferred.
     pub tie_tolerance: f64,
+    /// Score held-out points only inside the region their training points
+    /// sample (built with these options); None scores every point, as in
+    /// the paper.
+    pub held_out_region: Option<(TargetVolume, RegionOptions)>,
 }
+
+/// A fold whose held-out points fall inside their training region fewer
+/// than this many times (or for less than [`MIN_INSIDE_FRACTION`] of its
+/// points) is scored on all of its points instead: too few to judge by.
+pub const MIN_INSIDE_POINTS: usize = 30;
+/// See [`MIN_INSIDE_POINTS`].
+pub const MIN_INSIDE_FRACTION: f64 = 0.1;
 
 impl Default for SelectionOptions {
     fn default() -> Self {
@@ -137,6 +176,7 @@ impl Default for SelectionOptions {
             k_folds: 5,
             min_points_per_term: 3.0,
             tie_tolerance: 0.02,
+            held_out_region: None,
         }
     }
 }
@@ -249,6 +289,16 @@ struct HeldOut {
     points: usize,
 }
 
+impl HeldOut {
+    fn add(&mut self, position_mm: f64, orientation_deg: f64) {
+        self.position_mm += position_mm;
+        self.orientation_deg += orientation_deg;
+        self.position_sq += position_mm * position_mm;
+        self.orientation_sq += orientation_deg * orientation_deg;
+        self.points += 1;
+    }
+}
+
 /// Cross-validated selection of the position and orientation degrees.
 /// `sweeps` holds one or two sets of pairs (non-finite pairs must have been
 /// removed by the caller); `normalisation` is shared by all fits.
@@ -299,7 +349,10 @@ pub fn select(
     let mut skipped: Vec<u32> = (0..=max_degree).filter(|d| !candidates.contains(d)).collect();
     let mut notes = vec![];
     // held[f][d]: held-out error sums of fold f with the model of degree d
-    let mut held = vec![vec![HeldOut::default(); max_degree as usize + 1]; fold_pairs.len()];
+    // (every held-out point, the scored ones)
+    let mut held =
+        vec![vec![(HeldOut::default(), HeldOut::default()); max_degree as usize + 1]; fold_pairs.len()];
+    let mut fallback_folds = 0;
     let mut failed = vec![false; max_degree as usize + 1];
     let mut rank_deficient = vec![false; max_degree as usize + 1];
     let mut row = vec![0.0; n_terms(max_degree)];
@@ -326,7 +379,28 @@ pub fn select(
                 Some(s) => rank_deficient[d as usize] |= s.rank_deficient,
             }
         }
-        for pair in &fold_pairs[f] {
+        let scored: Vec<bool> = match &options.held_out_region {
+            None => vec![true; fold_pairs[f].len()],
+            Some((volume, region_options)) => {
+                let train_pts: Vec<[f64; 3]> = (0..fold_pairs.len())
+                    .filter(|&g| g != f)
+                    .flat_map(|g| fold_pairs[g].iter().map(measured_position))
+                    .collect();
+                let region = SampledRegion::from_points(&train_pts, *volume, region_options);
+                let inside: Vec<bool> = fold_pairs[f]
+                    .iter()
+                    .map(|p| region.inside(measured_position(p)))
+                    .collect();
+                let n_in = inside.iter().filter(|v| **v).count();
+                if n_in < MIN_INSIDE_POINTS || (n_in as f64) < MIN_INSIDE_FRACTION * inside.len() as f64 {
+                    fallback_folds += 1;
+                    vec![true; inside.len()]
+                } else {
+                    inside
+                }
+            }
+        };
+        for (pair, &is_scored) in fold_pairs[f].iter().zip(&scored) {
             let u = normalisation.apply(measured_position(pair));
             basis::eval_into(u, max_degree, &mut row);
             let target = pair_targets(pair);
@@ -342,12 +416,11 @@ pub fn select(
                 let de: f64 = (0..3).map(|a| (target[a] - pred[a]).powi(2)).sum::<f64>().sqrt();
                 let dq =
                     vector_rotation_angle_deg([target[3], target[4], target[5]], [pred[3], pred[4], pred[5]]);
-                let h = &mut held[f][d];
-                h.position_mm += de;
-                h.orientation_deg += dq;
-                h.position_sq += de * de;
-                h.orientation_sq += dq * dq;
-                h.points += 1;
+                let (all, sc) = &mut held[f][d];
+                all.add(de, dq);
+                if is_scored {
+                    sc.add(de, dq);
+                }
             }
         }
     }
@@ -358,8 +431,11 @@ pub fn select(
             skipped.push(d);
             continue;
         }
-        let hs: Vec<HeldOut> = held.iter().map(|h| h[d as usize]).collect();
-        let average = |value: &dyn Fn(&HeldOut) -> f64| -> f64 {
+        let average = |scored: bool, value: &dyn Fn(&HeldOut) -> f64| -> f64 {
+            let hs: Vec<HeldOut> = held
+                .iter()
+                .map(|h| if scored { h[d as usize].1 } else { h[d as usize].0 })
+                .collect();
             match scheme {
                 // (eps + eps') / 2
                 CvScheme::TwoFold => {
@@ -372,9 +448,12 @@ pub fn select(
                 }
             }
         };
-        let position_mm = average(&|h| h.position_mm);
-        let orientation_deg = average(&|h| h.orientation_deg);
-        mean_squares.push((average(&|h| h.position_sq), average(&|h| h.orientation_sq)));
+        let position_mm = average(true, &|h| h.position_mm);
+        let orientation_deg = average(true, &|h| h.orientation_deg);
+        mean_squares.push((
+            average(true, &|h| h.position_sq),
+            average(true, &|h| h.orientation_sq),
+        ));
         if rank_deficient[d as usize] {
             notes.push(format!(
                 "degree {d}: the training points do not determine every term (too flat or too thin a sweep)"
@@ -384,6 +463,8 @@ pub fn select(
             degree: d,
             position_mm,
             orientation_deg,
+            all_position_mm: average(false, &|h| h.position_mm),
+            all_orientation_deg: average(false, &|h| h.orientation_deg),
         });
     }
     skipped.sort_unstable();
@@ -392,6 +473,12 @@ pub fn select(
         notes.push(format!(
             "degrees {skipped:?} not tried: a training fold has fewer than {} points per term ({min_train} points)",
             options.min_points_per_term
+        ));
+    }
+    if fallback_folds > 0 {
+        notes.push(format!(
+            "{fallback_folds} cross-validation fold(s) had too few held-out points inside the region of \
+             their training points and were scored on all of them (extrapolation included)"
         ));
     }
     if rows.is_empty() {
@@ -413,6 +500,8 @@ pub fn select(
             .unwrap_or((f64::NAN, f64::NAN))
     };
     let (noise_mm, noise_deg) = pair_noise_rms(sweeps).unwrap_or((0.0, 0.0));
+    let scored_points: usize = held.iter().map(|h| h[pos.degree as usize].1.points).sum();
+    let held_out_inside_fraction = scored_points as f64 / total.max(1) as f64;
     Ok(Selection {
         report: CvReport {
             scheme,
@@ -420,10 +509,11 @@ pub fn select(
             chosen_orientation_degree: ori.degree,
             estimated_accuracy_mm: noise_corrected(pos.position_mm, ms_of(pos.degree).0, noise_mm),
             estimated_accuracy_deg: noise_corrected(ori.orientation_deg, ms_of(ori.degree).1, noise_deg),
-            eq18_position_mm: pos.position_mm,
-            eq18_orientation_deg: ori.orientation_deg,
+            eq18_position_mm: pos.all_position_mm,
+            eq18_orientation_deg: ori.all_orientation_deg,
             noise_position_rms_mm: noise_mm,
             noise_orientation_rms_deg: noise_deg,
+            held_out_inside_fraction,
             rows,
         },
         folds: systems,

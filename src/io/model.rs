@@ -271,6 +271,9 @@ pub struct ReportFile {
     pub noise_position_rms_mm: f64,
     #[serde(default)]
     pub noise_orientation_rms_deg: f64,
+    /// Fraction of held-out points scored by the CV (inside their training region).
+    #[serde(default = "crate::core::selection::one")]
+    pub held_out_inside_fraction: f64,
     pub points: PointCounts,
     pub coverage_fraction: f64,
     pub volume: TargetVolume,
@@ -301,6 +304,7 @@ impl ReportFile {
             eq18_accuracy_deg: r.cv.eq18_orientation_deg,
             noise_position_rms_mm: r.cv.noise_position_rms_mm,
             noise_orientation_rms_deg: r.cv.noise_orientation_rms_deg,
+            held_out_inside_fraction: r.cv.held_out_inside_fraction,
             points: r.points.clone(),
             coverage_fraction: r.coverage_fraction,
             volume: r.volume,
@@ -327,6 +331,7 @@ impl ReportFile {
                 eq18_orientation_deg: self.eq18_accuracy_deg,
                 noise_position_rms_mm: self.noise_position_rms_mm,
                 noise_orientation_rms_deg: self.noise_orientation_rms_deg,
+                held_out_inside_fraction: self.held_out_inside_fraction,
             },
             points: self.points.clone(),
             volume: self.volume,

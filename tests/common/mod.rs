@@ -54,6 +54,7 @@ pub fn write_constant_model(
             eq18_orientation_deg: 0.0,
             noise_position_rms_mm: 0.0,
             noise_orientation_rms_deg: 0.0,
+            held_out_inside_fraction: 1.0,
         },
         points: PointCounts {
             per_sweep: vec![],
