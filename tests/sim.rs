@@ -359,7 +359,7 @@ fn hybrid_pairs_with_the_true_clock_give_the_truth() {
     let speeds = speeds_mm_s(&rec.magnetic_truth);
     let median = percentile(&speeds, 0.5);
     assert!(
-        (120.0..=300.0).contains(&median),
+        (180.0..=400.0).contains(&median),
         "in-place median speed {median:.0} mm/s"
     );
     let with_clock = pair_truth_error(
@@ -397,8 +397,9 @@ fn clock_drift_follows_the_clock_correction_convention() {
         &sim,
         &ClockCorrection::from_latency_s(0.028),
     );
-    // interpolation error of the 20 Hz optical stream only
-    assert!(right < 0.5, "{right:.3} mm");
+    // interpolation error of the 20 Hz optical stream only (fast motion,
+    // median ~175 mm/s: linear interpolation between 50 ms samples)
+    assert!(right < 1.0, "{right:.3} mm");
     assert!(latency_only > 3.0 * right, "{latency_only:.3} vs {right:.3} mm");
 }
 
@@ -407,14 +408,14 @@ fn latency_recordings_have_the_intended_motion() {
     let sim = rig(SimOptions::default());
     let free = sim.latency_recording_with_truth(LatencyKind::MetalFree, 3, 0.0);
     let duration = free.magnetic_truth.last().unwrap().t_host_s - free.magnetic_truth[0].t_host_s;
-    assert!((19.0..=21.0).contains(&duration));
+    assert!((39.0..=41.0).contains(&duration));
     let s = speeds_mm_s(&free.magnetic_truth);
     let (p05, p95) = (percentile(&s, 0.05), percentile(&s, 0.95));
     eprintln!(
         "metal-free speeds: 5% {p05:.0}, 50% {:.0}, 95% {p95:.0} mm/s",
         percentile(&s, 0.5)
     );
-    assert!(p05 < 60.0 && p95 > 300.0 && p95 < 650.0, "{p05} {p95}");
+    assert!(p05 < 60.0 && p95 > 300.0 && p95 < 700.0, "{p05} {p95}");
     // metal-free: the readings are the truth but for noise
     let pairs: Vec<f64> = free
         .magnetic_truth
@@ -424,7 +425,7 @@ fn latency_recordings_have_the_intended_motion() {
     assert!(pairs.iter().all(|e| *e < 1e-6));
     let in_place = sim.latency_recording_with_truth(LatencyKind::InPlace, 3, 0.0);
     let duration = in_place.magnetic_truth.last().unwrap().t_host_s - in_place.magnetic_truth[0].t_host_s;
-    assert!((7.5..=8.5).contains(&duration));
+    assert!((14.5..=15.5).contains(&duration));
     let distorted = mean(
         in_place
             .magnetic_truth

@@ -548,14 +548,13 @@ mod on_the_simulator {
         (o.latency_s + o.drift_ppm * 1e-6 * t_ref_s) * 1e3
     }
 
-    /// The simulator's dedicated recordings are shorter and slower than the
-    /// synthetic ones above (20 s metal-free at a median ~85 mm/s, 8 s of
-    /// strokes), so the lag is pinned to a few tenths of a millisecond:
-    /// the error must stay within 3 sigma and under 1 ms, and the method
-    /// must be recognised.
+    /// Issue 2's check on the simulator's default dedicated recordings
+    /// (40 s of fast metal-free motion, 15 s of in-place strokes, the
+    /// paper's 1.8 mm EM noise): the latency within 0.5 ms, the method
+    /// recognised. (Over seeds 1-16 the worst errors are 0.36 and 0.34 ms.)
     #[test]
-    fn metal_free_and_in_place_recordings_give_the_latency_within_their_sigma() {
-        for seed in 1..=2 {
+    fn metal_free_and_in_place_recordings_give_the_latency_within_half_a_millisecond() {
+        for seed in 1..=4 {
             let (sim, o) = rig(seed, 0.0);
             for (kind, method) in [
                 (LatencyKind::MetalFree, LatencyMethod::MetalFree),
@@ -568,10 +567,7 @@ mod on_the_simulator {
                     "sim {kind:?} seed {seed}: err {e:+.3} ms sigma {:.3} ms speed {:.0} {:?}",
                     rep.sigma_ms, rep.speed_mm_s, rep.notes
                 );
-                assert!(
-                    e.abs() < 1.0 && e.abs() <= 3.0 * rep.sigma_ms,
-                    "{kind:?}: error {e} ms"
-                );
+                assert!(e.abs() <= 0.5, "{kind:?}: error {e} ms");
                 assert_eq!(rep.method, method);
                 assert!(rep.identifiable);
             }

@@ -969,7 +969,8 @@ impl Problem {
             }
         }
         let n: usize = (0..self.nblocks).filter(|&b| sc.used[b]).map(|b| sc.n[b]).sum();
-        let dof = (3 * n) as f64 - (k * blocks_used + p) as f64;
+        // k basis functions per block for each of the three coordinates
+        let dof = (3 * n) as f64 - (3 * k * blocks_used + p) as f64;
         if n < MIN_POINTS || dof < 1.0 {
             return None;
         }

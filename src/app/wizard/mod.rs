@@ -84,10 +84,11 @@ impl Capture {
             Capture::W => "sweep V'",
         }
     }
-    /// Recommended duration (s): ~35 s in all for the two sweeps, a few seconds of strokes.
+    /// Recommended duration (s): ~35 s in all for the two sweeps; 15 s of
+    /// quick strokes pin the lag to ~0.2 ms under the paper's EM noise.
     pub fn target_s(self) -> f64 {
         match self {
-            Capture::Latency => 8.0,
+            Capture::Latency => 15.0,
             Capture::V | Capture::W => 17.5,
         }
     }
@@ -96,7 +97,7 @@ impl Capture {
 /// Recommended hand speed during the sweeps (mm/s).
 pub const SWEEP_SPEED_BAND_MM_S: (f64, f64) = (20.0, 250.0);
 /// Speed the latency strokes should reach ("faster" below it) (mm/s).
-pub const LATENCY_GOOD_SPEED_MM_S: f64 = 120.0;
+pub const LATENCY_GOOD_SPEED_MM_S: f64 = 200.0;
 /// The running estimate is refreshed at most this often (s of sample time).
 pub const ESTIMATE_PERIOD_S: f64 = 0.5;
 

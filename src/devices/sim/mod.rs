@@ -104,9 +104,10 @@ pub struct SimOptions {
     pub max_tilt_deg: f64,
     /// Largest roll of the rod about the vertical (deg); 20.
     pub max_roll_deg: f64,
-    /// Length of the metal-free latency recording (s); 20.
+    /// Length of the metal-free latency recording (s); 40 (with the EM
+    /// noise of Table 1, 40 s of fast motion pin the lag to ~0.15 ms).
     pub metal_free_latency_s: f64,
-    /// Length of the in-place latency strokes (s); 8.
+    /// Length of the in-place latency strokes (s); 15.
     pub in_place_latency_s: f64,
 }
 
@@ -137,8 +138,8 @@ impl Default for SimOptions {
             static_averaging: 50,
             max_tilt_deg: 25.0,
             max_roll_deg: 20.0,
-            metal_free_latency_s: 20.0,
-            in_place_latency_s: 8.0,
+            metal_free_latency_s: 40.0,
+            in_place_latency_s: 15.0,
         }
     }
 }
@@ -456,9 +457,10 @@ impl Rig {
         )
     }
 
-    /// A dedicated latency recording: `MetalFree` is ~20 s of fast varied
-    /// motion (10-500 mm/s) with the metal removed; `InPlace` is ~8 s of
-    /// quick back-and-forth strokes (150-300 mm/s) inside the distorted volume.
+    /// A dedicated latency recording: `MetalFree` is ~40 s of fast varied
+    /// motion (median ~175 mm/s, 5% 25, 95% 650 mm/s) with the metal removed;
+    /// `InPlace` is ~15 s of quick back-and-forth strokes (+-40-50 mm at
+    /// 1.3-1.7 Hz) inside the distorted volume.
     pub fn latency_recording(&self, kind: LatencyKind, seed: u64, t0_s: f64) -> Recording {
         self.latency_recording_with_truth(kind, seed, t0_s).recording
     }

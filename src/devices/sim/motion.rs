@@ -420,9 +420,9 @@ impl Motion {
 pub(crate) fn varied<R: Rng>(rng: &mut R, centre_mm: Vector3<f64>, size_mm: [f64; 3], hand: Hand) -> Motion {
     let axis = |rng: &mut R, half: f64| {
         vec![
-            Harmonic::random(rng, (0.3 * half, 0.4 * half), (0.25, 0.45)),
-            Harmonic::random(rng, (0.15 * half, 0.22 * half), (0.6, 0.9)),
-            Harmonic::random(rng, (0.05 * half, 0.08 * half), (1.1, 1.6)),
+            Harmonic::random(rng, (0.3 * half, 0.4 * half), (0.5, 0.85)),
+            Harmonic::random(rng, (0.15 * half, 0.22 * half), (1.2, 1.7)),
+            Harmonic::random(rng, (0.05 * half, 0.08 * half), (2.1, 3.0)),
         ]
     };
     let axes = [
@@ -441,8 +441,8 @@ pub(crate) fn varied<R: Rng>(rng: &mut R, centre_mm: Vector3<f64>, size_mm: [f64
 
 /// Quick back-and-forth strokes about `centre_mm` for an in-place latency recording.
 pub(crate) fn strokes<R: Rng>(rng: &mut R, centre_mm: Vector3<f64>, size_mm: [f64; 3], hand: Hand) -> Motion {
-    let amp = rng.random_range(30.0..38.0);
-    let stroke = Harmonic::random(rng, (amp, amp), (1.05, 1.3));
+    let amp = rng.random_range(40.0..50.0);
+    let stroke = Harmonic::random(rng, (amp, amp), (1.3, 1.7));
     let heading = Harmonic::random(rng, (0.6, 0.9), (0.05, 0.09));
     let drift = |rng: &mut R, half: f64| Harmonic::random(rng, (0.25 * half, 0.35 * half), (0.04, 0.08));
     Motion::Strokes {
