@@ -87,7 +87,7 @@ impl Normalisation {
 
 /// Number of monomials of total degree <= r in three variables:
 /// (r+1)(r+2)(r+3)/6 = 1, 4, 10, 20, 35 for r = 0..4.
-pub fn n_terms(degree: u32) -> usize {
+pub const fn n_terms(degree: u32) -> usize {
     let r = degree as usize;
     (r + 1) * (r + 2) * (r + 3) / 6
 }
@@ -111,8 +111,9 @@ pub fn exponents(degree: u32) -> Vec<[u32; 3]> {
     out
 }
 
-/// Powers `u^0 ..= u^degree` of each coordinate, on the stack.
-#[inline]
+/// Powers `u^0 ..= u^degree` of each coordinate, on the stack (entries
+/// above `degree` stay 1). Inlined: it sits on `correct`'s hot path.
+#[inline(always)]
 fn powers(u: [f64; 3], degree: usize) -> [[f64; MAX_DEGREE as usize + 1]; 3] {
     let mut p = [[1.0; MAX_DEGREE as usize + 1]; 3];
     for (a, pa) in p.iter_mut().enumerate() {
@@ -123,22 +124,38 @@ fn powers(u: [f64; 3], degree: usize) -> [[f64; MAX_DEGREE as usize + 1]; 3] {
     p
 }
 
+/// Exponents of every term up to [`MAX_DEGREE`] in the documented order,
+/// built at compile time (the same loops as [`exponents`]).
+const EXPONENTS: [[u8; 3]; n_terms(MAX_DEGREE)] = {
+    let mut out = [[0u8; 3]; n_terms(MAX_DEGREE)];
+    let mut t = 0;
+    let mut d = 0;
+    while d <= MAX_DEGREE as u8 {
+        let mut i = d as i32;
+        while i >= 0 {
+            let mut j = (d as i32) - i;
+            while j >= 0 {
+                out[t] = [i as u8, j as u8, d - i as u8 - j as u8];
+                t += 1;
+                j -= 1;
+            }
+            i -= 1;
+        }
+        d += 1;
+    }
+    out
+};
+
 /// Call `f(term_index, monomial_value)` for every term of degree <= `degree`
 /// at normalised coordinates `u`, in the documented order. Powers are built
-/// incrementally on the stack; nothing is allocated.
+/// incrementally on the stack; nothing is allocated. One flat loop over a
+/// compile-time exponent table (the hot path of `correct`).
 #[inline]
 pub fn for_each_monomial(u: [f64; 3], degree: u32, mut f: impl FnMut(usize, f64)) {
     let r = degree.min(MAX_DEGREE) as usize;
     let [px, py, pz] = powers(u, r);
-    let mut t = 0;
-    for d in 0..=r {
-        for i in (0..=d).rev() {
-            let xi = px[i];
-            for j in (0..=d - i).rev() {
-                f(t, xi * py[j] * pz[d - i - j]);
-                t += 1;
-            }
-        }
+    for (t, e) in EXPONENTS[..n_terms(r as u32)].iter().enumerate() {
+        f(t, px[e[0] as usize] * py[e[1] as usize] * pz[e[2] as usize]);
     }
 }
 

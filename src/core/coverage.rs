@@ -218,6 +218,16 @@ impl SampledRegion {
     /// The region of a set of fitted (measured) positions; non-finite
     /// points are ignored. With no finite point, nothing is inside.
     pub fn from_points(points_mm: &[[f64; 3]], volume: TargetVolume, options: &RegionOptions) -> Self {
+        let mut r = Self::occupancy_of(points_mm, volume, options);
+        r.nearest = r.nearest_table();
+        r
+    }
+
+    /// The occupancy of [`Self::from_points`] without the limiter's
+    /// nearest-voxel table (the costly part): `inside` is exact, while
+    /// `limit` leaves every outside point where it is. For membership
+    /// tests such as cross-validation's; never for a model.
+    pub fn occupancy_of(points_mm: &[[f64; 3]], volume: TargetVolume, options: &RegionOptions) -> Self {
         let finite: Vec<[f64; 3]> = points_mm
             .iter()
             .copied()
@@ -281,7 +291,6 @@ impl SampledRegion {
             }
         }
         r.occupancy = occ;
-        r.nearest = r.nearest_table();
         r
     }
 
@@ -355,8 +364,9 @@ impl SampledRegion {
     fn voxel_of(&self, p: [f64; 3]) -> Option<usize> {
         let mut c = [0usize; 3];
         for a in 0..3 {
-            let f = ((p[a] - self.origin_mm[a]) / self.voxel_mm).floor();
-            // NaN fails both comparisons
+            let f = (p[a] - self.origin_mm[a]) / self.voxel_mm;
+            // NaN fails both comparisons; for f >= 0 truncation is floor
+            // (and much cheaper than a libm call on baseline x86-64)
             if !(f >= 0.0 && f < self.dims[a] as f64) {
                 return None;
             }
@@ -496,7 +506,8 @@ impl SampledRegion {
         }
         let mut c = [0usize; 3];
         for a in 0..3 {
-            let f = ((p_mm[a] - self.origin_mm[a]) / self.voxel_mm).floor();
+            // clamped to >= 0 first, so truncation is floor
+            let f = (p_mm[a] - self.origin_mm[a]) / self.voxel_mm;
             c[a] = f.clamp(0.0, (self.dims[a] - 1) as f64) as usize;
         }
         let n = self.nearest[self.index(c)] as usize;

@@ -386,7 +386,7 @@ pub fn select(
                     .filter(|&g| g != f)
                     .flat_map(|g| fold_pairs[g].iter().map(measured_position))
                     .collect();
-                let region = SampledRegion::from_points(&train_pts, *volume, region_options);
+                let region = SampledRegion::occupancy_of(&train_pts, *volume, region_options);
                 let inside: Vec<bool> = fold_pairs[f]
                     .iter()
                     .map(|p| region.inside(measured_position(p)))
