@@ -98,6 +98,25 @@ fn patterns_a_to_e_follow_the_papers_trend_and_c_meets_the_target() {
 }
 
 #[test]
+fn pattern_c_meets_the_target_on_more_seeds() {
+    // seed 1 is checked above with the other patterns; seeds 2-4 here
+    // (README gives seeds 1-8: 1.00-1.09 mm, estimate 1.01-1.63x)
+    let rig = Rig::new(&SimOptions::default());
+    let grid = rig.truth_grid(20.0);
+    for seed in 2..=4 {
+        let c = run(&rig, &grid, Pattern::C, seed);
+        assert!(c.after_mm <= 1.2, "seed {seed}: corrected {} mm", c.after_mm);
+        assert!(c.before_mm / c.after_mm >= 15.0, "seed {seed}");
+        let est = c.cal.report.cv.estimated_accuracy_mm;
+        assert!(
+            (est - c.after_mm).abs() <= 0.5 * c.after_mm,
+            "seed {seed}: estimate {est} vs true {}",
+            c.after_mm
+        );
+    }
+}
+
+#[test]
 fn pattern_a_is_never_worse_than_uncorrected_where_it_claims_validity_and_warns() {
     let rig = Rig::new(&SimOptions::default());
     let grid = rig.truth_grid(20.0);
