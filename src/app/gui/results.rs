@@ -88,13 +88,19 @@ pub fn show_calibration(ui: &mut egui::Ui, cal: &Calibration) {
         ui.add_space(30.0);
         widgets::big_number(
             ui,
-            "Mean error before » after",
+            "Sweep points: mean error before » after",
             &format!(
                 "{:.1} » {:.2} mm",
                 r.uncorrected_mean_mm, r.corrected_residual_mean_mm
             ),
             None,
-        );
+        )
+        .on_hover_text(format!(
+            "Measured on the calibration points themselves, so 'after' includes their own \
+             tracker noise ({:.2} mm RMS per point); the estimated accuracy is for a steady \
+             reading, with that noise taken out.",
+            r.cv.noise_position_rms_mm
+        ));
         ui.add_space(30.0);
         let method = match r.latency.method {
             LatencyMethod::MetalFree => "metal-free recording",
@@ -241,11 +247,17 @@ fn residual_map(ui: &mut egui::Ui, cal: &Calibration) {
         .filter(|x| x.is_finite())
         .fold(0.0f64, f64::max)
         .max(0.5);
-    let side = ui.available_width().min(260.0);
+    // equal axes: one mm is the same length along x and y
+    let (sx, sy) = (v.size_mm[0].max(1e-6), v.size_mm[1].max(1e-6));
+    // as large as fits (at most 260 px), never below 120 px on its long side
+    let fit_w = ui.available_width().min(260.0) as f64;
+    let fit_h = (ui.available_height() - 24.0).clamp(120.0, 260.0) as f64;
+    let px_per_mm = (fit_w / sx).min(fit_h / sy);
+    let (w_px, h_px) = ((sx * px_per_mm) as f32, (sy * px_per_mm) as f32);
     ui.label(format!(
-        "Residual map (x-y, all z): green 0 mm to red {scale:.1} mm"
+        "Residual map (x-y, all z, {sx:.0} x {sy:.0} mm): green 0 mm to red {scale:.1} mm"
     ));
-    let (resp, painter) = ui.allocate_painter(vec2(side, side), Sense::hover());
+    let (resp, painter) = ui.allocate_painter(vec2(w_px, h_px), Sense::hover());
     let rect = resp.rect;
     painter.rect_stroke(
         rect,
@@ -264,8 +276,8 @@ fn residual_map(ui: &mut egui::Ui, cal: &Calibration) {
             continue;
         }
         let p = pos2(
-            rect.left() + fx.clamp(0.0, 1.0) as f32 * side,
-            rect.bottom() - fy.clamp(0.0, 1.0) as f32 * side,
+            rect.left() + fx.clamp(0.0, 1.0) as f32 * w_px,
+            rect.bottom() - fy.clamp(0.0, 1.0) as f32 * h_px,
         );
         painter.circle_filled(p, 2.5, widgets::error_colour(r.after_mm, scale));
     }

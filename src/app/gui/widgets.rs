@@ -38,7 +38,8 @@ fn tinted_frame(ui: &mut egui::Ui, c: egui::Color32, add: impl FnOnce(&mut egui:
 }
 
 /// A big number with a caption above it, readable from a few metres.
-pub fn big_number(ui: &mut egui::Ui, caption: &str, value: &str, colour: Option<Color32>) {
+/// Returns the response of the whole block (for a hover text).
+pub fn big_number(ui: &mut egui::Ui, caption: &str, value: &str, colour: Option<Color32>) -> egui::Response {
     ui.vertical(|ui| {
         ui.label(RichText::new(caption).size(18.0).weak());
         let mut t = RichText::new(value).size(44.0).strong();
@@ -46,7 +47,8 @@ pub fn big_number(ui: &mut egui::Ui, caption: &str, value: &str, colour: Option<
             t = t.color(c);
         }
         ui.label(t);
-    });
+    })
+    .response
 }
 
 /// Colour of a cell with `count` samples.
