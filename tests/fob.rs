@@ -394,11 +394,11 @@ fn streams_the_served_poses_with_frames_and_ordered_timestamps() {
     let mut t = FobTracker::open(emu.path(), &opts).unwrap();
     assert_eq!(t.revision(), Some((3, 67)));
     assert_eq!(emu.hemisphere(), Some(Hemisphere::Lower));
-    let t0 = emcal::devices::fob::host_time_s();
+    let t0 = emcal::devices::host_time_s();
     let want = poses(300, 400.0);
     emu.push_poses(want.clone());
     let run = read_all(&mut t, &emu, 0, Duration::from_secs(10));
-    let t1 = emcal::devices::fob::host_time_s();
+    let t1 = emcal::devices::host_time_s();
     assert!(run.error.is_none(), "{:?}", run.error);
     // the reply to the opening `B` (identity) comes first, then the sweep
     assert_eq!(run.samples.len(), want.len() + 1);

@@ -828,7 +828,7 @@ fn real_time_replay_gives_one_sample_per_frame_stamped_on_arrival() {
     // see the pre-roll (all tools missing, frame number first_frame - 1).
     let times: Vec<f64> = (0..40).map(|i| 0.3 + 0.02 * i as f64).collect();
     let origin = Instant::now();
-    let origin_host_s = emcal::devices::ndi::host_time_s();
+    let origin_host_s = emcal::devices::host_time_s();
     let opts = EmulatorOptions {
         frames: frames(40, 2),
         frame_times_s: Some(times.clone()),

@@ -422,7 +422,7 @@ fn simulated_sweep_served_by_the_ndi_emulator_fits_like_the_simulators_own_file(
     let schedule: Vec<f64> = times.iter().map(|t| LEAD_S + t / K).collect();
     let n_frames = frames.len();
     let origin = Instant::now();
-    let origin_host_s = emcal::devices::ndi::host_time_s();
+    let origin_host_s = emcal::devices::host_time_s();
     let optical = Emulator::start(EmulatorOptions {
         frames,
         frame_times_s: Some(schedule.clone()),

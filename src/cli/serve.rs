@@ -291,7 +291,7 @@ impl SimReceiver {
             ..SimOptions::default()
         };
         let rig = Rig::new(&options);
-        let t0_s = crate::devices::igtl::client::host_now_s();
+        let t0_s = crate::devices::host_time_s();
         SimReceiver {
             samples: Box::new(
                 rig.live(Pattern::C, 40.0, 1, t0_s)

@@ -16,6 +16,27 @@ pub mod sim;
 
 pub use crate::core::sample::{Device, Recording, Sample, Tool};
 
+/// The host clock every device of this process stamps its samples with
+/// (NDI and Flock of Birds replies, OpenIGTLink arrivals): seconds since
+/// the Unix epoch, the wall clock read once at the first call and a
+/// monotonic clock counting from there. One clock for every device, so
+/// streams from different devices share one time base, and an NTP step or
+/// slew during a session cannot shift one stream against another (which
+/// would read as latency).
+pub fn host_time_s() -> f64 {
+    use std::sync::OnceLock;
+    use std::time::{Instant, SystemTime, UNIX_EPOCH};
+    static ANCHOR: OnceLock<(Instant, f64)> = OnceLock::new();
+    let (at, unix_s) = ANCHOR.get_or_init(|| {
+        let unix_s = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map(|d| d.as_secs_f64())
+            .unwrap_or(0.0);
+        (Instant::now(), unix_s)
+    });
+    unix_s + at.elapsed().as_secs_f64()
+}
+
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};

@@ -35,8 +35,7 @@ use codec::{
 use serialport::SerialPort;
 use std::collections::VecDeque;
 use std::io::{Read, Write};
-use std::sync::OnceLock;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 /// How records are requested.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -150,19 +149,7 @@ impl FobOptions {
     }
 }
 
-/// Host time in seconds (Unix epoch), monotonic within the process: the
-/// wall clock is read once and a monotonic clock counts from there.
-pub fn host_time_s() -> f64 {
-    static ANCHOR: OnceLock<(Instant, f64)> = OnceLock::new();
-    let (t0, unix0) = ANCHOR.get_or_init(|| {
-        let unix = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map(|d| d.as_secs_f64())
-            .unwrap_or(0.0);
-        (Instant::now(), unix)
-    });
-    unix0 + t0.elapsed().as_secs_f64()
-}
+pub use crate::devices::host_time_s;
 
 type Port = serialport::TTYPort;
 

@@ -18,11 +18,12 @@
 use super::codec::{Body, CodecError, Decoder, HeaderVersion, Message, STATUS_OK, Status, Timestamp};
 use crate::core::pose::Pose;
 use crate::core::sample::{Sample, Tool};
+use crate::devices::host_time_s;
 use crate::devices::{DeviceError, DeviceStatus, Tracker};
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 /// PLUS / Slicer default port.
 pub const DEFAULT_PORT: u16 = 18944;
@@ -125,14 +126,6 @@ pub fn normalise_address(addr: &str) -> String {
     }
 }
 
-/// Seconds since the Unix epoch on the host clock.
-pub fn host_now_s() -> f64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_secs_f64())
-        .unwrap_or(0.0)
-}
-
 /// An OpenIGTLink server read as a tracker.
 pub struct IgtlTracker {
     addr: String,
@@ -228,7 +221,7 @@ impl IgtlTracker {
             let hello = Message {
                 version: HeaderVersion::V2,
                 device_name: "emcal".into(),
-                timestamp: Timestamp::from_secs_f64(host_now_s()),
+                timestamp: Timestamp::from_secs_f64(host_time_s()),
                 message_id: 0,
                 metadata: vec![("emcal".into(), "client".into())],
                 body: Body::Status(Status {
@@ -243,7 +236,7 @@ impl IgtlTracker {
         if self.options.request_tdata {
             let stt = Message::v1(
                 "",
-                Timestamp::from_secs_f64(host_now_s()),
+                Timestamp::from_secs_f64(host_time_s()),
                 Body::StartTrackingData {
                     resolution_ms: 0,
                     coordinate_name: String::new(),
@@ -451,7 +444,7 @@ impl Tracker for IgtlTracker {
                 return Ok(out);
             }
         };
-        let arrival_s = host_now_s();
+        let arrival_s = host_time_s();
         self.decoder.push(&self.buf[..n]);
         while let Some(r) = self.decoder.next_message() {
             match r {

@@ -92,20 +92,7 @@ impl NdiConfig {
     }
 }
 
-/// The host clock every device in this process stamps samples with:
-/// monotonic, in seconds, anchored to the Unix epoch at the first call.
-pub fn host_time_s() -> f64 {
-    use std::sync::OnceLock;
-    static ANCHOR: OnceLock<(Instant, f64)> = OnceLock::new();
-    let (at, unix_s) = ANCHOR.get_or_init(|| {
-        let unix_s = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_secs_f64())
-            .unwrap_or(0.0);
-        (Instant::now(), unix_s)
-    });
-    unix_s + at.elapsed().as_secs_f64()
-}
+pub use crate::devices::host_time_s;
 
 /// Port read timeout: short, so `read` stays well under 100 ms.
 const READ_SLICE: Duration = Duration::from_millis(20);
