@@ -1,6 +1,7 @@
 //! The wizard state machine driven through a session with the simulated rig
 //! replayed as fast as possible: the full flow to a saved model, skipping
-//! the latency step, discarding a sweep, and a device closing mid-sweep.
+//! the latency step, discarding a sweep, a device closing mid-sweep, and the
+//! verify step against a still rod.
 //! Truth comes from the simulator (what the operator's recordings were, and
 //! the static truth grid), not from the wizard itself.
 
@@ -256,4 +257,59 @@ fn the_operator_seeds_differ_per_cue() {
     ]
     .map(|c| SimOperator::seed_for(1, c));
     assert!(s[0] != s[1] && s[1] != s[2] && s[0] != s[2]);
+}
+
+#[test]
+fn verify_compares_the_corrected_pose_with_the_optical_truth_of_a_still_rod() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut d, rig, script) = driver_at_latency(dir.path(), 8);
+    d.session.act(Action::SkipLatency);
+    d.capture(&script).unwrap();
+    d.capture(&script).unwrap();
+    d.until("the compute step", |s| !s.wizard.computing).unwrap();
+    assert_eq!(d.session.step(), Step::Review);
+    d.session.act(Action::Verify);
+    assert_eq!(d.session.step(), Step::Verify);
+    // The rod clamped at the interior grid node where the distortion is
+    // largest; the simulator knows where it truly is.
+    let grid = rig.truth_grid(20.0);
+    let cal = d.session.wizard.calibration.clone().unwrap();
+    let (node, uncorrected) = grid
+        .measured
+        .iter()
+        .zip(&grid.truth)
+        .filter(|(m, _)| cal.model.correct(m).inside)
+        .map(|(m, t)| (t, (m.translation.vector - t.translation.vector).norm()))
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap();
+    assert!(uncorrected > 10.0, "{uncorrected}");
+    let t0 = script.progress.last_t_s() + 1.0;
+    let still = rig.static_recording(node, 3.0, 81, t0).recording;
+    d.session.add_device(Box::new(Replay::recording(
+        "rod held still",
+        still,
+        Pacing::AsFastAsPossible,
+    )));
+    d.until("40 verified readings", |s| {
+        s.wizard.verify.recent_errors_mm.len() >= 40
+    })
+    .unwrap();
+    let v = &d.session.wizard.verify;
+    // the optical truth it shows is where the rod is (optical noise 0.35 mm)
+    let o = v.optical_mm.unwrap();
+    let at = node.translation.vector;
+    let off = ((o[0] - at.x).powi(2) + (o[1] - at.y).powi(2) + (o[2] - at.z).powi(2)).sqrt();
+    assert!(off < 1.5, "optical truth {off} mm away");
+    assert_eq!(v.inside, Some(true));
+    // corrected readings: within EM noise (1.8 mm RMS) of the truth, and far
+    // better than uncorrected there
+    let mean = v.mean_recent_error_mm().unwrap();
+    assert!(mean < 4.0, "corrected {mean} mm");
+    assert!(
+        mean < 0.25 * v.uncorrected_error_mm.unwrap(),
+        "{mean} vs {:?}",
+        v.uncorrected_error_mm
+    );
+    d.session.act(Action::FinishVerify);
+    assert_eq!(d.session.step(), Step::Save);
 }
