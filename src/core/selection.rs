@@ -14,12 +14,13 @@
 //! extrapolation there is not what the operator gets, and scoring it both
 //! misjudges the degree (it punishes degrees that interpolate best) and
 //! makes the estimate pessimistic by the extrapolated part of a half-data
-//! fit. The paper's all-points eq. 18 stays in every row and the report. One sweep: the points are
-//! split into cubic blocks (about 20-40 mm, i.e. about a second of hand
-//! motion) assigned to K folds in an interleaved pattern, so each held-out
-//! fold is whole pieces of the volume rather than random samples, whose
-//! neighbours in time (with correlated errors) would sit in the training
-//! set and make the estimate optimistic. Position and orientation degrees
+//! fit. The paper's all-points eq. 18 stays in every row and the report.
+//!
+//! One sweep: the points are split into cubic blocks (about 20-40 mm, i.e.
+//! about a second of hand motion) assigned to K folds in an interleaved
+//! pattern, so each held-out fold is whole pieces of the volume rather
+//! than random samples, whose neighbours in time (with correlated errors)
+//! would sit in the training set and make the estimate optimistic. Position and orientation degrees
 //! are chosen independently; when a lower degree is within a small relative
 //! tolerance of the best, the lower one wins (the paper's preference).
 
