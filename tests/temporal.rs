@@ -551,7 +551,8 @@ mod on_the_simulator {
     /// Issue 2's check on the simulator's default dedicated recordings
     /// (40 s of fast metal-free motion, 15 s of in-place strokes, the
     /// paper's 1.8 mm EM noise): the latency within 0.5 ms, the method
-    /// recognised. (Over seeds 1-16 the worst errors are 0.36 and 0.34 ms.)
+    /// recognised. (Over 72 recordings of each kind, 6 rigs x 12 seeds, the
+    /// RMS errors are 0.16 and 0.18 ms; 2 in-place ones exceed 0.5 ms.)
     #[test]
     fn metal_free_and_in_place_recordings_give_the_latency_within_half_a_millisecond() {
         for seed in 1..=4 {
