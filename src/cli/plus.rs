@@ -37,7 +37,7 @@ pub struct ImportArgs {
 
 #[derive(Debug, clap::Args)]
 pub struct ExportArgs {
-    /// Recording CSV, or pose CSV (header t,valid,x,y,z,qw,qx,qy,qz[,inside]).
+    /// Recording CSV, or pose CSV (header `t,valid,x,y,z,qw,qx,qy,qz[,inside]`).
     #[arg(long = "in", value_name = "FILE")]
     pub input: PathBuf,
     /// Sequence file to write (.igs.mha; .igs.nrrd for the NRRD form).

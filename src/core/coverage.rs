@@ -24,7 +24,7 @@ pub struct CoverageGrid {
     pub volume: TargetVolume,
     /// Cells along x, y, z.
     pub cells: [usize; 3],
-    /// Counts, x fastest: index = ix + cells[0] * (iy + cells[1] * iz).
+    /// Counts, x fastest: `index = ix + cells[0] * (iy + cells[1] * iz)`.
     pub counts: Vec<u32>,
 }
 
@@ -152,7 +152,7 @@ pub struct RegionData {
     pub origin_mm: [f64; 3],
     /// Voxels along x, y, z.
     pub dims: [usize; 3],
-    /// 1 = sampled, 0 = not; x fastest: index = ix + dims[0] * (iy + dims[1] * iz).
+    /// 1 = sampled, 0 = not; x fastest: `index = ix + dims[0] * (iy + dims[1] * iz)`.
     pub occupancy: Vec<u8>,
     /// Bounding box of the fitted positions (mm).
     pub bounds_min_mm: [f64; 3],

@@ -384,7 +384,7 @@ pub enum Body {
     RtsTrackingData {
         status: u8,
     },
-    /// GET_<suffix>, e.g. `GET_TRANS`, `GET_STATUS` (body ignored).
+    /// `GET_<suffix>`, e.g. `GET_TRANS`, `GET_STATUS` (body ignored).
     Get {
         suffix: String,
     },
