@@ -70,6 +70,14 @@ fn expected_recording(d: &Driver, cue: Cue) -> Recording {
     op.recording_for(cue, t0).unwrap()
 }
 
+/// The same sweep with the simulator's ground truth of every EM sample.
+fn expected_truth(d: &Driver, cue: Cue) -> emcal::devices::sim::SimulatedRecording {
+    let op = d.session.sim().unwrap();
+    let t0 = op.script.progress.last_t_s() + 0.1;
+    let seed = SimOperator::seed_for(op.seed, cue);
+    op.rig.sweep_with_truth(op.pattern, op.speed_mm_s, seed, t0)
+}
+
 #[test]
 fn full_headless_flow_saves_a_model_that_corrects_the_truth_grid() {
     let dir = tempfile::tempdir().unwrap();
@@ -126,6 +134,8 @@ fn sweeps_record_exactly_what_the_operator_did_and_show_live_measures() {
     d.session.act(Action::SkipLatency);
     assert_eq!(d.session.step(), Step::SweepV);
     let expected = expected_recording(&d, Cue::Sweep(Capture::V));
+    let truth = expected_truth(&d, Cue::Sweep(Capture::V));
+    assert_eq!(truth.recording.samples, expected.samples);
     d.capture(&script).unwrap();
     assert_eq!(d.session.step(), Step::SweepW);
     let v = d.session.wizard.capture(Capture::V).unwrap();
@@ -143,20 +153,47 @@ fn sweeps_record_exactly_what_the_operator_did_and_show_live_measures() {
     );
     let speed = v.speed.speed_mm_s.unwrap();
     assert!((15.0..100.0).contains(&speed), "speed {speed}");
-    // Coverage is that of the operator's valid receiver positions in the target volume.
-    let mut grid = emcal::core::coverage::CoverageGrid::new(
-        v.coverage.volume,
-        emcal::core::coverage::CoverageGrid::DEFAULT_CELL_MM,
+    // Coverage shows where the rod truly went (the simulator's ground truth),
+    // not where the distorted EM readings put it (~20 mm off on this rig).
+    let covered = |points: &mut dyn Iterator<Item = [f64; 3]>| {
+        let mut grid = emcal::core::coverage::CoverageGrid::new(
+            v.coverage.volume,
+            emcal::core::coverage::CoverageGrid::DEFAULT_CELL_MM,
+        );
+        for p in points {
+            grid.add(p);
+        }
+        grid.counts.iter().map(|c| *c > 0).collect::<Vec<bool>>()
+    };
+    let jaccard = |a: &[bool], b: &[bool]| {
+        let both = a.iter().zip(b).filter(|(x, y)| **x && **y).count() as f64;
+        let either = a.iter().zip(b).filter(|(x, y)| **x || **y).count() as f64;
+        both / either.max(1.0)
+    };
+    let shown: Vec<bool> = v.coverage.counts.iter().map(|c| *c > 0).collect();
+    let truth = covered(&mut truth.magnetic_truth.iter().map(|m| {
+        let p = m.receiver_in_transmitter.translation.vector;
+        [p.x, p.y, p.z]
+    }));
+    let readings = covered(
+        &mut expected
+            .samples
+            .iter()
+            .filter(|s| s.tool == Tool::Receiver && s.valid)
+            .map(|s| {
+                let p = s.tool_in_device.translation.vector;
+                [p.x, p.y, p.z]
+            }),
     );
-    for s in expected
-        .samples
-        .iter()
-        .filter(|s| s.tool == Tool::Receiver && s.valid)
-    {
-        let p = s.tool_in_device.translation.vector;
-        grid.add([p.x, p.y, p.z]);
-    }
-    assert_eq!(v.coverage.counts, grid.counts);
+    let (j_truth, j_readings) = (jaccard(&shown, &truth), jaccard(&shown, &readings));
+    eprintln!("coverage cells: Jaccard {j_truth:.2} with the truth, {j_readings:.2} with the EM readings");
+    // (0.86 here: cells the path only grazes differ between the 20 Hz optical
+    // and 40 Hz truth samples)
+    assert!(j_truth > 0.8, "cells shown vs truly swept: {j_truth:.2}");
+    assert!(
+        j_readings < j_truth - 0.2,
+        "vs EM readings {j_readings:.2}, truth {j_truth:.2}"
+    );
     assert!(v.coverage_fraction() > 0.05, "coverage {}", v.coverage_fraction());
     let est = v.estimate.expect("a running estimate");
     assert!(est.accuracy_mm > 0.0 && est.accuracy_mm < 10.0, "{est:?}");

@@ -80,9 +80,13 @@ pub struct FitReport {
     pub cv: CvReport,
     pub points: PointCounts,
     pub volume: TargetVolume,
-    /// Fraction of the target volume inside the sampled region: voxels that
-    /// hold data or lie between data on every side (the model interpolates
-    /// there). A raster of 3 rows over 200 mm (pattern C) covers ~0.8.
+    /// Fraction of the target volume the sweeps went through: voxels that
+    /// hold the rod's true (optical) positions or lie between them on every
+    /// side. Physical positions, not the EM readings, because the distortion
+    /// moves the readings (by ~20 mm on the simulator's plate) and the
+    /// volume is where the operator swept. The model's own guard
+    /// ([`DistortionModel::region`]) is, and must be, in measured
+    /// coordinates.
     pub coverage_fraction: f64,
     /// Mean |e_p| of the pairs before correction (mm).
     pub uncorrected_mean_mm: f64,
@@ -95,6 +99,9 @@ pub struct FitReport {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Residual {
     pub measured_mm: [f64; 3],
+    /// Where the receiver truly was (optical, transmitter frame).
+    #[serde(default)]
+    pub true_mm: [f64; 3],
     pub before_mm: f64,
     pub after_mm: f64,
     pub after_deg: f64,
@@ -163,7 +170,7 @@ fn fixed_latency_report(latency_ms: f64, pairs: usize, speed_mm_s: f64) -> Laten
 }
 
 /// The default target volume: the paper's size centred on the centroid of
-/// the measured positions.
+/// the given positions (the calibration uses the rod's true, optical ones).
 pub fn default_volume(points_mm: &[[f64; 3]]) -> TargetVolume {
     let n = points_mm.len().max(1) as f64;
     let c = points_mm
@@ -278,7 +285,15 @@ pub fn fit_pairs(
         latency_report.points = all.len();
         latency_report.speed_mm_s = median_speed_mm_s(&all);
     }
-    let volume = options.volume.unwrap_or_else(|| default_volume(&points));
+    // where the rod truly went (optical), for the volume and its coverage
+    let true_points: Vec<[f64; 3]> = all
+        .iter()
+        .map(|p| {
+            let v = p.truth.translation.vector;
+            [v.x, v.y, v.z]
+        })
+        .collect();
+    let volume = options.volume.unwrap_or_else(|| default_volume(&true_points));
     let normalisation = Normalisation::from_points(&points)
         .ok_or_else(|| CalibrationError::Invalid("no finite measured position".into()))?;
     let sel_options = SelectionOptions {
@@ -314,8 +329,10 @@ pub fn fit_pairs(
             let m = measured_position(p);
             let (e_hat, q_hat) = model.predict(m);
             let e = position_error(p);
+            let t = p.truth.translation.vector;
             Residual {
                 measured_mm: m,
+                true_mm: [t.x, t.y, t.z],
                 before_mm: (e[0].powi(2) + e[1].powi(2) + e[2].powi(2)).sqrt(),
                 after_mm: ((e[0] - e_hat[0]).powi(2) + (e[1] - e_hat[1]).powi(2) + (e[2] - e_hat[2]).powi(2))
                     .sqrt(),
@@ -326,8 +343,9 @@ pub fn fit_pairs(
     let n = residuals.len().max(1) as f64;
     let uncorrected_mean_mm = residuals.iter().map(|r| r.before_mm).sum::<f64>() / n;
     let corrected_residual_mean_mm = residuals.iter().map(|r| r.after_mm).sum::<f64>() / n;
-    let inside_fraction = model.region.fraction_inside(&volume);
-    let coverage_fraction = inside_fraction;
+    let coverage_fraction =
+        SampledRegion::occupancy_of(&true_points, volume, &options.region).fraction_inside(&volume);
+    let inside_fraction = coverage_fraction;
 
     let mut warnings = vec![];
     if coverage_fraction < POOR_COVERAGE {

@@ -270,8 +270,10 @@ fn residual_map(ui: &mut egui::Ui, cal: &Calibration) {
         v.centre_mm[1] - 0.5 * v.size_mm[1],
     ];
     for r in &cal.residuals {
-        let fx = (r.measured_mm[0] - lo[0]) / v.size_mm[0];
-        let fy = (r.measured_mm[1] - lo[1]) / v.size_mm[1];
+        // where the rod truly was: the volume is physical, and the EM
+        // readings are displaced by the very distortion being corrected
+        let fx = (r.true_mm[0] - lo[0]) / v.size_mm[0];
+        let fy = (r.true_mm[1] - lo[1]) / v.size_mm[1];
         if !(fx.is_finite() && fy.is_finite()) {
             continue;
         }

@@ -10,7 +10,9 @@ pub mod live;
 
 use crate::core::calibration::{Calibration, CalibrationOptions, LatencySource, calibrate};
 use crate::core::coverage::{CoverageGrid, TargetVolume};
-use crate::core::hybrid::{HybridOptions, OpticalStreams, Pair, Setup, build_pairs};
+use crate::core::hybrid::{
+    HybridOptions, OpticalStreams, Pair, Setup, build_pairs, receiver_in_transmitter_from_optical,
+};
 use crate::core::model::DistortionModel;
 use crate::core::sample::{Device, Recording, Sample, Tool};
 use crate::core::temporal::{ClockCorrection, LatencyOptions, LatencyReport, estimate_dedicated};
@@ -141,19 +143,24 @@ pub struct CaptureState {
     pub run: RunState,
     /// Raw samples received while running (also appended to the file).
     pub recording: Recording,
-    /// Coverage of the target volume by the valid receiver positions.
+    /// Coverage of the target volume by the rod's true positions: the
+    /// receiver from the optical markers and the set-up's fixed transforms
+    /// (the EM readings are displaced by the very distortion being
+    /// calibrated, ~20 mm on the simulator's plate). By the EM readings
+    /// only when no set-up is known.
     pub coverage: CoverageGrid,
     /// Time spent running (s of sample time; pauses excluded).
     pub elapsed_s: f64,
     last_t_s: Option<f64>,
     pub speed: SpeedMeter,
-    /// Latest valid receiver position (transmitter frame, mm).
+    /// Latest true receiver position (transmitter frame, mm; same source
+    /// as `coverage`).
     pub tool_position_mm: Option<[f64; 3]>,
     pub magnetic_valid: usize,
     pub magnetic_invalid: usize,
     pub optical_valid: usize,
     pub optical_invalid: usize,
-    /// Valid receiver positions outside the target volume.
+    /// Receiver positions (same source as `coverage`) outside the target volume.
     pub outside_volume: usize,
     pub estimate: Option<RunningAccuracy>,
     /// Hybrid pairs at the last estimate.
@@ -161,10 +168,13 @@ pub struct CaptureState {
     last_estimate_t_s: Option<f64>,
     /// How often this capture was discarded and restarted.
     pub discarded: usize,
+    setup: Option<Setup>,
+    /// Latest valid pose of the generator's optical marker (camera frame).
+    generator_in_camera: Option<crate::core::pose::Pose>,
 }
 
 impl CaptureState {
-    fn new(capture: Capture, volume: TargetVolume) -> Self {
+    fn new(capture: Capture, volume: TargetVolume, setup: Option<Setup>) -> Self {
         Self {
             capture,
             run: RunState::Ready,
@@ -183,12 +193,26 @@ impl CaptureState {
             pairs: 0,
             last_estimate_t_s: None,
             discarded: 0,
+            setup,
+            generator_in_camera: None,
         }
     }
 
     /// Fraction of the volume's cells holding at least one sample.
     pub fn coverage_fraction(&self) -> f64 {
         self.coverage.fraction_covered(1)
+    }
+
+    /// One receiver position for the live measures (coverage, rod, speed).
+    fn track(&mut self, t_s: f64, p: [f64; 3]) {
+        if !p.iter().all(|x| x.is_finite()) {
+            return;
+        }
+        if !self.coverage.add(p) {
+            self.outside_volume += 1;
+        }
+        self.tool_position_mm = Some(p);
+        self.speed.push(t_s, p);
     }
 
     fn push(&mut self, s: &Sample) {
@@ -205,18 +229,27 @@ impl CaptureState {
         match (s.device, s.valid) {
             (Device::Magnetic, true) => {
                 self.magnetic_valid += 1;
-                let v = s.tool_in_device.translation.vector;
-                let p = [v.x, v.y, v.z];
-                if p.iter().all(|x| x.is_finite()) {
-                    if !self.coverage.add(p) {
-                        self.outside_volume += 1;
-                    }
-                    self.tool_position_mm = Some(p);
-                    self.speed.push(s.t_host_s, p);
+                if self.setup.is_none() {
+                    let v = s.tool_in_device.translation.vector;
+                    self.track(s.t_host_s, [v.x, v.y, v.z]);
                 }
             }
             (Device::Magnetic, false) => self.magnetic_invalid += 1,
-            (Device::Optical, true) => self.optical_valid += 1,
+            (Device::Optical, true) => {
+                self.optical_valid += 1;
+                match s.tool {
+                    Tool::Generator => self.generator_in_camera = Some(s.tool_in_device),
+                    Tool::Stylus => {
+                        if let (Some(setup), Some(g)) = (&self.setup, &self.generator_in_camera) {
+                            let v = receiver_in_transmitter_from_optical(setup, g, &s.tool_in_device)
+                                .translation
+                                .vector;
+                            self.track(s.t_host_s, [v.x, v.y, v.z]);
+                        }
+                    }
+                    Tool::Receiver => {}
+                }
+            }
             (Device::Optical, false) => self.optical_invalid += 1,
         }
         self.recording.samples.push(s.clone());
@@ -776,7 +809,7 @@ impl Wizard {
                 {
                     let discarded = s.discarded + 1;
                     let running = s.run == RunState::Running;
-                    let mut fresh = CaptureState::new(c, self.volume);
+                    let mut fresh = CaptureState::new(c, self.volume, self.setup);
                     fresh.discarded = discarded;
                     *self.capture_mut(c) = Some(fresh);
                     if c == Capture::Latency {
@@ -873,19 +906,19 @@ impl Wizard {
             Step::SweepW => Capture::W,
             _ => return,
         };
-        let volume = self.volume;
+        let (volume, setup) = (self.volume, self.setup);
         let slot = self.capture_mut(c);
         if slot.as_ref().is_none_or(|s| s.run == RunState::Ready) {
-            *slot = Some(CaptureState::new(c, volume));
+            *slot = Some(CaptureState::new(c, volume, setup));
         }
         self.go(step, fx);
     }
 
     fn on_start(&mut self, fx: &mut Vec<Effect>) {
         let Some(c) = self.capture_of_step() else { return };
-        let volume = self.volume;
+        let (volume, setup) = (self.volume, self.setup);
         let slot = self.capture_mut(c);
-        let state = slot.get_or_insert_with(|| CaptureState::new(c, volume));
+        let state = slot.get_or_insert_with(|| CaptureState::new(c, volume, setup));
         match state.run {
             RunState::Ready => {
                 state.run = RunState::Running;
