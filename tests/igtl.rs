@@ -527,7 +527,12 @@ fn slow_client_drops_its_oldest_messages_and_memory_stays_bounded() {
             Err(_) => continue,
         }
         while let Some(m) = d.next_message() {
-            xs.push(translation_x(&m.unwrap()));
+            // the STATUS sent on the first publish may have got through
+            // before the socket filled (timing): only TRANSFORMs count here
+            let m = m.unwrap();
+            if matches!(m.body, Body::Transform(_)) {
+                xs.push(translation_x(&m));
+            }
         }
     }
     assert_eq!(xs.last(), Some(&((n - 1) as f32)), "the newest pose arrives");
