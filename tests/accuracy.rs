@@ -117,6 +117,42 @@ fn pattern_c_meets_the_target_on_more_seeds() {
 }
 
 #[test]
+fn one_sweep_k_fold_estimates_the_accuracy_within_half() {
+    // a single sweep is cross-validated on spatial blocks (K-fold); its
+    // estimate must be as fair a guide as the 2-fold one
+    let rig = Rig::new(&SimOptions::default());
+    let grid = rig.truth_grid(20.0);
+    for pattern in [Pattern::D, Pattern::E] {
+        let v = rig.sweep(pattern, 40.0, 2, 0.0);
+        let cal = calibrate(
+            &[&v],
+            &rig.nominal_setup(),
+            LatencySource::FromSweeps,
+            &CalibrationOptions::default(),
+        )
+        .unwrap();
+        assert!(matches!(
+            cal.report.cv.scheme,
+            emcal::core::selection::CvScheme::KFold { .. }
+        ));
+        let after = grid
+            .measured
+            .iter()
+            .zip(&grid.truth)
+            .map(|(m, t)| distance(&cal.model.correct(m).receiver_in_transmitter, t))
+            .sum::<f64>()
+            / grid.truth.len() as f64;
+        let est = cal.report.cv.estimated_accuracy_mm;
+        eprintln!("one sweep {pattern:?}: true {after:.3} mm, estimate {est:.3} mm");
+        assert!(after < 1.5, "{pattern:?}: {after} mm");
+        assert!(
+            (est - after).abs() <= 0.5 * after,
+            "{pattern:?}: estimate {est} vs true {after}"
+        );
+    }
+}
+
+#[test]
 fn pattern_a_is_never_worse_than_uncorrected_where_it_claims_validity_and_warns() {
     let rig = Rig::new(&SimOptions::default());
     let grid = rig.truth_grid(20.0);
