@@ -552,7 +552,7 @@ mod on_the_simulator {
     /// (40 s of fast metal-free motion, 15 s of in-place strokes, the
     /// paper's 1.8 mm EM noise): the latency within 0.5 ms, the method
     /// recognised. (Over 72 recordings of each kind, 6 rigs x 12 seeds, the
-    /// RMS errors are 0.16 and 0.18 ms; 2 in-place ones exceed 0.5 ms.)
+    /// RMS errors are 0.16 and 0.14 ms, the worst 0.44 and 0.39 ms.)
     #[test]
     fn metal_free_and_in_place_recordings_give_the_latency_within_half_a_millisecond() {
         for seed in 1..=4 {

@@ -460,7 +460,7 @@ impl Rig {
     /// A dedicated latency recording: `MetalFree` is ~40 s of fast varied
     /// motion (median ~175 mm/s, 5% 25, 95% 650 mm/s) with the metal removed;
     /// `InPlace` is ~15 s of quick back-and-forth strokes (+-40-50 mm at
-    /// 1.3-1.7 Hz) inside the distorted volume.
+    /// 1.6-2.0 Hz, peaks ~500 mm/s) inside the distorted volume.
     pub fn latency_recording(&self, kind: LatencyKind, seed: u64, t0_s: f64) -> Recording {
         self.latency_recording_with_truth(kind, seed, t0_s).recording
     }

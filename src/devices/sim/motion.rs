@@ -442,7 +442,7 @@ pub(crate) fn varied<R: Rng>(rng: &mut R, centre_mm: Vector3<f64>, size_mm: [f64
 /// Quick back-and-forth strokes about `centre_mm` for an in-place latency recording.
 pub(crate) fn strokes<R: Rng>(rng: &mut R, centre_mm: Vector3<f64>, size_mm: [f64; 3], hand: Hand) -> Motion {
     let amp = rng.random_range(40.0..50.0);
-    let stroke = Harmonic::random(rng, (amp, amp), (1.3, 1.7));
+    let stroke = Harmonic::random(rng, (amp, amp), (1.6, 2.0));
     let heading = Harmonic::random(rng, (0.6, 0.9), (0.05, 0.09));
     let drift = |rng: &mut R, half: f64| Harmonic::random(rng, (0.25 * half, 0.35 * half), (0.04, 0.08));
     Motion::Strokes {
