@@ -215,6 +215,7 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
 
 /// The optical truth of the receiver position (transmitter frame) at the
 /// stylus timestamps of one recording, for repeated linear interpolation.
+#[derive(Clone)]
 struct Track {
     t: Vec<f64>,
     p: Vec<V3>,
@@ -722,6 +723,45 @@ impl Problem {
         })
     }
 
+    /// The same points under the polynomial design of a lower degree `r`:
+    /// the basis is graded, so its columns and Gram matrix are the leading
+    /// ones of this problem's (same normalisation, same points). None
+    /// unless this is a one-block polynomial problem of degree >= `r`.
+    fn reduced(&self, r: u32) -> Option<Problem> {
+        let kr = exponents(r).len();
+        if self.nblocks != 1 || kr > self.k {
+            return None;
+        }
+        let k = self.k;
+        let n = self.t.len();
+        let mut x = Vec::with_capacity(n * kr);
+        for i in 0..n {
+            x.extend_from_slice(&self.x[i * k..i * k + kr]);
+        }
+        let mut g_full = vec![0.0; kr * kr];
+        for j in 0..kr {
+            for l in 0..kr {
+                g_full[j * kr + l] = self.g_full[j * k + l];
+            }
+        }
+        Some(Problem {
+            tracks: self.tracks.clone(),
+            t: self.t.clone(),
+            m: self.m.clone(),
+            rec: self.rec.clone(),
+            block: self.block.clone(),
+            cluster: self.cluster.clone(),
+            x,
+            k: kr,
+            nblocks: 1,
+            nclusters: self.nclusters,
+            g_full,
+            ridge: self.ridge[..kr].to_vec(),
+            t_ref: self.t_ref,
+            duration_s: self.duration_s,
+        })
+    }
+
     fn scratch(&self) -> Scratch {
         let n = self.t.len();
         let nb = self.nblocks;
@@ -1115,6 +1155,34 @@ fn median_track_speed(problem: &Problem) -> f64 {
     median(&mut v)
 }
 
+/// The profile cost at every lag of `lags`, in order. The evaluations are
+/// independent, so they are split over up to two threads (the fit runs off
+/// the UI thread; the machines here have two cores); the result does not
+/// depend on the split.
+fn grid_costs(problem: &Problem, lags: &[f64]) -> Vec<(f64, GridEval)> {
+    let eval = |part: &[f64]| -> Vec<(f64, GridEval)> {
+        let mut sc = problem.scratch();
+        part.iter()
+            .map(|&l| (l, problem.grid_eval(l, 0.0, &mut sc)))
+            .collect()
+    };
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get().min(2));
+    if threads < 2 || lags.len() < 8 {
+        return eval(lags);
+    }
+    let (first, second) = lags.split_at(lags.len() / 2);
+    std::thread::scope(|scope| {
+        let other = scope.spawn(|| eval(second));
+        let mut out = eval(first);
+        match other.join() {
+            Ok(rest) => out.extend(rest),
+            // a panic there is a bug; recompute here rather than lose the fit
+            Err(_) => out.extend(eval(second)),
+        }
+        out
+    })
+}
+
 /// Grid search of the profile cost, then Newton refinement, drift, and the
 /// ambiguity check shared by both estimators.
 fn search(problem: &Problem, options: &LatencyOptions) -> Result<Outcome, TemporalError> {
@@ -1138,13 +1206,8 @@ fn search_with(
     }
     let max_s = (options.max_abs_latency_ms.abs() * 1e-3).max(grid_step_s);
     let steps = (max_s / grid_step_s).ceil() as i64;
-    let mut gsc = grid_problem.scratch();
-    let grid: Vec<(f64, GridEval)> = (-steps..=steps)
-        .map(|j| {
-            let l = j as f64 * grid_step_s;
-            (l, grid_problem.grid_eval(l, 0.0, &mut gsc))
-        })
-        .collect();
+    let lags: Vec<f64> = (-steps..=steps).map(|j| j as f64 * grid_step_s).collect();
+    let grid = grid_costs(grid_problem, &lags);
     let mut sc = problem.scratch();
     let plausible =
         |e: &Option<(f64, usize, f64)>| e.is_some_and(|(_, n, gain)| n >= MIN_POINTS && gain < MAX_GAIN);
@@ -1336,13 +1399,20 @@ pub fn estimate_from_sweeps(
     let problem = Problem::new(sweeps, setup, Design::Polynomial(SWEEP_DEGREE), max_s)?;
     // Slow sweeps make a broad cost valley: a 20 ms grid on a degree-2
     // model finds it; the Newton steps then use the full model.
-    let coarse = Problem::new(sweeps, setup, Design::Polynomial(2), max_s)?;
+    let coarse = match problem.reduced(2) {
+        Some(p) => p,
+        None => Problem::new(sweeps, setup, Design::Polynomial(2), max_s)?,
+    };
     let mut o = search_with(&problem, &coarse, 4.0 * GRID_STEP_S, options)?;
     // Model dependence: the same refinement with one degree more.
     let mut extra = 0.0;
     o.fit.var_naive[0] *= SWEEP_COVERAGE_FACTOR.powi(2);
     o.fit.var_sandwich[0] *= SWEEP_COVERAGE_FACTOR.powi(2);
-    if let Ok(p4) = Problem::new(sweeps, setup, Design::Polynomial(SWEEP_DEGREE - 1), max_s) {
+    let lower = problem
+        .reduced(SWEEP_DEGREE - 1)
+        .ok_or(())
+        .or_else(|_| Problem::new(sweeps, setup, Design::Polynomial(SWEEP_DEGREE - 1), max_s));
+    if let Ok(p4) = lower {
         let mut sc = p4.scratch();
         if let Some(f4) = p4.refine(o.fit.latency_s, o.drift_estimated, &mut sc) {
             extra = f4.latency_s - o.fit.latency_s;
