@@ -4,6 +4,7 @@
 //! estimated accuracy against the true error, and pattern A's guard. The
 //! truth is the simulator's own grid (true receiver poses), not the engine.
 
+use crate::common::mean_grid_error_mm;
 use emcal::core::calibration::{Calibration, CalibrationOptions, LatencySource, calibrate};
 use emcal::devices::sim::{Pattern, Rig, SimOptions, TruthGrid};
 
@@ -17,6 +18,15 @@ fn distance(a: &emcal::core::pose::Pose, b: &emcal::core::pose::Pose) -> f64 {
     (a.translation.vector - b.translation.vector).norm()
 }
 
+/// The issue's check: the estimated accuracy within 50% of the true error.
+fn assert_fair_estimate(cal: &Calibration, true_mm: f64, what: &str) {
+    let est = cal.report.cv.estimated_accuracy_mm;
+    assert!(
+        (est - true_mm).abs() <= 0.5 * true_mm,
+        "{what}: estimate {est} vs true {true_mm}"
+    );
+}
+
 fn run(rig: &Rig, grid: &TruthGrid, pattern: Pattern, seed: u64) -> Outcome {
     let v = rig.sweep(pattern, 40.0, 2 * seed, 0.0);
     let t1 = v.samples.iter().map(|s| s.t_host_s).fold(0.0, f64::max) + 5.0;
@@ -28,21 +38,8 @@ fn run(rig: &Rig, grid: &TruthGrid, pattern: Pattern, seed: u64) -> Outcome {
         &CalibrationOptions::default(),
     )
     .unwrap();
-    let n = grid.truth.len() as f64;
-    let before_mm = grid
-        .measured
-        .iter()
-        .zip(&grid.truth)
-        .map(|(m, t)| distance(m, t))
-        .sum::<f64>()
-        / n;
-    let after_mm = grid
-        .measured
-        .iter()
-        .zip(&grid.truth)
-        .map(|(m, t)| distance(&cal.model.correct(m).receiver_in_transmitter, t))
-        .sum::<f64>()
-        / n;
+    let before_mm = mean_grid_error_mm(grid, |m| *m);
+    let after_mm = mean_grid_error_mm(grid, |m| cal.model.correct(m).receiver_in_transmitter);
     eprintln!(
         "pattern {pattern:?}: {before_mm:.2} -> {after_mm:.3} mm, degree {}, estimate {:.3} mm (eq. 18 {:.3}), \
          latency {:.1} +/- {:.1} ms",
@@ -87,13 +84,8 @@ fn patterns_a_to_e_follow_the_papers_trend_and_c_meets_the_target() {
     );
     assert!(deg(e) >= 3);
     // the estimated accuracy is a fair guide for the dense patterns (within 50%)
-    for o in [c, d, e] {
-        let est = o.cal.report.cv.estimated_accuracy_mm;
-        assert!(
-            (est - o.after_mm).abs() <= 0.5 * o.after_mm,
-            "estimate {est} vs true {}",
-            o.after_mm
-        );
+    for (o, what) in [(c, "C"), (d, "D"), (e, "E")] {
+        assert_fair_estimate(&o.cal, o.after_mm, what);
     }
 }
 
@@ -107,12 +99,7 @@ fn pattern_c_meets_the_target_on_more_seeds() {
         let c = run(&rig, &grid, Pattern::C, seed);
         assert!(c.after_mm <= 1.2, "seed {seed}: corrected {} mm", c.after_mm);
         assert!(c.before_mm / c.after_mm >= 15.0, "seed {seed}");
-        let est = c.cal.report.cv.estimated_accuracy_mm;
-        assert!(
-            (est - c.after_mm).abs() <= 0.5 * c.after_mm,
-            "seed {seed}: estimate {est} vs true {}",
-            c.after_mm
-        );
+        assert_fair_estimate(&c.cal, c.after_mm, &format!("C seed {seed}"));
     }
 }
 
@@ -135,20 +122,13 @@ fn one_sweep_k_fold_estimates_the_accuracy_within_half() {
             cal.report.cv.scheme,
             emcal::core::selection::CvScheme::KFold { .. }
         ));
-        let after = grid
-            .measured
-            .iter()
-            .zip(&grid.truth)
-            .map(|(m, t)| distance(&cal.model.correct(m).receiver_in_transmitter, t))
-            .sum::<f64>()
-            / grid.truth.len() as f64;
-        let est = cal.report.cv.estimated_accuracy_mm;
-        eprintln!("one sweep {pattern:?}: true {after:.3} mm, estimate {est:.3} mm");
-        assert!(after < 1.5, "{pattern:?}: {after} mm");
-        assert!(
-            (est - after).abs() <= 0.5 * after,
-            "{pattern:?}: estimate {est} vs true {after}"
+        let after = mean_grid_error_mm(&grid, |m| cal.model.correct(m).receiver_in_transmitter);
+        eprintln!(
+            "one sweep {pattern:?}: true {after:.3} mm, estimate {:.3} mm",
+            cal.report.cv.estimated_accuracy_mm
         );
+        assert!(after < 1.5, "{pattern:?}: {after} mm");
+        assert_fair_estimate(&cal, after, &format!("one sweep {pattern:?}"));
     }
 }
 
@@ -192,13 +172,7 @@ fn latency_from_the_sweeps_alone_costs_under_ten_percent_of_accuracy() {
             &CalibrationOptions::default(),
         )
         .unwrap();
-        let after = grid
-            .measured
-            .iter()
-            .zip(&grid.truth)
-            .map(|(m, t)| distance(&cal.model.correct(m).receiver_in_transmitter, t))
-            .sum::<f64>()
-            / grid.truth.len() as f64;
+        let after = mean_grid_error_mm(&grid, |m| cal.model.correct(m).receiver_in_transmitter);
         (after, cal.report.latency)
     };
     // the simulator's true latency (28 ms, no drift) against the sweeps' own estimate

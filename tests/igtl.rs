@@ -415,11 +415,21 @@ fn test_pose(i: usize) -> Pose {
 
 /// Read messages from a raw socket until `n` TRANSFORMs (or `deadline`).
 fn read_transforms(s: &mut TcpStream, n: usize, deadline: Instant) -> Vec<Message> {
+    read_transforms_until(s, deadline, |got| got.len() >= n)
+}
+
+/// Read the TRANSFORMs (other messages skipped) from a raw socket until
+/// `done` holds for those read so far, the peer closes, or `deadline`.
+fn read_transforms_until(
+    s: &mut TcpStream,
+    deadline: Instant,
+    done: impl Fn(&[Message]) -> bool,
+) -> Vec<Message> {
     s.set_read_timeout(Some(Duration::from_millis(200))).unwrap();
     let mut d = Decoder::default();
     let mut out = Vec::new();
     let mut buf = [0u8; 8192];
-    while out.len() < n && Instant::now() < deadline {
+    while !done(&out) && Instant::now() < deadline {
         match s.read(&mut buf) {
             Ok(0) => break,
             Ok(k) => d.push(&buf[..k]),
@@ -514,27 +524,15 @@ fn slow_client_drops_its_oldest_messages_and_memory_stays_bounded() {
         "{:?}",
         log.lock().unwrap()
     );
-    // now the slow client reads: it gets far fewer than n, ending with the newest
-    slow.set_read_timeout(Some(Duration::from_millis(300))).unwrap();
-    let mut d = Decoder::default();
-    let mut xs = Vec::new();
-    let mut buf = vec![0u8; 65536];
-    let deadline = Instant::now() + Duration::from_secs(20);
-    while Instant::now() < deadline && xs.last() != Some(&((n - 1) as f32)) {
-        match slow.read(&mut buf) {
-            Ok(0) => break,
-            Ok(k) => d.push(&buf[..k]),
-            Err(_) => continue,
-        }
-        while let Some(m) = d.next_message() {
-            // the STATUS sent on the first publish may have got through
-            // before the socket filled (timing): only TRANSFORMs count here
-            let m = m.unwrap();
-            if matches!(m.body, Body::Transform(_)) {
-                xs.push(translation_x(&m));
-            }
-        }
-    }
+    // now the slow client reads: it gets far fewer than n, ending with the
+    // newest (only TRANSFORMs: the first STATUS may have got through)
+    let newest = (n - 1) as f32;
+    let xs: Vec<f32> = read_transforms_until(&mut slow, Instant::now() + Duration::from_secs(20), |got| {
+        got.last().map(translation_x) == Some(newest)
+    })
+    .iter()
+    .map(translation_x)
+    .collect();
     assert_eq!(xs.last(), Some(&((n - 1) as f32)), "the newest pose arrives");
     assert!(xs.len() < n, "slow client got {} of {n}", xs.len());
     assert!(xs.windows(2).all(|w| w[0] < w[1]), "order kept, oldest dropped");

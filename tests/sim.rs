@@ -129,12 +129,7 @@ fn same_seed_gives_the_same_recording_and_another_seed_another() {
 fn uncorrected_grid_error_is_the_papers_with_metal_and_nil_without() {
     let grid = rig(SimOptions::default()).truth_grid(20.0);
     assert_eq!(grid.measured.len(), 11 * 11 * 2);
-    let err = mean(
-        grid.measured
-            .iter()
-            .zip(&grid.truth)
-            .map(|(m, t)| position_error(m, t)),
-    );
+    let err = crate::common::mean_grid_error_mm(&grid, |m| *m);
     assert!((15.0..=30.0).contains(&err), "mean uncorrected error {err:.2} mm");
     let rot = mean(
         grid.measured
@@ -163,13 +158,7 @@ fn uncorrected_grid_error_is_the_papers_with_metal_and_nil_without() {
         ..SimOptions::default()
     })
     .truth_grid(20.0);
-    let err = mean(
-        noisy
-            .measured
-            .iter()
-            .zip(&noisy.truth)
-            .map(|(m, t)| position_error(m, t)),
-    );
+    let err = crate::common::mean_grid_error_mm(&noisy, |m| *m);
     assert!((0.1..0.5).contains(&err), "averaged static noise {err:.3} mm");
 }
 
@@ -625,18 +614,9 @@ fn calibrate_on(
     };
     let cal = calibrate(&[&v, &w], &sim.nominal_setup(), source, &options).unwrap();
     let grid = sim.truth_grid(20.0);
-    let corrected = mean(
-        grid.measured
-            .iter()
-            .zip(&grid.truth)
-            .map(|(m, t)| position_error(&cal.model.correct(m).receiver_in_transmitter, t)),
-    );
-    let uncorrected = mean(
-        grid.measured
-            .iter()
-            .zip(&grid.truth)
-            .map(|(m, t)| position_error(m, t)),
-    );
+    let corrected =
+        crate::common::mean_grid_error_mm(&grid, |m| cal.model.correct(m).receiver_in_transmitter);
+    let uncorrected = crate::common::mean_grid_error_mm(&grid, |m| *m);
     (corrected, uncorrected, cal.report)
 }
 

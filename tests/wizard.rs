@@ -5,6 +5,7 @@
 //! Truth comes from the simulator (what the operator's recordings were, and
 //! the static truth grid), not from the wizard itself.
 
+use crate::common::mean_grid_error_mm;
 use emcal::app::headless::{Driver, HeadlessOptions, run_simulated, sim_options};
 use emcal::app::session::SimOperator;
 use emcal::app::wizard::{Action, Capture, Cue, Level, RunState, Step, Wizard};
@@ -34,16 +35,13 @@ fn assert_same(a: &[emcal::core::sample::Sample], b: &[emcal::core::sample::Samp
     }
 }
 
+/// Mean truth-grid error (mm) before and after `correct`.
 fn mean_grid_error(rig: &Rig, correct: impl Fn(&Pose) -> Pose) -> (f64, f64) {
     let grid = rig.truth_grid(20.0);
-    let n = grid.measured.len() as f64;
-    let mut before = 0.0;
-    let mut after = 0.0;
-    for (m, t) in grid.measured.iter().zip(&grid.truth) {
-        before += (m.translation.vector - t.translation.vector).norm();
-        after += (correct(m).translation.vector - t.translation.vector).norm();
-    }
-    (before / n, after / n)
+    (
+        mean_grid_error_mm(&grid, |m| *m),
+        mean_grid_error_mm(&grid, correct),
+    )
 }
 
 /// A driver on the simulated rig, set up and at the latency step.

@@ -345,7 +345,6 @@ pub fn fit_pairs(
     let corrected_residual_mean_mm = residuals.iter().map(|r| r.after_mm).sum::<f64>() / n;
     let coverage_fraction =
         SampledRegion::occupancy_of(&true_points, volume, &options.region).fraction_inside(&volume);
-    let inside_fraction = coverage_fraction;
 
     let mut warnings = vec![];
     if coverage_fraction < POOR_COVERAGE {
@@ -354,11 +353,11 @@ pub fn fit_pairs(
             100.0 * coverage_fraction
         ));
     }
-    if inside_fraction < 0.75 {
+    if coverage_fraction < 0.75 {
         warnings.push(format!(
             "extrapolation: {:.0}% of the target volume lies outside the sampled region; poses there are \
              flagged inside=0 and their corrections limited to what the model does at the region's edge",
-            100.0 * (1.0 - inside_fraction)
+            100.0 * (1.0 - coverage_fraction)
         ));
     }
     if cv.chosen_position_degree == 0 {

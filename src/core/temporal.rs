@@ -1174,10 +1174,10 @@ fn grid_costs(problem: &Problem, lags: &[f64]) -> Vec<(f64, GridEval)> {
     std::thread::scope(|scope| {
         let other = scope.spawn(|| eval(second));
         let mut out = eval(first);
+        // the evaluation does not panic on data; a panic there is a bug
         match other.join() {
             Ok(rest) => out.extend(rest),
-            // a panic there is a bug; recompute here rather than lose the fit
-            Err(_) => out.extend(eval(second)),
+            Err(panic) => std::panic::resume_unwind(panic),
         }
         out
     })

@@ -3,6 +3,21 @@
 
 use std::path::{Path, PathBuf};
 
+/// Mean position error (mm) over the simulator's static truth grid of
+/// `correct(measured)` against the true poses (`|p| *p` for uncorrected).
+pub fn mean_grid_error_mm(
+    grid: &emcal::devices::sim::TruthGrid,
+    correct: impl Fn(&emcal::core::pose::Pose) -> emcal::core::pose::Pose,
+) -> f64 {
+    let sum: f64 = grid
+        .measured
+        .iter()
+        .zip(&grid.truth)
+        .map(|(m, t)| (correct(m).translation.vector - t.translation.vector).norm())
+        .sum();
+    sum / grid.truth.len().max(1) as f64
+}
+
 /// Path of the built `emcal` binary.
 pub fn emcal_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_emcal"))
