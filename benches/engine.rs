@@ -201,7 +201,8 @@ fn bench_correct(c: &mut Criterion) {
                 [t[first], t[first + 1], t[first + 2]]
             })
             .collect();
-        *field = emcal::core::model::VectorField::fit(&pts, &vals, 4, field.normalisation).unwrap();
+        let norm = emcal::core::basis::Normalisation::from_points(&pts).unwrap();
+        *field = emcal::core::model::VectorField::fit(&pts, &vals, 4, norm).unwrap();
     }
     let poses: Vec<Pose> = (0..10_000)
         .map(|i| measure(&path(i % 2 == 0, i as f64 * 0.0041)))

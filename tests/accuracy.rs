@@ -43,7 +43,7 @@ fn run(rig: &Rig, grid: &TruthGrid, pattern: Pattern, seed: u64) -> Outcome {
     eprintln!(
         "pattern {pattern:?}: {before_mm:.2} -> {after_mm:.3} mm, degree {}, estimate {:.3} mm (eq. 18 {:.3}), \
          latency {:.1} +/- {:.1} ms",
-        cal.report.cv.chosen_position_degree,
+        cal.report.cv.chosen_position.polynomial_degree(),
         cal.report.cv.estimated_accuracy_mm,
         cal.report.cv.eq18_position_mm,
         cal.report.latency.latency_ms,
@@ -76,7 +76,7 @@ fn patterns_a_to_e_follow_the_papers_trend_and_c_meets_the_target() {
     assert!(a.after_mm > b.after_mm && b.after_mm > c.after_mm);
     assert!(d.after_mm <= c.after_mm + 0.1 && e.after_mm <= d.after_mm + 0.1);
     // ... and a chosen degree that does not fall
-    let deg = |o: &Outcome| o.cal.report.cv.chosen_position_degree;
+    let deg = |o: &Outcome| o.cal.report.cv.chosen_position.polynomial_degree();
     assert!(
         deg(b) <= deg(c) && deg(c) <= deg(d) && deg(d) <= deg(e),
         "degrees {:?}",

@@ -392,7 +392,7 @@ fn pattern_c_pipeline() -> (f64, f64) {
         p(&report),
     ]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
-    assert!(stderr(&o).contains("chosen degrees"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("chosen: position"), "{}", stderr(&o));
     let r = emcal::io::model::read_report(&report).unwrap();
     assert_eq!(r.points.per_sweep.len(), 2);
     assert_eq!(

@@ -288,14 +288,14 @@ fn calibrate_corrects_a_smooth_non_polynomial_field_and_estimates_its_accuracy()
          degrees {} {}; rows {:?}",
         r.cv.estimated_accuracy_mm,
         grid.len(),
-        r.cv.chosen_position_degree,
-        r.cv.chosen_orientation_degree,
+        r.cv.chosen_position.polynomial_degree(),
+        r.cv.chosen_orientation.polynomial_degree(),
         r.cv.rows
     );
     assert!(before > 10.0, "the field should distort by > 10 mm, got {before}");
     assert!(after < before / 15.0, "{before} -> {after}");
     assert!(after_deg < before_deg / 5.0, "{before_deg} -> {after_deg}");
-    assert!(r.cv.chosen_position_degree >= 3);
+    assert!(r.cv.chosen_position.polynomial_degree() >= 3);
     // eq. 18 (the raw CV error) includes the held-out points' EM noise, so it
     // compares with the noise-free grid's error plus the noise in quadrature;
     // the estimated accuracy takes that noise out and compares with the grid.
@@ -339,8 +339,8 @@ fn undistorted_data_gives_identity_corrections() {
         assert!(c.receiver_in_transmitter.rotation.angle_to(&meas.rotation) < 1e-12);
     }
     // with nothing to correct, the lowest degree ties with the rest and wins
-    assert_eq!(cal.report.cv.chosen_position_degree, 0);
-    assert_eq!(cal.report.cv.chosen_orientation_degree, 0);
+    assert_eq!(cal.report.cv.chosen_position.polynomial_degree(), 0);
+    assert_eq!(cal.report.cv.chosen_orientation.polynomial_degree(), 0);
     // from recordings (optical at 20 Hz with timestamp jitter, interpolated): the
     // interpolation error is all that is left, microns
     let (v, w) = two_sweeps(|i| raster(i == 1, 50.0), field, 28.0, 0.0);
@@ -382,8 +382,8 @@ fn point_order_does_not_change_the_fit() {
     let b = calibrate(&[&shuffled], &setup(), fixed(), &CalibrationOptions::default()).unwrap();
     assert_eq!(a.report.cv.rows.len(), b.report.cv.rows.len());
     assert_eq!(
-        a.report.cv.chosen_position_degree,
-        b.report.cv.chosen_position_degree
+        a.report.cv.chosen_position.polynomial_degree(),
+        b.report.cv.chosen_position.polynomial_degree()
     );
     for (x, y) in a.report.cv.rows.iter().zip(&b.report.cv.rows) {
         assert!((x.position_mm - y.position_mm).abs() < 1e-9);
@@ -391,9 +391,11 @@ fn point_order_does_not_change_the_fit() {
     for (x, y) in a
         .model
         .position
+        .as_polynomial()
+        .unwrap()
         .coefficients
         .iter()
-        .zip(&b.model.position.coefficients)
+        .zip(&b.model.position.as_polynomial().unwrap().coefficients)
     {
         for c in 0..3 {
             assert!((x[c] - y[c]).abs() < 1e-9 * (1.0 + x[c].abs()));
@@ -416,9 +418,11 @@ fn point_order_does_not_change_the_fit() {
     for (x, y) in f1
         .model
         .orientation
+        .as_polynomial()
+        .unwrap()
         .coefficients
         .iter()
-        .zip(&f2.model.orientation.coefficients)
+        .zip(&f2.model.orientation.as_polynomial().unwrap().coefficients)
     {
         for c in 0..3 {
             assert!((x[c] - y[c]).abs() < 1e-9 * (1.0 + x[c].abs()));
@@ -503,7 +507,11 @@ fn cv_picks_a_low_degree_for_a_linear_field_and_a_higher_one_for_a_cubic() {
     let a = pairs_with_error(&v, lin, 1.0, 1);
     let b = pairs_with_error(&w, lin, 1.0, 2);
     let sel = select(&[&a, &b], &norm, &opts).unwrap();
-    assert!(sel.report.chosen_position_degree <= 1, "{:?}", sel.report);
+    assert!(
+        sel.report.chosen_position.polynomial_degree() <= 1,
+        "{:?}",
+        sel.report
+    );
     assert_eq!(sel.report.scheme, CvScheme::TwoFold);
     // eq. 18: mean |noise| of 3-D N(0,1) is ~1.6 mm; with that noise taken
     // out, what is left is the small error of the fitted plane itself
@@ -528,11 +536,20 @@ fn cv_picks_a_low_degree_for_a_linear_field_and_a_higher_one_for_a_cubic() {
     let a = pairs_with_error(&v, cubic, 1.0, 3);
     let b = pairs_with_error(&w, cubic, 1.0, 4);
     let sel = select(&[&a, &b], &norm, &opts).unwrap();
-    assert_eq!(sel.report.chosen_position_degree, 3, "{:?}", sel.report);
+    assert_eq!(
+        sel.report.chosen_position.polynomial_degree(),
+        3,
+        "{:?}",
+        sel.report
+    );
     // one sweep: K-fold on blocks agrees
     let sel = select(&[&a], &norm, &opts).unwrap();
     assert!(matches!(sel.report.scheme, CvScheme::KFold { k: 5 }));
-    assert!(sel.report.chosen_position_degree >= 3, "{:?}", sel.report);
+    assert!(
+        sel.report.chosen_position.polynomial_degree() >= 3,
+        "{:?}",
+        sel.report
+    );
 }
 
 #[test]
@@ -585,7 +602,13 @@ fn held_out_points_outside_their_training_region_are_not_scored() {
     assert!((f - expected).abs() < 1e-12, "fraction {f} vs {expected}");
     assert!((0.5..0.8).contains(&f), "fraction {f}");
     assert!(inside_of(&b, &a) < b.len() * 6 / 10);
-    let row1 = |s: &emcal::core::selection::Selection| *s.report.rows.iter().find(|r| r.degree == 1).unwrap();
+    let row1 = |s: &emcal::core::selection::Selection| {
+        *s.report
+            .rows
+            .iter()
+            .find(|r| r.candidate.degree() == Some(1))
+            .unwrap()
+    };
     // same all-points eq. 18 either way; the scored error leaves out W's
     // bent half, where V's plane is off by up to 0.002 * 100^2 = 20 mm
     assert!((row1(&scored).all_position_mm - row1(&paper).all_position_mm).abs() < 1e-9);
@@ -670,7 +693,9 @@ fn pattern_a_is_never_worse_than_uncorrected_where_inside_and_the_report_warns()
     let r = &cal.report;
     eprintln!(
         "pattern A: degree {} rows {:?} warnings {:?}",
-        r.cv.chosen_position_degree, r.cv.rows, r.warnings
+        r.cv.chosen_position.polynomial_degree(),
+        r.cv.rows,
+        r.warnings
     );
     assert!(
         r.warnings.iter().any(|w| w.contains("poor coverage")),
@@ -939,7 +964,7 @@ proptest! {
         let p2: Vec<_> = idx.iter().map(|&i| pts[i]).collect();
         let v2: Vec<_> = idx.iter().map(|&i| vals[i]).collect();
         let b = VectorField::fit(&p2, &v2, degree, norm).unwrap();
-        for (x, y) in a.coefficients.iter().zip(&b.coefficients) {
+        for (x, y) in a.as_polynomial().unwrap().coefficients.iter().zip(&b.as_polynomial().unwrap().coefficients) {
             for c in 0..3 {
                 prop_assert!((x[c] - y[c]).abs() < 1e-9 * (1.0 + x[c].abs()));
             }
@@ -1028,8 +1053,8 @@ mod with_sim {
                 "{pattern:?} 2-fold: grid {before:.2} -> {after:.3} mm (inside {inside:.2}: {a_in:.3}, outside \
                  {a_out:.3}); est {:.3}; degrees {} {}; pts {:?}",
                 r.cv.estimated_accuracy_mm,
-                r.cv.chosen_position_degree,
-                r.cv.chosen_orientation_degree,
+                r.cv.chosen_position.polynomial_degree(),
+                r.cv.chosen_orientation.polynomial_degree(),
                 r.points.per_sweep,
             );
             let opts = CalibrationOptions {
@@ -1042,7 +1067,9 @@ mod with_sim {
             eprintln!(
                 "{pattern:?} pooled: grid {before:.2} -> {after:.3} mm (inside {inside:.2}: {a_in:.3}, outside \
                  {a_out:.3}); est {:.3}; degrees {} {}",
-                r.cv.estimated_accuracy_mm, r.cv.chosen_position_degree, r.cv.chosen_orientation_degree,
+                r.cv.estimated_accuracy_mm,
+                r.cv.chosen_position.polynomial_degree(),
+                r.cv.chosen_orientation.polynomial_degree(),
             );
         }
     }

@@ -483,14 +483,14 @@ fn reading_a_recording_is_fast() {
 use emcal::core::basis::{Normalisation, n_terms};
 use emcal::core::calibration::{FitReport, PointCounts};
 use emcal::core::coverage::{SampledRegion, TargetVolume};
-use emcal::core::model::{DistortionModel, FieldFamily, VectorField};
+use emcal::core::model::{DistortionModel, FieldFamily, PolynomialField, VectorField};
 use emcal::core::selection::{CvReport, CvRow, CvScheme};
 use emcal::core::temporal::{LatencyMethod, LatencyReport};
 use emcal::io::model::{self as model_io, load_model, read_report, save_model, write_report};
 
 fn field(degree: u32, scale: f64) -> VectorField {
-    VectorField {
-        family: FieldFamily::Polynomial { degree },
+    VectorField::Polynomial(PolynomialField {
+        degree,
         normalisation: Normalisation {
             centre_mm: [10.0, -5.0, 150.0],
             half_extent_mm: [100.0, 100.0, 10.0],
@@ -498,7 +498,7 @@ fn field(degree: u32, scale: f64) -> VectorField {
         coefficients: (0..n_terms(degree))
             .map(|i| [scale * i as f64 + 0.1, -0.2 * scale, 1.0 / (i as f64 + 3.0)])
             .collect(),
-    }
+    })
 }
 
 fn volume() -> TargetVolume {
@@ -532,15 +532,27 @@ fn sample_model() -> (DistortionModel, FitReport) {
             scheme: CvScheme::TwoFold,
             rows: (0..=4)
                 .map(|d| CvRow {
-                    degree: d,
+                    candidate: FieldFamily::Polynomial { degree: d },
                     position_mm: 20.0 / (d as f64 + 1.0),
                     orientation_deg: 2.0 / (d as f64 + 1.0),
                     all_position_mm: 25.0 / (d as f64 + 1.0),
                     all_orientation_deg: 2.5 / (d as f64 + 1.0),
                 })
+                .chain(std::iter::once(CvRow {
+                    candidate: FieldFamily::Spline {
+                        centre_spacing_mm: 25.0,
+                        smoothing: 1e-4,
+                        tail_degree: 3,
+                    },
+                    position_mm: 3.5,
+                    orientation_deg: 0.3,
+                    all_position_mm: 4.0,
+                    all_orientation_deg: 0.35,
+                }))
                 .collect(),
-            chosen_position_degree: 3,
-            chosen_orientation_degree: 1,
+            chosen_position: FieldFamily::Polynomial { degree: 3 },
+            chosen_orientation: FieldFamily::Polynomial { degree: 1 },
+            reason: "position: poly 3 has the least cross-validated error".into(),
             estimated_accuracy_mm: 0.93,
             estimated_accuracy_deg: 0.4,
             eq18_position_mm: 0.0,
@@ -555,10 +567,17 @@ fn sample_model() -> (DistortionModel, FitReport) {
             dropped: 12,
             invalid: 3,
         },
+        rejected: emcal::core::robust::Rejections {
+            non_physical: 1,
+            spikes: 4,
+            residual_outliers: 2,
+        },
         volume: volume(),
         coverage_fraction: 0.85,
+        inside_fraction: 0.9,
         uncorrected_mean_mm: 21.7,
         corrected_residual_mean_mm: 0.61,
+        better_than_uncorrected: true,
         warnings: vec!["a warning, with \"quotes\"".into()],
     };
     (model, report)
@@ -704,7 +723,9 @@ fn report_json_has_the_headline_numbers_and_round_trips() {
     assert_eq!(v["latency_sigma_ms"], 0.21);
     assert_eq!(v["drift_ppm"], -3.5);
     assert_eq!(v["cv"][2]["position_mm"], 20.0 / 3.0);
-    assert_eq!(v["chosen_position_degree"], 3);
+    assert_eq!(v["chosen_position"]["kind"], "polynomial");
+    assert_eq!(v["chosen_position"]["degree"], 3);
+    assert_eq!(v["cv"][5]["candidate"]["kind"], "spline");
     assert_eq!(v["estimated_accuracy_mm"], 0.93);
     assert_eq!(v["points"]["total"], 3180);
     assert_eq!(v["coverage_fraction"], 0.85);
@@ -767,7 +788,7 @@ fn model_loading_rejects_other_formats_versions_and_malformed_content() {
 #[test]
 fn a_model_that_could_not_be_loaded_back_is_never_written() {
     let (mut model, report) = sample_model();
-    model.position.coefficients[4][1] = f64::NAN;
+    model.position.as_polynomial_mut().unwrap().coefficients[4][1] = f64::NAN;
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("model.json");
     let e = save_model(&p, &model, &report).unwrap_err();

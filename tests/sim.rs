@@ -626,7 +626,9 @@ fn emcal_core_calibrates_the_simulated_pattern_c_to_the_papers_accuracy() {
     let (corrected, uncorrected, report) = calibrate_on(&sim, Pattern::C, Some(28.0));
     eprintln!(
         "pattern C: {uncorrected:.2} -> {corrected:.3} mm, degree {} (estimate {:.3} mm), {} pairs",
-        report.cv.chosen_position_degree, report.cv.estimated_accuracy_mm, report.points.total
+        report.cv.chosen_position.polynomial_degree(),
+        report.cv.estimated_accuracy_mm,
+        report.points.total
     );
     assert!(corrected <= 1.2 && uncorrected >= 15.0 * corrected);
 }
@@ -639,9 +641,11 @@ fn more_coverage_gives_a_higher_degree_and_a_lower_error() {
         let (corrected, _, report) = calibrate_on(&sim, pattern, Some(28.0));
         eprintln!(
             "pattern {pattern:?}: {corrected:.3} mm, degree {}, estimate {:.3} mm, {} pairs",
-            report.cv.chosen_position_degree, report.cv.estimated_accuracy_mm, report.points.total
+            report.cv.chosen_position.polynomial_degree(),
+            report.cv.estimated_accuracy_mm,
+            report.points.total
         );
-        rows.push((corrected, report.cv.chosen_position_degree));
+        rows.push((corrected, report.cv.chosen_position.polynomial_degree()));
     }
     assert!(rows[0].0 > rows[1].0 && rows[1].0 > rows[2].0, "{rows:?}");
     assert!(rows[0].1 <= rows[1].1 && rows[1].1 <= rows[2].1, "{rows:?}");

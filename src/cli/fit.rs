@@ -5,6 +5,7 @@
 use crate::cli::progress;
 use crate::core::calibration::{CalibrationOptions, FitReport, LatencySource, calibrate};
 use crate::core::coverage::TargetVolume;
+use crate::core::model::FieldFamily;
 use crate::core::sample::{Recording, Tool};
 use crate::io::model::{save_model, write_report};
 use crate::io::recording::read_recording;
@@ -27,9 +28,15 @@ pub struct FitArgs {
     /// Use this latency (ms) instead of estimating it.
     #[arg(long, value_name = "MS")]
     pub latency_ms: Option<f64>,
-    /// Highest polynomial degree tried (0..=N).
-    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(0..=8))]
+    /// Highest polynomial degree tried (0..=N, at most 10).
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(0..=crate::core::basis::MAX_DEGREE as i64))]
     pub max_degree: u32,
+    /// Polynomials only: do not let smoothing splines compete.
+    #[arg(long)]
+    pub no_splines: bool,
+    /// Save the model even when it is no better than no correction.
+    #[arg(long)]
+    pub allow_worse: bool,
     /// Centre of the target volume, `x,y,z` in mm (default: centroid of the sweeps).
     #[arg(long, value_name = "X,Y,Z", value_parser = parse_triple, allow_hyphen_values = true)]
     pub volume_centre: Option<[f64; 3]>,
@@ -137,30 +144,31 @@ pub fn summary(report: &FitReport) -> String {
         report.volume.size_mm[2]
     ));
     s.push_str(&format!(
-        "degree  CV position (mm)  CV orientation (deg)  eq. 18 all points (mm)\n\
+        "candidate                          CV position (mm)  CV orientation (deg)  eq. 18 all points (mm)\n\
          (CV scores the {:.0}% of held-out points inside their training sweep's region)\n",
         100.0 * report.cv.held_out_inside_fraction
     ));
     for r in &report.cv.rows {
-        let mark = |chosen: u32| if chosen == r.degree { "*" } else { " " };
+        let mark = |chosen: &FieldFamily| if *chosen == r.candidate { "*" } else { " " };
         s.push_str(&format!(
-            "{:>6}  {:>15.3}{} {:>19.3}{} {:>23.3}\n",
-            r.degree,
+            "{:<33}  {:>15.3}{} {:>19.3}{} {:>23.3}\n",
+            r.candidate.label(),
             r.position_mm,
-            mark(report.cv.chosen_position_degree),
+            mark(&report.cv.chosen_position),
             r.orientation_deg,
-            mark(report.cv.chosen_orientation_degree),
+            mark(&report.cv.chosen_orientation),
             r.all_position_mm
         ));
     }
     s.push_str(&format!(
-        "chosen degrees: position {}, orientation {}; estimated accuracy {:.2} mm, {:.2} deg \
-         (uncorrected mean {:.2} mm)\n",
-        report.cv.chosen_position_degree,
-        report.cv.chosen_orientation_degree,
+        "chosen: position {}, orientation {}; estimated accuracy {:.2} mm, {:.2} deg \
+         (uncorrected mean {:.2} mm)\n{}\n",
+        report.cv.chosen_position.label(),
+        report.cv.chosen_orientation.label(),
         report.cv.estimated_accuracy_mm,
         report.cv.estimated_accuracy_deg,
-        report.uncorrected_mean_mm
+        report.uncorrected_mean_mm,
+        report.cv.reason
     ));
     for w in &report.warnings {
         s.push_str(&format!("warning: {w}\n"));
@@ -220,6 +228,7 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
         max_degree: args.max_degree,
         volume,
         k_folds: usize::try_from(args.k_folds).unwrap_or(5),
+        splines: !args.no_splines,
         ..CalibrationOptions::default()
     };
     let refs: Vec<&Recording> = sweeps.iter().collect();
@@ -227,6 +236,13 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
     let result = calibrate(&refs, &setup, latency, &options);
     pb.finish_and_clear();
     let cal = result.map_err(|e| anyhow::anyhow!("{e}"))?;
+    if !cal.report.better_than_uncorrected && !args.allow_worse {
+        eprint!("{}", summary(&cal.report));
+        anyhow::bail!(
+            "not saved: the model is no better than no correction on its own sweeps (see the warning \
+             above); check the recordings and set-up, or pass --allow-worse to save it anyway"
+        );
+    }
     save_model(&args.out, &cal.model, &cal.report)
         .with_context(|| format!("cannot write {}", args.out.display()))?;
     if let Some(rp) = &args.report {

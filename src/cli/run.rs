@@ -55,7 +55,11 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     let o = crate::app::headless::run_simulated(&opts)?;
     eprintln!(
         "latency {:.1} +- {:.1} ms; chosen degree {}; estimated accuracy {:.2} mm; {} points",
-        o.latency_ms, o.latency_sigma_ms, o.chosen_position_degree, o.estimated_accuracy_mm, o.points
+        o.latency_ms,
+        o.latency_sigma_ms,
+        o.chosen_position.label(),
+        o.estimated_accuracy_mm,
+        o.points
     );
     for w in &o.warnings {
         eprintln!("warning: {w}");

@@ -80,8 +80,13 @@ impl Normalisation {
 
     /// True when every number is finite and every half extent positive.
     pub fn is_valid(&self) -> bool {
-        self.centre_mm.iter().all(|v| v.is_finite())
-            && self.half_extent_mm.iter().all(|v| v.is_finite() && *v > 0.0)
+        // a half extent below the minimum (1e-300, say) would turn every
+        // coordinate into an overflow
+        self.centre_mm.iter().all(|v| v.is_finite() && v.abs() < 1e9)
+            && self
+                .half_extent_mm
+                .iter()
+                .all(|v| v.is_finite() && *v >= MIN_HALF_EXTENT_MM && *v < 1e9)
     }
 }
 

@@ -7,11 +7,15 @@ use crate::core::basis::Normalisation;
 use crate::core::coverage::{RegionOptions, SampledRegion, TargetVolume};
 use crate::core::hybrid::{HybridOptions, Pair, Setup, build_pairs};
 use crate::core::model::{
-    DistortionModel, VectorField, measured_position, orientation_error, position_error,
+    DistortionModel, FieldFamily, measured_position, orientation_error, pair_targets, position_error,
     vector_rotation_angle_deg,
 };
+use crate::core::robust::{self, Rejections};
 use crate::core::sample::Recording;
-use crate::core::selection::{CvReport, SelectionError, SelectionOptions, select, spatial_folds};
+use crate::core::selection::{
+    CvReport, HeldOutPoint, SPLINE_SMOOTHINGS, SPLINE_SPACINGS_MM, Selection, SelectionError,
+    SelectionOptions, fit_candidate, select, spatial_folds,
+};
 use crate::core::temporal::{self, LatencyMethod, LatencyOptions, LatencyReport};
 use serde::{Deserialize, Serialize};
 
@@ -38,6 +42,8 @@ pub struct CalibrationOptions {
     pub hybrid: HybridOptions,
     /// How the extrapolation guard is built.
     pub region: RegionOptions,
+    /// Let smoothing splines compete with the polynomials (default true).
+    pub splines: bool,
     /// With two sweeps, select the degrees by spatial K-fold on their union
     /// instead of the paper's 2-fold scheme. The 2-fold scheme judges models
     /// fitted on one sweep alone, which is very pessimistic for the higher
@@ -55,6 +61,7 @@ impl Default for CalibrationOptions {
             latency: LatencyOptions::default(),
             hybrid: HybridOptions::default(),
             region: RegionOptions::default(),
+            splines: true,
             pool_two_sweeps: false,
         }
     }
@@ -79,6 +86,9 @@ pub struct FitReport {
     pub latency: LatencyReport,
     pub cv: CvReport,
     pub points: PointCounts,
+    /// Pairs the robust gates removed, by reason.
+    #[serde(default)]
+    pub rejected: Rejections,
     pub volume: TargetVolume,
     /// Fraction of the target volume the sweeps went through: voxels that
     /// hold the rod's true (optical) positions or lie between them on every
@@ -88,11 +98,23 @@ pub struct FitReport {
     /// ([`DistortionModel::region`]) is, and must be, in measured
     /// coordinates.
     pub coverage_fraction: f64,
+    /// Fraction of the target volume (10 mm lattice) whose EM readings the
+    /// model's guard counts as inside (interpolated, not extrapolated).
+    #[serde(default = "crate::core::selection::one")]
+    pub inside_fraction: f64,
     /// Mean |e_p| of the pairs before correction (mm).
     pub uncorrected_mean_mm: f64,
     /// Mean training residual of the final model (mm).
     pub corrected_residual_mean_mm: f64,
+    /// The model's held-out error is below the uncorrected error of the
+    /// pairs; when false, `fit` refuses to save and the wizard asks.
+    #[serde(default = "yes")]
+    pub better_than_uncorrected: bool,
     pub warnings: Vec<String>,
+}
+
+fn yes() -> bool {
+    true
 }
 
 /// One pair's residual after the final model, for plots.
@@ -260,9 +282,167 @@ pub fn calibrate(
     fit_pairs(per_sweep, latency_report, dropped, invalid, options)
 }
 
+/// A model fitted on clean pairs, with the selection behind it.
+struct Fitted {
+    selection: Selection,
+    model: DistortionModel,
+    sweeps_pooled: bool,
+}
+
+/// Cross-validated selection on `per_sweep` and the final fit of the chosen
+/// candidates on all their pairs.
+fn fit_once(
+    per_sweep: &[Vec<Pair>],
+    volume: TargetVolume,
+    options: &CalibrationOptions,
+) -> Result<Fitted, CalibrationError> {
+    let all: Vec<Pair> = per_sweep.iter().flatten().copied().collect();
+    let points: Vec<[f64; 3]> = all.iter().map(measured_position).collect();
+    check_coverage(&points)?;
+    // two sweeps, one of them too small to fit on (or pooling asked for):
+    // pool them (spatial K-fold)
+    let too_small = per_sweep.iter().any(|s| s.len() < MIN_PAIRS);
+    let sweeps_pooled = per_sweep.len() == 2 && (too_small || options.pool_two_sweeps);
+    let sweeps_for_cv: Vec<&[Pair]> = if sweeps_pooled {
+        vec![&all[..]]
+    } else {
+        per_sweep.iter().map(Vec::as_slice).collect()
+    };
+    let normalisation = Normalisation::from_points(&points)
+        .ok_or_else(|| CalibrationError::Invalid("no finite measured position".into()))?;
+    let (spline_spacings_mm, spline_smoothings) = if options.splines {
+        (SPLINE_SPACINGS_MM.to_vec(), SPLINE_SMOOTHINGS.to_vec())
+    } else {
+        (vec![], vec![])
+    };
+    let sel_options = SelectionOptions {
+        max_degree: options.max_degree,
+        k_folds: options.k_folds,
+        held_out_region: Some((volume, options.region)),
+        spline_spacings_mm,
+        spline_smoothings,
+        ..SelectionOptions::default()
+    };
+    let selection = select(&sweeps_for_cv, &normalisation, &sel_options).map_err(|e| match e {
+        SelectionError::TooFewPoints(m) => CalibrationError::PoorCoverage(m),
+        SelectionError::Sweeps(_) => CalibrationError::Invalid(e.to_string()),
+    })?;
+    let targets: Vec<[f64; 6]> = all.iter().map(pair_targets).collect();
+    let fit = |c: &FieldFamily, col: usize| {
+        fit_candidate(c, &points, &targets, col, &normalisation).ok_or_else(|| {
+            CalibrationError::PoorCoverage(format!("{} points cannot support {}", all.len(), c.label()))
+        })
+    };
+    let position = fit(&selection.report.chosen_position, 0)?;
+    let orientation = fit(&selection.report.chosen_orientation, 3)?;
+    let region = SampledRegion::from_points(&points, volume, &options.region);
+    Ok(Fitted {
+        selection,
+        model: DistortionModel {
+            position,
+            orientation,
+            region,
+        },
+        sweeps_pooled,
+    })
+}
+
+/// Smoothing of the expected-error map (mm).
+pub const ERROR_MAP_SIGMA_MM: f64 = 25.0;
+/// The error map's factor from held-out RMS error (a model fitted without
+/// the point's fold, noise taken out) to the mean error of the final model
+/// (fitted on all folds) at that place.
+pub const ERROR_MAP_FACTOR: f64 = 0.92;
+/// Smallest value of the error map (mm).
+pub const ERROR_MAP_FLOOR_MM: f64 = 0.05;
+
+/// How fast the squared held-out error grows with the distance to the
+/// training data (mm^2 per mm^2): the least-squares slope of
+/// `error^2 - noise^2` against `distance^2` over the held-out points,
+/// never negative.
+fn distance_growth(held: &[&HeldOutPoint], noise2: f64) -> f64 {
+    let n = held.len() as f64;
+    if held.len() < MIN_PAIRS {
+        return 0.0;
+    }
+    let xs: Vec<f64> = held.iter().map(|h| h.distance_mm * h.distance_mm).collect();
+    let ys: Vec<f64> = held.iter().map(|h| h.error_mm * h.error_mm - noise2).collect();
+    let (mx, my) = (xs.iter().sum::<f64>() / n, ys.iter().sum::<f64>() / n);
+    let sxx: f64 = xs.iter().map(|x| (x - mx).powi(2)).sum();
+    let sxy: f64 = xs.iter().zip(&ys).map(|(x, y)| (x - mx) * (y - my)).sum();
+    if sxx <= 0.0 {
+        return 0.0;
+    }
+    (sxy / sxx).max(0.0)
+}
+
+/// Mean growth of the position correction per mm of displacement,
+/// `|J|_F / sqrt(3)` of the position field, over (up to 400 of) the points:
+/// how fast an error grows where the limiter holds the correction.
+fn correction_slope(model: &DistortionModel, points: &[[f64; 3]]) -> f64 {
+    let stride = points.len().div_ceil(400).max(1);
+    let h = 2.0;
+    let mut v: Vec<f64> = points
+        .iter()
+        .step_by(stride)
+        .map(|p| {
+            let mut f2 = 0.0;
+            for a in 0..3 {
+                let (mut lo, mut hi) = (*p, *p);
+                lo[a] -= h;
+                hi[a] += h;
+                let (el, eh) = (model.position.eval(lo), model.position.eval(hi));
+                f2 += (0..3).map(|c| ((eh[c] - el[c]) / (2.0 * h)).powi(2)).sum::<f64>();
+            }
+            (f2 / 3.0).sqrt()
+        })
+        .filter(|v| v.is_finite())
+        .collect();
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Lattice of the target volume (10 mm steps, cell centres), in true coordinates.
+fn volume_lattice(volume: &TargetVolume) -> Vec<[f64; 3]> {
+    let steps = volume
+        .size_mm
+        .map(|s| ((s / 10.0).round() as usize).clamp(1, 200));
+    let mut out = Vec::with_capacity(steps[0] * steps[1] * steps[2]);
+    for iz in 0..steps[2] {
+        for iy in 0..steps[1] {
+            for ix in 0..steps[0] {
+                let idx = [ix, iy, iz];
+                out.push(std::array::from_fn(|a| {
+                    volume.centre_mm[a] - 0.5 * volume.size_mm[a]
+                        + (idx[a] as f64 + 0.5) * volume.size_mm[a] / steps[a] as f64
+                }));
+            }
+        }
+    }
+    out
+}
+
+/// Where a true position reads on the EM tracker, by the model's own
+/// correction (two fixed-point steps of `p_meas = p_true - e_p(p_meas)`).
+fn measured_of(model: &DistortionModel, true_mm: [f64; 3]) -> [f64; 3] {
+    let mut m = true_mm;
+    for _ in 0..2 {
+        let e = model.position.eval(m);
+        m = std::array::from_fn(|a| true_mm[a] - e[a]);
+    }
+    m
+}
+
 /// The fit from ready-made pairs (one or two sweeps), given the latency
 /// report they were built with. `calibrate` calls this after building the
 /// pairs; tests and tools with pairs at hand may call it directly.
+///
+/// Bad pairs are gated first ([`crate::core::robust`]: non-physical, spikes
+/// along each sweep), then after a first fit the pairs far outside its
+/// residual scale, and the fit is repeated without them.
 pub fn fit_pairs(
     per_sweep: Vec<Vec<Pair>>,
     mut latency_report: LatencyReport,
@@ -270,59 +450,116 @@ pub fn fit_pairs(
     invalid: usize,
     options: &CalibrationOptions,
 ) -> Result<Calibration, CalibrationError> {
+    let (mut per_sweep, mut rejected) = robust::clean(per_sweep);
+    let all: Vec<Pair> = per_sweep.iter().flatten().copied().collect();
+    check_coverage(&all.iter().map(measured_position).collect::<Vec<_>>())?;
+    // where the rod truly went (optical), for the volume and its coverage
+    let true_of = |pairs: &[Pair]| -> Vec<[f64; 3]> {
+        pairs
+            .iter()
+            .map(|p| {
+                let v = p.truth.translation.vector;
+                [v.x, v.y, v.z]
+            })
+            .collect()
+    };
+    let volume = options.volume.unwrap_or_else(|| default_volume(&true_of(&all)));
+    let mut fitted = fit_once(&per_sweep, volume, options)?;
+    // third gate: far outside the first fit's own residual scale
+    let residual_of = |model: &DistortionModel, p: &Pair| {
+        let (e_hat, _) = model.predict(measured_position(p));
+        let e = position_error(p);
+        ((e[0] - e_hat[0]).powi(2) + (e[1] - e_hat[1]).powi(2) + (e[2] - e_hat[2]).powi(2)).sqrt()
+    };
+    let flagged: Vec<Vec<bool>> = {
+        let all_res: Vec<f64> = per_sweep
+            .iter()
+            .flatten()
+            .map(|p| residual_of(&fitted.model, p))
+            .collect();
+        let out = robust::residual_outliers(&all_res);
+        let mut it = out.into_iter();
+        per_sweep
+            .iter()
+            .map(|s| s.iter().map(|_| it.next().unwrap_or(false)).collect())
+            .collect()
+    };
+    let n_flagged: usize = flagged.iter().flatten().filter(|b| **b).count();
+    if n_flagged > 0 {
+        per_sweep = per_sweep
+            .into_iter()
+            .zip(&flagged)
+            .map(|(s, f)| {
+                s.into_iter()
+                    .zip(f)
+                    .filter(|(_, b)| !**b)
+                    .map(|(p, _)| p)
+                    .collect()
+            })
+            .collect();
+        rejected.residual_outliers = n_flagged;
+        fitted = fit_once(&per_sweep, volume, options)?;
+    }
+    let Fitted {
+        selection,
+        mut model,
+        sweeps_pooled,
+    } = fitted;
     let all: Vec<Pair> = per_sweep.iter().flatten().copied().collect();
     let points: Vec<[f64; 3]> = all.iter().map(measured_position).collect();
-    check_coverage(&points)?;
-    // two sweeps, one of them too small to fit on (or pooling asked for):
-    // pool them (spatial K-fold)
-    let too_small = per_sweep.iter().any(|s| s.len() < MIN_PAIRS);
-    let sweeps_for_cv: Vec<&[Pair]> = if per_sweep.len() == 2 && (too_small || options.pool_two_sweeps) {
-        vec![&all[..]]
-    } else {
-        per_sweep.iter().map(Vec::as_slice).collect()
-    };
+    let true_points = true_of(&all);
     if latency_report.method == LatencyMethod::Fixed {
         latency_report.points = all.len();
         latency_report.speed_mm_s = median_speed_mm_s(&all);
     }
-    // where the rod truly went (optical), for the volume and its coverage
-    let true_points: Vec<[f64; 3]> = all
+    let mut cv = selection.report.clone();
+    // the expected-error map, from the held-out errors inside their
+    // training regions (all of them when too few are): their squared
+    // error less the pairs' own noise splits into a local part and one
+    // that grows with the distance to the training data
+    let held: Vec<&HeldOutPoint> = {
+        let scored: Vec<&HeldOutPoint> = selection.held_out.iter().filter(|h| h.scored).collect();
+        if scored.len() >= MIN_PAIRS {
+            scored
+        } else {
+            selection.held_out.iter().collect()
+        }
+    };
+    let noise2 = cv.noise_position_rms_mm.powi(2);
+    let g2 = distance_growth(&held, noise2);
+    let samples: Vec<([f64; 3], f64)> = held
         .iter()
-        .map(|p| {
-            let v = p.truth.translation.vector;
-            [v.x, v.y, v.z]
+        .map(|h| {
+            let model_sq = h.error_mm * h.error_mm - noise2 - g2 * h.distance_mm * h.distance_mm;
+            (h.measured_mm, model_sq)
         })
         .collect();
-    let volume = options.volume.unwrap_or_else(|| default_volume(&true_points));
-    let normalisation = Normalisation::from_points(&points)
-        .ok_or_else(|| CalibrationError::Invalid("no finite measured position".into()))?;
-    let sel_options = SelectionOptions {
-        max_degree: options.max_degree,
-        k_folds: options.k_folds,
-        held_out_region: Some((volume, options.region)),
-        ..SelectionOptions::default()
-    };
-    let selection = select(&sweeps_for_cv, &normalisation, &sel_options).map_err(|e| match e {
-        SelectionError::TooFewPoints(m) => CalibrationError::PoorCoverage(m),
-        SelectionError::Sweeps(_) => CalibrationError::Invalid(e.to_string()),
-    })?;
-    let cv = selection.report.clone();
-    let system = selection
-        .all()
-        .ok_or_else(|| CalibrationError::Invalid("no least-squares system".into()))?;
-    let solve = |d: u32| {
-        system.solve(d).ok_or_else(|| {
-            CalibrationError::PoorCoverage(format!("{} points cannot support degree {d}", all.len()))
-        })
-    };
-    let pos_sol = solve(cv.chosen_position_degree)?;
-    let ori_sol = solve(cv.chosen_orientation_degree)?;
-    let region = SampledRegion::from_points(&points, volume, &options.region);
-    let model = DistortionModel {
-        position: VectorField::from_solution(&pos_sol, 0, normalisation),
-        orientation: VectorField::from_solution(&ori_sol, 3, normalisation),
-        region,
-    };
+    let slope = correction_slope(&model, &points);
+    model.region.set_error_map(
+        &samples,
+        &points,
+        ERROR_MAP_SIGMA_MM,
+        g2,
+        ERROR_MAP_FLOOR_MM,
+        ERROR_MAP_FACTOR,
+        slope,
+    );
+    // the estimate: the error map's mean over the target volume, where
+    // the truth grid of the paper's protocol lies
+    let lattice: Vec<[f64; 3]> = volume_lattice(&volume)
+        .into_iter()
+        .map(|t| measured_of(&model, t))
+        .collect();
+    let map_values: Vec<f64> = lattice
+        .iter()
+        .map(|m| model.region.expected_error_mm(*m))
+        .filter(|v| v.is_finite())
+        .collect();
+    if !map_values.is_empty() {
+        cv.estimated_accuracy_mm = map_values.iter().sum::<f64>() / map_values.len() as f64;
+    }
+    let inside_fraction =
+        lattice.iter().filter(|m| model.region.inside(**m)).count() as f64 / lattice.len().max(1) as f64;
     let residuals: Vec<Residual> = all
         .iter()
         .map(|p| {
@@ -345,22 +582,44 @@ pub fn fit_pairs(
     let corrected_residual_mean_mm = residuals.iter().map(|r| r.after_mm).sum::<f64>() / n;
     let coverage_fraction =
         SampledRegion::occupancy_of(&true_points, volume, &options.region).fraction_inside(&volume);
+    // better than no correction, judged on held-out data (noise included on both sides)
+    let held_out_mm = cv
+        .row(&cv.chosen_position)
+        .map_or(f64::NAN, |r| r.all_position_mm);
+    let better_than_uncorrected = held_out_mm < uncorrected_mean_mm;
 
     let mut warnings = vec![];
+    if !better_than_uncorrected {
+        warnings.push(format!(
+            "the model is no better than no correction: held-out error {held_out_mm:.2} mm against \
+             {uncorrected_mean_mm:.2} mm uncorrected; is this a calibration sweep (not a latency recording), \
+             with the right set-up?"
+        ));
+    }
+    if rejected.total() > 0 {
+        warnings.push(format!(
+            "{} pairs rejected as bad samples: {} non-physical, {} spikes against their neighbours in time, \
+             {} far outside the model's residuals",
+            rejected.total(),
+            rejected.non_physical,
+            rejected.spikes,
+            rejected.residual_outliers
+        ));
+    }
     if coverage_fraction < POOR_COVERAGE {
         warnings.push(format!(
             "poor coverage: only {:.0}% of the target volume is surrounded by data; sweep the missing parts",
             100.0 * coverage_fraction
         ));
     }
-    if coverage_fraction < 0.75 {
+    if inside_fraction < 0.75 {
         warnings.push(format!(
             "extrapolation: {:.0}% of the target volume lies outside the sampled region; poses there are \
              flagged inside=0 and their corrections limited to what the model does at the region's edge",
-            100.0 * (1.0 - coverage_fraction)
+            100.0 * (1.0 - inside_fraction)
         ));
     }
-    if cv.chosen_position_degree == 0 {
+    if cv.chosen_position.degree() == Some(0) {
         warnings.push(
             "degree 0 chosen for position: the data support only a constant offset; sweep more of the volume"
                 .into(),
@@ -381,7 +640,7 @@ pub fn fit_pairs(
             all.len()
         ));
     }
-    if sweeps_for_cv.len() != per_sweep.len() && too_small {
+    if sweeps_pooled && per_sweep.iter().any(|s| s.len() < MIN_PAIRS) {
         warnings.push("one sweep had too few points; both were pooled and cross-validated by blocks".into());
     }
     warnings.extend(selection.notes.iter().cloned());
@@ -395,10 +654,13 @@ pub fn fit_pairs(
             dropped,
             invalid,
         },
+        rejected,
         volume,
         coverage_fraction,
+        inside_fraction,
         uncorrected_mean_mm,
         corrected_residual_mean_mm,
+        better_than_uncorrected,
         warnings,
     };
     Ok(Calibration {
@@ -445,13 +707,15 @@ pub fn running_estimate(pairs: &[Pair], volume: &TargetVolume) -> Option<Running
             max_degree: 4,
             k_folds: k,
             held_out_region: Some((*volume, RegionOptions::default())),
+            // the live estimate stays cheap: polynomials only
+            spline_spacings_mm: vec![],
             ..SelectionOptions::default()
         },
     )
     .ok()?;
     Some(RunningEstimate {
         accuracy_mm: sel.report.estimated_accuracy_mm,
-        degree: sel.report.chosen_position_degree,
+        degree: sel.report.chosen_position.degree().unwrap_or(0),
         points: finite.len(),
     })
 }

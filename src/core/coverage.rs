@@ -90,18 +90,26 @@ impl CoverageGrid {
 pub struct RegionOptions {
     /// Edge of the cubic voxels (mm).
     pub voxel_mm: f64,
-    /// Points a voxel needs to count as sampled (1 keeps stray samples).
+    /// Points a voxel needs to count as sampled (1 keeps stray samples);
+    /// only points in such voxels span the hull.
     pub min_count: u32,
     /// Also count the 26 neighbours of every sampled voxel as sampled.
     pub dilate: bool,
-    /// Gap filling (voxels): an unsampled voxel also counts as inside when,
-    /// within a cube of this radius around it, there are sampled voxels on
-    /// both sides of it along every axis (it is *bracketed* by data, so the
-    /// model interpolates there). This fills the gaps between neighbouring
-    /// passes of a sweep (up to about `2 r * voxel_mm`) and the wander of a
-    /// thin sweep in depth, without growing the region outward or widening
-    /// a single line. 0 = none.
-    pub fill_radius: usize,
+    /// Interpolation test: a voxel also counts as inside when its centre lies
+    /// within the convex hull of the sampled points grown by
+    /// [`Self::margin_mm`] (the model interpolates there, however far apart
+    /// the passes of a sweep are); beyond the outermost data by more than the
+    /// margin it is outside. False = sampled voxels only.
+    pub hull: bool,
+    /// How far beyond the outermost data still counts as inside (mm).
+    pub margin_mm: f64,
+    /// A thin axis of the target volume (its size at most this fraction of
+    /// the volume's largest side, e.g. the 20 mm of the paper's
+    /// 200 x 200 x 20 mm slab) counts as covered through the volume's whole
+    /// thickness wherever the hull is: an operator cannot hold the rod at
+    /// every height of a thin slab, and a smooth field barely changes
+    /// across it. 0 = no axis is thin.
+    pub thin_axis_fraction: f64,
 }
 
 impl Default for RegionOptions {
@@ -110,8 +118,73 @@ impl Default for RegionOptions {
             voxel_mm: 10.0,
             min_count: 2,
             dilate: false,
-            fill_radius: 3,
+            hull: true,
+            margin_mm: 5.0,
+            thin_axis_fraction: 0.25,
         }
+    }
+}
+
+/// Directions on a half sphere (Fibonacci lattice) whose support values,
+/// taken both ways, bound the convex hull: 1000 directions leave at most
+/// ~4 mm of slack around a 200 mm line.
+const HULL_DIRECTIONS: usize = 1000;
+
+fn hull_directions() -> &'static [[f64; 3]] {
+    static DIRS: std::sync::OnceLock<Vec<[f64; 3]>> = std::sync::OnceLock::new();
+    DIRS.get_or_init(|| {
+        let golden = std::f64::consts::PI * (3.0 - 5.0f64.sqrt());
+        let mut v: Vec<[f64; 3]> = (0..HULL_DIRECTIONS)
+            .map(|i| {
+                // z in (0, 1]: the upper half sphere; -d is covered by the minimum
+                let z = 1.0 - (i as f64 + 0.5) / HULL_DIRECTIONS as f64;
+                let r = (1.0 - z * z).max(0.0).sqrt();
+                let t = golden * i as f64;
+                [r * t.cos(), r * t.sin(), z]
+            })
+            .collect();
+        // the axes themselves, so a box-shaped data set is bounded exactly
+        v.extend([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]);
+        v
+    })
+}
+
+/// The convex hull of a point set grown by a margin (and stretched along
+/// thin axes), as the intersection of its support half-spaces
+/// `min_d <= d . x <= max_d` over [`hull_directions`]: an outer
+/// approximation within a few mm of the true hull.
+struct GrownHull {
+    /// Per direction: (lowest, highest) allowed `d . x`.
+    bounds: Vec<(f64, f64)>,
+}
+
+impl GrownHull {
+    fn new(points: &[[f64; 3]], margin_mm: f64, stretch_mm: [f64; 3]) -> Option<Self> {
+        if points.is_empty() {
+            return None;
+        }
+        let bounds = hull_directions()
+            .iter()
+            .map(|d| {
+                let (lo, hi) = points
+                    .iter()
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| {
+                        let s = d[0] * p[0] + d[1] * p[1] + d[2] * p[2];
+                        (l.min(s), h.max(s))
+                    });
+                // Minkowski sum with a ball (margin) and a box (stretch)
+                let grow = margin_mm + (0..3).map(|a| d[a].abs() * stretch_mm[a]).sum::<f64>();
+                (lo - grow, hi + grow)
+            })
+            .collect();
+        Some(Self { bounds })
+    }
+
+    fn contains(&self, x: [f64; 3]) -> bool {
+        hull_directions().iter().zip(&self.bounds).all(|(d, (lo, hi))| {
+            let s = d[0] * x[0] + d[1] * x[1] + d[2] * x[2];
+            s >= *lo && s <= *hi
+        })
     }
 }
 
@@ -137,6 +210,11 @@ pub struct SampledRegion {
     occupancy: Vec<u8>,
     bounds_min_mm: [f64; 3],
     bounds_max_mm: [f64; 3],
+    /// Expected position error of a corrected pose per voxel (mm), empty
+    /// when unknown (see [`SampledRegion::set_error_map`]).
+    expected_error_mm: Vec<f32>,
+    /// Growth of the expected error per mm beyond the grid.
+    error_slope: f64,
     /// Derived, not serialised: for every voxel, the index of the nearest
     /// sampled voxel (empty when none is sampled).
     nearest: Vec<u32>,
@@ -157,6 +235,13 @@ pub struct RegionData {
     /// Bounding box of the fitted positions (mm).
     pub bounds_min_mm: [f64; 3],
     pub bounds_max_mm: [f64; 3],
+    /// Expected position error of a corrected pose per voxel (mm, same
+    /// order as `occupancy`); empty when the model has no error map.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub expected_error_mm: Vec<f32>,
+    /// Growth of the expected error per mm beyond the grid (mm/mm).
+    #[serde(default)]
+    pub error_slope: f64,
 }
 
 impl TryFrom<RegionData> for SampledRegion {
@@ -185,6 +270,25 @@ impl TryFrom<RegionData> for SampledRegion {
         if d.occupancy.iter().any(|&v| v > 1) {
             return Err("occupancy entries must be 0 or 1".into());
         }
+        if !d.expected_error_mm.is_empty() && d.expected_error_mm.len() != d.occupancy.len() {
+            return Err(format!(
+                "expected_error_mm has {} entries, occupancy {}",
+                d.expected_error_mm.len(),
+                d.occupancy.len()
+            ));
+        }
+        if d.expected_error_mm
+            .iter()
+            .any(|v| !(v.is_finite() && *v >= 0.0 && *v < 1e6))
+        {
+            return Err("expected_error_mm entries must be finite, >= 0 and < 1e6".into());
+        }
+        if !(d.error_slope.is_finite() && d.error_slope >= 0.0 && d.error_slope < 1e3) {
+            return Err(format!(
+                "error_slope must be finite and >= 0, got {}",
+                d.error_slope
+            ));
+        }
         let mut r = SampledRegion {
             volume: d.volume,
             voxel_mm: d.voxel_mm,
@@ -193,6 +297,8 @@ impl TryFrom<RegionData> for SampledRegion {
             occupancy: d.occupancy,
             bounds_min_mm: d.bounds_min_mm,
             bounds_max_mm: d.bounds_max_mm,
+            expected_error_mm: d.expected_error_mm,
+            error_slope: d.error_slope,
             nearest: vec![],
         };
         r.nearest = r.nearest_table();
@@ -210,8 +316,75 @@ impl From<SampledRegion> for RegionData {
             occupancy: r.occupancy,
             bounds_min_mm: r.bounds_min_mm,
             bounds_max_mm: r.bounds_max_mm,
+            expected_error_mm: r.expected_error_mm,
+            error_slope: r.error_slope,
         }
     }
+}
+
+/// Bounding box of finite points, or None when there is none.
+pub fn bounding_box(points_mm: &[[f64; 3]]) -> Option<([f64; 3], [f64; 3])> {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    let mut any = false;
+    for p in points_mm.iter().filter(|p| p.iter().all(|v| v.is_finite())) {
+        any = true;
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    any.then_some((lo, hi))
+}
+
+/// Distance (mm) from each query to the nearest of `points_mm`, capped at
+/// `max_mm` (and `max_mm` when there is no point), by a grid hash of
+/// `max_mm / 8` cells searched shell by shell.
+pub fn nearest_distances_mm(points_mm: &[[f64; 3]], queries_mm: &[[f64; 3]], max_mm: f64) -> Vec<f64> {
+    let cell = (max_mm / 8.0).max(1.0);
+    let mut grid: std::collections::HashMap<[i64; 3], Vec<[f64; 3]>> = Default::default();
+    let key = |p: &[f64; 3]| -> [i64; 3] { std::array::from_fn(|a| (p[a] / cell).floor() as i64) };
+    for p in points_mm.iter().filter(|p| p.iter().all(|v| v.is_finite())) {
+        grid.entry(key(p)).or_default().push(*p);
+    }
+    let shells = (max_mm / cell).ceil() as i64 + 1;
+    queries_mm
+        .iter()
+        .map(|q| {
+            if grid.is_empty() || !q.iter().all(|v| v.is_finite()) {
+                return max_mm;
+            }
+            let k = key(q);
+            let mut best2 = f64::INFINITY;
+            for r in 0..=shells {
+                // every point in shell r is at least (r - 1) cells away
+                if r >= 1 && ((r - 1) as f64 * cell).powi(2) > best2 {
+                    break;
+                }
+                for dx in -r..=r {
+                    for dy in -r..=r {
+                        for dz in -r..=r {
+                            if dx.abs().max(dy.abs()).max(dz.abs()) != r {
+                                continue;
+                            }
+                            if let Some(pts) = grid.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) {
+                                for p in pts {
+                                    let d2 = (0..3).map(|a| (p[a] - q[a]).powi(2)).sum::<f64>();
+                                    best2 = best2.min(d2);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            best2.sqrt().min(max_mm)
+        })
+        .collect()
+}
+
+fn volume_range(volume: &TargetVolume, axis: usize) -> (f64, f64) {
+    let h = 0.5 * volume.size_mm[axis];
+    (volume.centre_mm[axis] - h, volume.centre_mm[axis] + h)
 }
 
 impl SampledRegion {
@@ -233,19 +406,33 @@ impl SampledRegion {
             .copied()
             .filter(|p| p.iter().all(|v| v.is_finite()))
             .collect();
-        let mut lo = [f64::INFINITY; 3];
-        let mut hi = [f64::NEG_INFINITY; 3];
-        for p in &finite {
+        let (mut lo, mut hi) = bounding_box(&finite).unwrap_or((volume.centre_mm, volume.centre_mm));
+        let (data_lo, data_hi) = (lo, hi);
+        let margin_mm = if options.margin_mm.is_finite() {
+            options.margin_mm.max(0.0)
+        } else {
+            RegionOptions::default().margin_mm
+        };
+        // thin axes of the target volume: covered through its whole thickness
+        let largest = volume.size_mm.iter().cloned().fold(0.0, f64::max);
+        let thin: [bool; 3] = std::array::from_fn(|a| {
+            options.hull && !finite.is_empty() && volume.size_mm[a] <= options.thin_axis_fraction * largest
+        });
+        let stretch_mm: [f64; 3] = std::array::from_fn(|a| {
+            if thin[a] {
+                (0.5 * (volume.size_mm[a] - (data_hi[a] - data_lo[a]))).max(0.0)
+            } else {
+                0.0
+            }
+        });
+        if options.hull {
             for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
+                let (vlo, vhi) = volume_range(&volume, a);
+                let grow = margin_mm + stretch_mm[a];
+                lo[a] = (lo[a] - grow).min(if thin[a] { vlo } else { lo[a] });
+                hi[a] = (hi[a] + grow).max(if thin[a] { vhi } else { hi[a] });
             }
         }
-        if finite.is_empty() {
-            lo = volume.centre_mm;
-            hi = volume.centre_mm;
-        }
-        let fill = options.fill_radius.min(16);
         let margin = (1 + usize::from(options.dilate)) as f64;
         let mut voxel = if options.voxel_mm.is_finite() && options.voxel_mm > 0.0 {
             options.voxel_mm
@@ -269,19 +456,47 @@ impl SampledRegion {
             origin_mm: origin,
             dims,
             occupancy: vec![],
-            bounds_min_mm: lo,
-            bounds_max_mm: hi,
+            bounds_min_mm: data_lo,
+            bounds_max_mm: data_hi,
+            expected_error_mm: vec![],
+            error_slope: 0.0,
             nearest: vec![],
         };
-        for p in &finite {
-            if let Some(i) = r.voxel_of(*p) {
-                counts[i] = counts[i].saturating_add(1);
-            }
+        let voxel_of_point: Vec<Option<usize>> = finite.iter().map(|p| r.voxel_of(*p)).collect();
+        for i in voxel_of_point.iter().flatten() {
+            counts[*i] = counts[*i].saturating_add(1);
         }
         let min_count = options.min_count.max(1);
         let mut occ: Vec<u8> = counts.iter().map(|&c| u8::from(c >= min_count)).collect();
-        if fill > 0 {
-            occ = r.bracketed(&occ, fill);
+        if options.hull {
+            // the hull of the points in sampled voxels (stray samples do not
+            // stretch it), grown by the margin and along thin axes
+            let solid: Vec<[f64; 3]> = finite
+                .iter()
+                .zip(&voxel_of_point)
+                .filter(|(_, v)| v.is_some_and(|i| occ[i] == 1))
+                .map(|(p, _)| *p)
+                .collect();
+            if let Some(hull) = GrownHull::new(&solid, margin_mm, stretch_mm) {
+                let half = 0.5 * voxel;
+                for (i, o) in occ.iter_mut().enumerate() {
+                    if *o == 1 {
+                        continue;
+                    }
+                    let c = r.corner(r.coords(i)).map(|v| v + half);
+                    // a thin axis is covered within the volume's thickness only
+                    let in_thickness = (0..3).all(|a| {
+                        !thin[a] || {
+                            let (vlo, vhi) = volume_range(&volume, a);
+                            (c[a] >= vlo - half && c[a] <= vhi + half)
+                                || (c[a] >= data_lo[a] - margin_mm && c[a] <= data_hi[a] + margin_mm)
+                        }
+                    });
+                    if in_thickness && hull.contains(c) {
+                        *o = 1;
+                    }
+                }
+            }
         }
         if options.dilate {
             let base = occ.clone();
@@ -316,6 +531,8 @@ impl SampledRegion {
             occupancy: vec![1; dims[0] * dims[1] * dims[2]],
             bounds_min_mm: lo,
             bounds_max_mm: hi,
+            expected_error_mm: vec![],
+            error_slope: 0.0,
             nearest: vec![],
         };
         r.nearest = r.nearest_table();
@@ -375,59 +592,6 @@ impl SampledRegion {
         Some(self.index(c))
     }
 
-    /// Voxels that are sampled or bracketed by sampled voxels along every
-    /// axis within a cube of radius `radius` (see [`RegionOptions::fill_radius`]),
-    /// using a summed-volume table for O(1) box counts.
-    fn bracketed(&self, occ: &[u8], radius: usize) -> Vec<u8> {
-        let [nx, ny, nz] = self.dims;
-        let (sx, sy) = (nx + 1, ny + 1);
-        let at = |x: usize, y: usize, z: usize| x + sx * (y + sy * z);
-        let mut sum = vec![0u32; sx * sy * (nz + 1)];
-        for z in 0..nz {
-            for y in 0..ny {
-                for x in 0..nx {
-                    let v = u32::from(occ[self.index([x, y, z])]);
-                    sum[at(x + 1, y + 1, z + 1)] =
-                        v + sum[at(x, y + 1, z + 1)] + sum[at(x + 1, y, z + 1)] + sum[at(x + 1, y + 1, z)]
-                            - sum[at(x, y, z + 1)]
-                            - sum[at(x, y + 1, z)]
-                            - sum[at(x + 1, y, z)]
-                            + sum[at(x, y, z)];
-                }
-            }
-        }
-        // occupied voxels in the box lo..=hi (inclusive voxel coordinates)
-        let count = |lo: [usize; 3], hi: [usize; 3]| -> i64 {
-            let (a, b) = (lo, hi.map(|h| h + 1));
-            let g = |x: usize, y: usize, z: usize| i64::from(sum[at(x, y, z)]);
-            g(b[0], b[1], b[2]) - g(a[0], b[1], b[2]) - g(b[0], a[1], b[2]) - g(b[0], b[1], a[2])
-                + g(a[0], a[1], b[2])
-                + g(a[0], b[1], a[2])
-                + g(b[0], a[1], a[2])
-                - g(a[0], a[1], a[2])
-        };
-        (0..occ.len())
-            .map(|i| {
-                if occ[i] == 1 {
-                    return 1;
-                }
-                let c = self.coords(i);
-                let lo: [usize; 3] = std::array::from_fn(|a| c[a].saturating_sub(radius));
-                let hi: [usize; 3] = std::array::from_fn(|a| (c[a] + radius).min(self.dims[a] - 1));
-                let all_sides = (0..3).all(|a| {
-                    let (mut l1, mut h1) = (lo, hi);
-                    h1[a] = c[a];
-                    l1[a] = lo[a];
-                    let (mut l2, mut h2) = (lo, hi);
-                    l2[a] = c[a];
-                    h2[a] = hi[a];
-                    count(l1, h1) > 0 && count(l2, h2) > 0
-                });
-                u8::from(all_sides)
-            })
-            .collect()
-    }
-
     fn for_each_neighbour(&self, c: [usize; 3], mut f: impl FnMut(usize)) {
         for dz in -1i64..=1 {
             for dy in -1i64..=1 {
@@ -448,11 +612,16 @@ impl SampledRegion {
     /// between voxel centres), by wavefront propagation from the sampled
     /// voxels: each voxel keeps the closest seed offered by a neighbour.
     fn nearest_table(&self) -> Vec<u32> {
-        let total = self.occupancy.len();
+        self.nearest_of(&self.occupancy)
+    }
+
+    /// For every voxel, the nearest voxel with `mask == 1` (empty when none).
+    fn nearest_of(&self, mask: &[u8]) -> Vec<u32> {
+        let total = mask.len();
         let mut nearest = vec![u32::MAX; total];
         let mut dist2 = vec![u64::MAX; total];
         let mut queue = std::collections::VecDeque::new();
-        for (i, _) in self.occupancy.iter().enumerate().filter(|(_, v)| **v == 1) {
+        for (i, _) in mask.iter().enumerate().filter(|(_, v)| **v == 1) {
             nearest[i] = i as u32;
             dist2[i] = 0;
             queue.push_back(i);
@@ -518,6 +687,159 @@ impl SampledRegion {
         (false, at)
     }
 
+    /// Build the expected-error map: at every voxel centre `c`,
+    /// `E(c) = factor * sqrt(max(b2(c), floor^2) + g2 * d(c)^2)` inside the
+    /// region, where `b2` is a Gaussian-weighted (`sigma_mm`) local mean of
+    /// `samples` (measured position, model-error squared at the data,
+    /// mm^2), `d(c)` the distance from `c` to the nearest of `data_mm` and
+    /// `g2` how fast the squared error grows with that distance; where the
+    /// weights are too thin, `b2` is the nearest such value. Outside the
+    /// region, the nearest inside value plus `slope` (mm per mm) times the
+    /// distance to it: the limiter holds the correction there, so the
+    /// error grows as the distortion changes.
+    #[allow(clippy::too_many_arguments)]
+    pub fn set_error_map(
+        &mut self,
+        samples: &[([f64; 3], f64)],
+        data_mm: &[[f64; 3]],
+        sigma_mm: f64,
+        g2: f64,
+        floor_mm: f64,
+        factor: f64,
+        slope: f64,
+    ) {
+        let total = self.occupancy.len();
+        if total == 0 || samples.is_empty() {
+            return;
+        }
+        let mut sum = vec![0.0f64; total];
+        let mut count = vec![0.0f64; total];
+        for (p, e2) in samples {
+            if let Some(i) = self.voxel_of(*p)
+                && e2.is_finite()
+            {
+                sum[i] += e2;
+                count[i] += 1.0;
+            }
+        }
+        let sigma_vox = (sigma_mm / self.voxel_mm).max(0.3);
+        self.blur(&mut sum, sigma_vox);
+        self.blur(&mut count, sigma_vox);
+        // weight of about one point at the kernel's peak
+        let peak = 1.0 / ((2.0 * std::f64::consts::PI).sqrt() * sigma_vox).powi(3).max(1.0);
+        let known: Vec<u8> = (0..total)
+            .map(|i| u8::from(self.occupancy[i] == 1 && count[i] >= 3.0 * peak))
+            .collect();
+        let nearest_known = self.nearest_of(&known);
+        if nearest_known.is_empty() {
+            return;
+        }
+        let half = 0.5 * self.voxel_mm;
+        let centres: Vec<[f64; 3]> = (0..total)
+            .map(|i| self.corner(self.coords(i)).map(|v| v + half))
+            .collect();
+        let d = nearest_distances_mm(data_mm, &centres, 200.0);
+        let g2 = if g2.is_finite() { g2.max(0.0) } else { 0.0 };
+        let inside_value: Vec<f64> = (0..total)
+            .map(|i| {
+                let k = nearest_known[i] as usize;
+                let b2 = (sum[k] / count[k]).max(floor_mm * floor_mm);
+                factor * (b2 + g2 * d[i] * d[i]).sqrt()
+            })
+            .collect();
+        let dist_mm = |a: usize, b: usize| -> f64 {
+            let (ca, cb) = (self.coords(a), self.coords(b));
+            (0..3)
+                .map(|k| ((ca[k] as f64 - cb[k] as f64) * self.voxel_mm).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        };
+        let map: Vec<f32> = (0..total)
+            .map(|i| {
+                let v = if self.occupancy[i] == 1 {
+                    inside_value[i]
+                } else if let Some(&n) = self.nearest.get(i) {
+                    inside_value[n as usize] + slope * dist_mm(i, n as usize)
+                } else {
+                    inside_value[i]
+                };
+                v.clamp(0.0, 1e5) as f32
+            })
+            .collect();
+        self.expected_error_mm = map;
+        self.error_slope = if slope.is_finite() {
+            slope.clamp(0.0, 100.0)
+        } else {
+            0.0
+        };
+    }
+
+    /// Separable Gaussian blur of a voxel field (sigma in voxels).
+    fn blur(&self, field: &mut [f64], sigma_vox: f64) {
+        let radius = (3.0 * sigma_vox).ceil() as i64;
+        let weights: Vec<f64> = (-radius..=radius)
+            .map(|k| (-(k as f64).powi(2) / (2.0 * sigma_vox * sigma_vox)).exp())
+            .collect();
+        let mut tmp = vec![0.0; field.len()];
+        for axis in 0..3 {
+            for (i, t) in tmp.iter_mut().enumerate() {
+                let c = self.coords(i);
+                let mut acc = 0.0;
+                for (w, k) in weights.iter().zip(-radius..=radius) {
+                    let j = c[axis] as i64 + k;
+                    if j >= 0 && j < self.dims[axis] as i64 {
+                        let mut cj = c;
+                        cj[axis] = j as usize;
+                        acc += w * field[self.index(cj)];
+                    }
+                }
+                *t = acc;
+            }
+            field.copy_from_slice(&tmp);
+        }
+    }
+
+    /// Whether the region carries an expected-error map.
+    pub fn has_error_map(&self) -> bool {
+        !self.expected_error_mm.is_empty()
+    }
+
+    /// Expected position error of a corrected pose measured at `p_mm`
+    /// (mm): the map's voxel value; beyond the grid, the nearest grid
+    /// voxel's plus the slope times the distance. NaN without a map or for
+    /// non-finite input. Does not allocate.
+    #[inline]
+    pub fn expected_error_mm(&self, p_mm: [f64; 3]) -> f64 {
+        if self.expected_error_mm.is_empty() || !p_mm.iter().all(|v| v.is_finite()) {
+            return f64::NAN;
+        }
+        // trilinear between voxel centres, clamped to the grid; beyond it,
+        // plus the slope times the distance
+        let mut i = [0usize; 3];
+        let mut f = [0.0; 3];
+        let mut beyond2 = 0.0;
+        for a in 0..3 {
+            let lo = self.origin_mm[a];
+            let hi = lo + self.dims[a] as f64 * self.voxel_mm;
+            let q = p_mm[a].clamp(lo, hi);
+            beyond2 += (p_mm[a] - q).powi(2);
+            let x = ((q - lo) / self.voxel_mm - 0.5).clamp(0.0, (self.dims[a] - 1) as f64);
+            let k = (x as usize).min(self.dims[a].saturating_sub(2));
+            i[a] = k;
+            f[a] = if self.dims[a] > 1 { x - k as f64 } else { 0.0 };
+        }
+        let mut v = 0.0;
+        for corner in 0..8usize {
+            let c: [usize; 3] =
+                std::array::from_fn(|a| (i[a] + usize::from(corner >> a & 1 == 1)).min(self.dims[a] - 1));
+            let w: f64 = (0..3)
+                .map(|a| if corner >> a & 1 == 1 { f[a] } else { 1.0 - f[a] })
+                .product();
+            v += w * f64::from(self.expected_error_mm[self.index(c)]);
+        }
+        v + self.error_slope * beyond2.sqrt()
+    }
+
     /// Fraction of the target volume `volume` (sampled on a lattice of
     /// voxel-sized steps) that lies inside the region.
     pub fn fraction_inside(&self, volume: &TargetVolume) -> f64 {
@@ -577,12 +899,21 @@ mod tests {
         assert!(r.inside([0.0, 3.0, 1.0]));
         assert!(r.inside([-95.0, 5.0, 2.0]));
         assert!(!r.inside([0.0, 30.0, 1.0]));
-        assert!(!r.inside([0.0, 3.0, 15.0]));
+        assert!(!r.inside([0.0, 15.0, 1.0]) && !r.inside([0.0, -12.0, 1.0]));
+        // through the thin slab's thickness (z within the volume), not beyond it
+        assert!(r.inside([0.0, 3.0, 9.0]) && r.inside([0.0, 3.0, -9.0]));
+        assert!(!r.inside([0.0, 3.0, 25.0]));
         assert!(!r.inside([f64::NAN, 3.0, 1.0]));
-        // 20 voxels of 10 mm; the last point (x = 100) is alone in the 21st
-        assert_eq!(r.sampled_voxels(), 20);
         let f = r.fraction_inside(&VOL);
         assert!(f > 0.0 && f < 0.1, "{f}");
+        // without the hull: 20 voxels of 10 mm; the last point (x = 100) is alone in the 21st
+        let plain = RegionOptions {
+            hull: false,
+            ..Default::default()
+        };
+        let r = SampledRegion::from_points(&line(201), VOL, &plain);
+        assert_eq!(r.sampled_voxels(), 20);
+        assert!(!r.inside([0.0, 3.0, 15.0]));
     }
 
     #[test]
@@ -601,30 +932,37 @@ mod tests {
         assert!(d.inside([0.0, 20.0, 1.0]) && !r.inside([0.0, 20.0, 1.0]));
     }
 
+    /// Straight passes along x at the given y values (mm), z = 0.5.
+    fn passes_along_x(ys: &[f64]) -> Vec<[f64; 3]> {
+        ys.iter()
+            .flat_map(|&y| (0..=200).map(move |i| [-100.0 + i as f64, y, 0.5]))
+            .collect()
+    }
+
     #[test]
-    fn filling_closes_the_gaps_between_passes_but_not_beyond() {
-        // passes along x every 30 mm in y
-        let mut pts = vec![];
-        for k in 0..5 {
-            for i in 0..=200 {
-                pts.push([-100.0 + i as f64, -60.0 + 30.0 * k as f64, 0.5]);
-            }
+    fn the_hull_counts_the_space_between_passes_at_any_spacing_but_not_beyond() {
+        // three passes ~95 mm apart (pattern C of a careful operator)
+        let pts = passes_along_x(&[-95.0, 0.0, 95.0]);
+        let r = SampledRegion::from_points(&pts, VOL, &RegionOptions::default());
+        for p in [[0.0, -45.0, 0.5], [60.0, 47.0, 8.0], [-90.0, 90.0, -9.0]] {
+            assert!(r.inside(p), "{p:?}");
         }
-        let closed = SampledRegion::from_points(&pts, VOL, &RegionOptions::default());
-        let open = SampledRegion::from_points(
-            &pts,
-            VOL,
-            &RegionOptions {
-                fill_radius: 0,
-                ..Default::default()
-            },
-        );
-        assert!(closed.inside([0.0, -45.0, 0.5]) && !open.inside([0.0, -45.0, 0.5]));
-        assert!(!closed.inside([0.0, -85.0, 0.5]) && !closed.inside([0.0, 85.0, 0.5]));
-        assert!(!closed.inside([0.0, 0.0, 25.0]));
+        // beyond the outermost data by more than the margin: outside
+        assert!(!r.inside([0.0, 112.0, 0.5]) && !r.inside([0.0, -112.0, 0.5]));
+        assert!(!r.inside([118.0, 0.0, 0.5]));
+        assert!(r.fraction_inside(&VOL) > 0.85, "{}", r.fraction_inside(&VOL));
+        // two passes along the volume's edges: all between them is inside
+        let edge = passes_along_x(&[-100.0, 100.0]);
+        let r = SampledRegion::from_points(&edge, VOL, &RegionOptions::default());
+        assert!(r.inside([0.0, 0.0, 0.5]) && r.inside([50.0, -60.0, -8.0]));
         // a single line stays a line
         let r = SampledRegion::from_points(&line(201), VOL, &RegionOptions::default());
         assert!(!r.inside([0.0, 15.0, 1.0]));
+        // stray points do not stretch the hull
+        let mut stray = pts.clone();
+        stray.push([0.0, 300.0, 0.5]);
+        let r = SampledRegion::from_points(&stray, VOL, &RegionOptions::default());
+        assert!(!r.inside([0.0, 150.0, 0.5]));
     }
 
     #[test]

@@ -8,6 +8,8 @@ pub mod coverage;
 pub mod hybrid;
 pub mod model;
 pub mod pose;
+pub mod robust;
 pub mod sample;
 pub mod selection;
+pub mod spline;
 pub mod temporal;

@@ -19,25 +19,170 @@ use crate::core::basis::{self, MAX_DEGREE, Normalisation, n_terms};
 use crate::core::coverage::SampledRegion;
 use crate::core::hybrid::Pair;
 use crate::core::pose::Pose;
+use crate::core::spline::{SplineData, SplineField};
 use nalgebra::{DMatrix, Quaternion, Translation3, UnitQuaternion};
 use serde::{Deserialize, Serialize};
 
-/// The function family of a field. Only polynomials so far; RBFs would be
-/// another variant competing under the same cross-validation.
+/// A model family and its hyper-parameters: one candidate of the
+/// cross-validation ([`crate::core::selection`]) and the kind of a fitted
+/// [`VectorField`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum FieldFamily {
     /// Trivariate polynomial of total degree `degree`.
     Polynomial { degree: u32 },
+    /// Smoothing cubic polyharmonic spline with centres about
+    /// `centre_spacing_mm` apart, relative smoothing `smoothing` and a
+    /// polynomial tail of degree `tail_degree` ([`crate::core::spline`]).
+    Spline {
+        centre_spacing_mm: f64,
+        smoothing: f64,
+        tail_degree: u32,
+    },
 }
 
-/// A fitted R^3 -> R^3 field on normalised coordinates.
+impl FieldFamily {
+    /// Short label for tables and plots: "poly 3", "spline 25 mm / 1e-4".
+    pub fn label(&self) -> String {
+        match self {
+            FieldFamily::Polynomial { degree } => format!("poly {degree}"),
+            FieldFamily::Spline {
+                centre_spacing_mm,
+                smoothing,
+                tail_degree,
+            } => format!("spline {centre_spacing_mm:.0} mm / {smoothing:.0e} + poly {tail_degree}"),
+        }
+    }
+
+    /// The polynomial degree, for polynomial candidates.
+    pub fn degree(&self) -> Option<u32> {
+        match self {
+            FieldFamily::Polynomial { degree } => Some(*degree),
+            FieldFamily::Spline { .. } => None,
+        }
+    }
+
+    /// Degree of the polynomial part: the degree of a polynomial, the tail
+    /// degree of a spline (which adds local detail on top of it).
+    pub fn polynomial_degree(&self) -> u32 {
+        match self {
+            FieldFamily::Polynomial { degree } => *degree,
+            FieldFamily::Spline { tail_degree, .. } => *tail_degree,
+        }
+    }
+
+    /// The family's name alone ("polynomial", "spline").
+    pub fn family_name(&self) -> &'static str {
+        match self {
+            FieldFamily::Polynomial { .. } => "polynomial",
+            FieldFamily::Spline { .. } => "spline",
+        }
+    }
+}
+
+/// Largest magnitude a fitted coefficient may have: a normalised basis
+/// keeps real ones within a few hundred; anything near this is nonsense
+/// that would overflow when evaluated.
+pub const MAX_COEFFICIENT: f64 = 1e9;
+
+/// A polynomial field: coefficients of the normalised monomial basis.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct VectorField {
-    pub family: FieldFamily,
+pub struct PolynomialField {
+    pub degree: u32,
     pub normalisation: Normalisation,
     /// One row (x, y, z component) per basis term, in the basis' order.
     pub coefficients: Vec<[f64; 3]>,
+}
+
+/// A fitted R^3 -> R^3 field of one family.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "FieldData", into = "FieldData")]
+pub enum VectorField {
+    Polynomial(PolynomialField),
+    Spline(SplineField),
+}
+
+/// The serialised form of a [`VectorField`]: `family`, then the
+/// polynomial's `normalisation` and `coefficients`, or the spline's `spline`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FieldData {
+    pub family: FieldFamily,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub normalisation: Option<Normalisation>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub coefficients: Vec<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub spline: Option<SplineData>,
+}
+
+impl From<VectorField> for FieldData {
+    fn from(f: VectorField) -> Self {
+        let family = f.family();
+        match f {
+            VectorField::Polynomial(p) => Self {
+                family,
+                normalisation: Some(p.normalisation),
+                coefficients: p.coefficients,
+                spline: None,
+            },
+            VectorField::Spline(s) => Self {
+                family,
+                normalisation: None,
+                coefficients: vec![],
+                spline: Some(s.data),
+            },
+        }
+    }
+}
+
+impl TryFrom<FieldData> for VectorField {
+    type Error = String;
+    fn try_from(d: FieldData) -> Result<Self, String> {
+        let field = match (d.family, d.normalisation, d.spline) {
+            (FieldFamily::Polynomial { degree }, Some(normalisation), None) => {
+                VectorField::Polynomial(PolynomialField {
+                    degree,
+                    normalisation,
+                    coefficients: d.coefficients,
+                })
+            }
+            (FieldFamily::Polynomial { .. }, _, _) => {
+                return Err(
+                    "a polynomial field needs `normalisation` and `coefficients` (and no `spline`)".into(),
+                );
+            }
+            (family @ FieldFamily::Spline { .. }, None, Some(data)) if d.coefficients.is_empty() => {
+                let field = SplineField::new(data)?;
+                if field.family() != family {
+                    return Err("the spline's family does not match its data's hyper-parameters".into());
+                }
+                VectorField::Spline(field)
+            }
+            (FieldFamily::Spline { .. }, _, _) => {
+                return Err(
+                    "a spline field needs `spline` (and no `normalisation` or `coefficients`)".into(),
+                );
+            }
+        };
+        // the polynomial's own checks run on the loaded file, where they
+        // can name the line (`io::model`); the spline's ran when it was baked
+        Ok(field)
+    }
+}
+
+trait SplineFamily {
+    fn family(&self) -> FieldFamily;
+}
+
+impl SplineFamily for SplineField {
+    fn family(&self) -> FieldFamily {
+        FieldFamily::Spline {
+            centre_spacing_mm: self.data.centre_spacing_mm,
+            smoothing: self.data.smoothing,
+            tail_degree: self.data.tail_degree,
+        }
+    }
 }
 
 /// Position and orientation fields plus the region they are valid on.
@@ -51,11 +196,16 @@ pub struct DistortionModel {
     pub region: SampledRegion,
 }
 
-/// A corrected pose and whether it lies where the model was fitted.
+/// A corrected pose, whether it lies where the model interpolates, and
+/// the error expected of it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Correction {
     pub receiver_in_transmitter: Pose,
     pub inside: bool,
+    /// Expected position error of the corrected pose (mm), from the model's
+    /// error map ([`SampledRegion::expected_error_mm`]); NaN when the model
+    /// has none or the input was not finite.
+    pub expected_error_mm: f64,
 }
 
 /// Why a field could not be fitted.
@@ -285,16 +435,39 @@ impl LeastSquares {
 impl VectorField {
     /// The zero field (degree 0, no correction).
     pub fn zero(normalisation: Normalisation) -> Self {
-        Self {
-            family: FieldFamily::Polynomial { degree: 0 },
+        VectorField::Polynomial(PolynomialField {
+            degree: 0,
             normalisation,
             coefficients: vec![[0.0; 3]],
+        })
+    }
+
+    /// The family and hyper-parameters of this field.
+    pub fn family(&self) -> FieldFamily {
+        match self {
+            VectorField::Polynomial(p) => FieldFamily::Polynomial { degree: p.degree },
+            VectorField::Spline(s) => s.family(),
         }
     }
 
-    pub fn degree(&self) -> u32 {
-        match self.family {
-            FieldFamily::Polynomial { degree } => degree,
+    /// The polynomial degree, for polynomial fields.
+    pub fn degree(&self) -> Option<u32> {
+        self.family().degree()
+    }
+
+    /// The polynomial, for polynomial fields.
+    pub fn as_polynomial(&self) -> Option<&PolynomialField> {
+        match self {
+            VectorField::Polynomial(p) => Some(p),
+            VectorField::Spline(_) => None,
+        }
+    }
+
+    /// The polynomial, for polynomial fields (e.g. to set a constant by hand).
+    pub fn as_polynomial_mut(&mut self) -> Option<&mut PolynomialField> {
+        match self {
+            VectorField::Polynomial(p) => Some(p),
+            VectorField::Spline(_) => None,
         }
     }
 
@@ -335,27 +508,54 @@ impl VectorField {
         Ok(Self::from_solution(&sol, 0, normalisation))
     }
 
-    /// The field made of columns `first_col..first_col + 3` of a solution.
+    /// The polynomial field made of columns `first_col..first_col + 3` of a solution.
     pub fn from_solution(solution: &Solution, first_col: usize, normalisation: Normalisation) -> Self {
         let c = &solution.coefficients;
-        Self {
-            family: FieldFamily::Polynomial {
-                degree: solution.degree,
-            },
+        VectorField::Polynomial(PolynomialField {
+            degree: solution.degree,
             normalisation,
             coefficients: (0..c.nrows())
                 .map(|t| std::array::from_fn(|a| c[(t, first_col + a)]))
                 .collect(),
+        })
+    }
+
+    /// The field's value at `p_mm`. Does not allocate.
+    #[inline]
+    pub fn eval(&self, p_mm: [f64; 3]) -> [f64; 3] {
+        match self {
+            VectorField::Polynomial(f) => f.eval(p_mm),
+            VectorField::Spline(f) => f.eval(p_mm),
         }
     }
 
+    /// Check a field (e.g. read from a file): coefficient count matches the
+    /// degree (at most [`MAX_DEGREE`], the one limit of fitting, files and
+    /// evaluation), every number finite and of a sane size, the
+    /// normalisation usable.
+    pub fn validate(&self) -> Result<(), String> {
+        match self {
+            VectorField::Polynomial(p) => p.validate(),
+            VectorField::Spline(s) => {
+                let d = &s.data;
+                let big = |v: &[f64; 3]| v.iter().any(|x| x.abs() > MAX_COEFFICIENT);
+                if d.weights.iter().any(big) || d.tail.iter().any(big) {
+                    return Err(format!("spline coefficient beyond +-{MAX_COEFFICIENT:e}"));
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+impl PolynomialField {
     /// The field's value at `p_mm`. Does not allocate.
     #[inline]
     pub fn eval(&self, p_mm: [f64; 3]) -> [f64; 3] {
         let u = self.normalisation.apply(p_mm);
         let mut acc = [0.0; 3];
         let coef = &self.coefficients;
-        basis::for_each_monomial(u, self.degree(), |t, m| {
+        basis::for_each_monomial(u, self.degree, |t, m| {
             if let Some(c) = coef.get(t) {
                 acc[0] += m * c[0];
                 acc[1] += m * c[1];
@@ -365,10 +565,8 @@ impl VectorField {
         acc
     }
 
-    /// Check a field read from a file: coefficient count matches the
-    /// degree, everything finite, the normalisation usable.
-    pub fn validate(&self) -> Result<(), String> {
-        let d = self.degree();
+    fn validate(&self) -> Result<(), String> {
+        let d = self.degree;
         if d > MAX_DEGREE {
             return Err(format!("degree {d} is above the supported maximum {MAX_DEGREE}"));
         }
@@ -379,11 +577,25 @@ impl VectorField {
                 self.coefficients.len()
             ));
         }
-        if !self.coefficients.iter().flatten().all(|v| v.is_finite()) {
-            return Err("non-finite coefficient".into());
+        if let Some(i) = self
+            .coefficients
+            .iter()
+            .position(|c| !c.iter().all(|v| v.is_finite()))
+        {
+            return Err(format!("coefficient row {i} is not finite"));
+        }
+        if let Some(i) = self
+            .coefficients
+            .iter()
+            .position(|c| c.iter().any(|v| v.abs() > MAX_COEFFICIENT))
+        {
+            return Err(format!("coefficient row {i} is beyond +-{MAX_COEFFICIENT:e}"));
         }
         if !self.normalisation.is_valid() {
-            return Err("normalisation must be finite with positive half extents".into());
+            return Err(format!(
+                "normalisation must be finite with half extents of at least {} mm",
+                basis::MIN_HALF_EXTENT_MM
+            ));
         }
         Ok(())
     }
@@ -413,11 +625,13 @@ impl DistortionModel {
         let t = pose.translation.vector;
         let p = [t.x, t.y, t.z];
         let q = pose.rotation.quaternion();
+        let unchanged = Correction {
+            receiver_in_transmitter: *pose,
+            inside: false,
+            expected_error_mm: f64::NAN,
+        };
         if !(p.iter().all(|v| v.is_finite()) && q.coords.iter().all(|v| v.is_finite())) {
-            return Correction {
-                receiver_in_transmitter: *pose,
-                inside: false,
-            };
+            return unchanged;
         }
         let (inside, at) = if limit {
             self.region.limit(p)
@@ -425,26 +639,36 @@ impl DistortionModel {
             (self.region.inside(p), p)
         };
         let (e, v) = self.predict(at);
+        let corrected = [p[0] + e[0], p[1] + e[1], p[2] + e[2]];
+        // a correction is never non-finite and valid
+        if !(corrected.iter().all(|x| x.is_finite()) && v.iter().all(|x| x.is_finite())) {
+            return unchanged;
+        }
         Correction {
             receiver_in_transmitter: Pose::from_parts(
-                Translation3::new(p[0] + e[0], p[1] + e[1], p[2] + e[2]),
+                Translation3::new(corrected[0], corrected[1], corrected[2]),
                 rotation_from_vector(v) * pose.rotation,
             ),
             inside,
+            expected_error_mm: self.region.expected_error_mm(p),
         }
     }
 
     /// `(e_p, q_e)` at a measured position, without the limiter. Shares one
-    /// pass over the monomials when both fields use the same normalisation.
+    /// pass over the monomials when both fields are polynomials with the
+    /// same normalisation.
     #[inline]
     pub fn predict(&self, p_mm: [f64; 3]) -> ([f64; 3], [f64; 3]) {
-        let (pf, of) = (&self.position, &self.orientation);
+        let (VectorField::Polynomial(pf), VectorField::Polynomial(of)) = (&self.position, &self.orientation)
+        else {
+            return (self.position.eval(p_mm), self.orientation.eval(p_mm));
+        };
         if pf.normalisation != of.normalisation {
             return (pf.eval(p_mm), of.eval(p_mm));
         }
         let u = pf.normalisation.apply(p_mm);
         let (cp, co) = (&pf.coefficients, &of.coefficients);
-        let degree = pf.degree().max(of.degree());
+        let degree = pf.degree.max(of.degree);
         let mut e = [0.0; 3];
         let mut q = [0.0; 3];
         basis::for_each_monomial(u, degree, |t, m| {
@@ -558,10 +782,10 @@ mod tests {
         let raw = VectorField::fit(&small, &vals, 2, Normalisation::IDENTITY).unwrap();
         let e = exponents(2);
         let idx = |x: [u32; 3]| e.iter().position(|y| *y == x).unwrap();
-        assert!((raw.coefficients[idx([0, 0, 0])][0] - 1.0).abs() < 1e-9);
-        assert!((raw.coefficients[idx([1, 0, 0])][0] - 0.01).abs() < 1e-9);
-        assert!((raw.coefficients[idx([1, 1, 0])][1] + 0.002).abs() < 1e-9);
-        assert!((raw.coefficients[idx([0, 0, 2])][2] - 0.0003).abs() < 1e-9);
+        assert!((raw.as_polynomial().unwrap().coefficients[idx([0, 0, 0])][0] - 1.0).abs() < 1e-9);
+        assert!((raw.as_polynomial().unwrap().coefficients[idx([1, 0, 0])][0] - 0.01).abs() < 1e-9);
+        assert!((raw.as_polynomial().unwrap().coefficients[idx([1, 1, 0])][1] + 0.002).abs() < 1e-9);
+        assert!((raw.as_polynomial().unwrap().coefficients[idx([0, 0, 2])][2] - 0.0003).abs() < 1e-9);
     }
 
     #[test]
@@ -588,7 +812,14 @@ mod tests {
         let sol = sys.solve(2).unwrap();
         assert!(sol.rank_deficient);
         let f = VectorField::from_solution(&sol, 0, n);
-        assert!(f.coefficients.iter().flatten().all(|v| v.is_finite()));
+        assert!(
+            f.as_polynomial()
+                .unwrap()
+                .coefficients
+                .iter()
+                .flatten()
+                .all(|v| v.is_finite())
+        );
         assert!((f.eval([10.0, 0.0, 0.0])[0] - 7.0).abs() < 1e-8);
         assert!(sys.solve(1).unwrap().rank_deficient);
         assert!(!sys.solve(0).unwrap().rank_deficient);
@@ -637,10 +868,10 @@ mod tests {
         let pts = grid_points();
         let n = Normalisation::from_points(&pts).unwrap();
         let mut pos = VectorField::zero(n);
-        pos.coefficients[0] = [1.0, -2.0, 3.0];
+        pos.as_polynomial_mut().unwrap().coefficients[0] = [1.0, -2.0, 3.0];
         let mut ori = VectorField::zero(n);
         let h = 0.05f64;
-        ori.coefficients[0] = [h.sin(), 0.0, 0.0];
+        ori.as_polynomial_mut().unwrap().coefficients[0] = [h.sin(), 0.0, 0.0];
         let model = model_of(pos, ori, &pts);
         let meas = pose_from_parts([0.0, 50.0, -205.0], [0.0, 0.0, 1.0, 0.0]).unwrap();
         let c = model.correct(&meas);
@@ -681,10 +912,31 @@ mod tests {
 
     #[test]
     fn validate_catches_a_bad_coefficient_count() {
-        let mut f = VectorField::zero(Normalisation::IDENTITY);
-        f.family = FieldFamily::Polynomial { degree: 1 };
+        let mut f = PolynomialField {
+            degree: 0,
+            normalisation: Normalisation::IDENTITY,
+            coefficients: vec![[0.0; 3]],
+        };
+        f.degree = 1;
+        let f = VectorField::Polynomial(f);
         assert!(f.validate().unwrap_err().contains("needs 4"));
         // and eval does not panic on it
         assert_eq!(f.eval([1.0, 2.0, 3.0]), [0.0; 3]);
+        // absurd but finite numbers are refused too
+        let absurd = VectorField::Polynomial(PolynomialField {
+            degree: 0,
+            normalisation: Normalisation::IDENTITY,
+            coefficients: vec![[1e308, 0.0, 0.0]],
+        });
+        assert!(absurd.validate().unwrap_err().contains("beyond"));
+        let tiny = VectorField::Polynomial(PolynomialField {
+            degree: 0,
+            normalisation: Normalisation {
+                centre_mm: [0.0; 3],
+                half_extent_mm: [1e-300, 1.0, 1.0],
+            },
+            coefficients: vec![[1.0, 0.0, 0.0]],
+        });
+        assert!(tiny.validate().is_err());
     }
 }

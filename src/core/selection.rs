@@ -28,8 +28,10 @@ use crate::core::basis::{self, MAX_DEGREE, Normalisation, n_terms};
 use crate::core::coverage::{RegionOptions, SampledRegion, TargetVolume};
 use crate::core::hybrid::Pair;
 use crate::core::model::{
-    LeastSquares, Solution, measured_position, pair_targets, vector_rotation_angle_deg,
+    FieldFamily, LeastSquares, Solution, VectorField, measured_position, pair_targets,
+    vector_rotation_angle_deg,
 };
+use crate::core::spline::{SplineBasis, SplineScale, SplineSystem};
 use serde::{Deserialize, Serialize};
 
 /// Cross-validation scheme used.
@@ -42,10 +44,11 @@ pub enum CvScheme {
     KFold { k: usize },
 }
 
-/// Cross-validated error of one candidate degree.
+/// Cross-validated error of one candidate (a family and its hyper-parameters).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct CvRow {
-    pub degree: u32,
+    pub candidate: FieldFamily,
     /// Mean held-out position error (mm), `(eps + eps')/2` for two sweeps,
     /// over the held-out points inside their training region when a region
     /// is used (the selection criterion).
@@ -61,21 +64,25 @@ pub struct CvRow {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct CvReport {
     pub scheme: CvScheme,
+    /// Every candidate tried, simplest first.
     pub rows: Vec<CvRow>,
-    pub chosen_position_degree: u32,
-    pub chosen_orientation_degree: u32,
-    /// Estimated accuracy of the chosen position degree (mm): eq. 18 with
-    /// the held-out points' own measurement noise taken out, i.e. the error
-    /// of the corrected position of a static (noise-averaged) reading,
-    /// which is what the paper's "true error" measures. See
-    /// [`noise_corrected`].
+    pub chosen_position: FieldFamily,
+    pub chosen_orientation: FieldFamily,
+    /// Why the chosen candidates won, in words (e.g. the tie rule).
+    #[serde(default)]
+    pub reason: String,
+    /// Estimated accuracy of the chosen position candidate (mm): see
+    /// [`crate::core::calibration`] for how it is made (the mean of the
+    /// expected-error map over the target volume).
     pub estimated_accuracy_mm: f64,
-    /// Same for orientation (deg).
+    /// Same for orientation (deg): eq. 18 of the chosen candidate with the
+    /// held-out points' own noise taken out ([`noise_corrected`]).
     pub estimated_accuracy_deg: f64,
     /// Eq. 18 as the paper defines it, `(eps + eps')/2` over every
-    /// held-out point, of the chosen position degree, noise included (mm).
+    /// held-out point, of the chosen position candidate, noise included (mm).
     #[serde(default)]
     pub eq18_position_mm: f64,
     /// Same for orientation (deg).
@@ -92,6 +99,21 @@ pub struct CvReport {
     /// training region; 1 without a region).
     #[serde(default = "one")]
     pub held_out_inside_fraction: f64,
+}
+
+impl CvReport {
+    /// The row of a candidate.
+    pub fn row(&self, candidate: &FieldFamily) -> Option<&CvRow> {
+        self.rows.iter().find(|r| r.candidate == *candidate)
+    }
+
+    /// The best polynomial row by held-out position error.
+    pub fn best_polynomial(&self) -> Option<&CvRow> {
+        self.rows
+            .iter()
+            .filter(|r| r.candidate.degree().is_some())
+            .min_by(|a, b| a.position_mm.total_cmp(&b.position_mm))
+    }
 }
 
 /// Serde default of a fraction that is 1 unless stated (older files).
@@ -161,7 +183,16 @@ pub struct SelectionOptions {
     /// sample (built with these options); None scores every point, as in
     /// the paper.
     pub held_out_region: Option<(TargetVolume, RegionOptions)>,
+    /// Centre spacings (mm) of the spline candidates; empty = polynomials only.
+    pub spline_spacings_mm: Vec<f64>,
+    /// Relative smoothings of the spline candidates.
+    pub spline_smoothings: Vec<f64>,
 }
+
+/// Default centre spacings of the spline candidates (mm).
+pub const SPLINE_SPACINGS_MM: [f64; 2] = [40.0, 25.0];
+/// Default relative smoothings of the spline candidates, heaviest first.
+pub const SPLINE_SMOOTHINGS: [f64; 4] = [1e-2, 1e-3, 1e-4, 1e-5];
 
 /// A fold whose held-out points fall inside their training region fewer
 /// than this many times (or for less than [`MIN_INSIDE_FRACTION`] of its
@@ -178,30 +209,37 @@ impl Default for SelectionOptions {
             min_points_per_term: 3.0,
             tie_tolerance: 0.02,
             held_out_region: None,
+            spline_spacings_mm: SPLINE_SPACINGS_MM.to_vec(),
+            spline_smoothings: SPLINE_SMOOTHINGS.to_vec(),
         }
     }
 }
 
-/// The outcome of [`select`]: the CV table and the reduced least-squares
-/// systems of the folds, whose combination gives the final fit on all the
-/// data without touching the rows again.
+/// The outcome of [`select`]: the CV table and every held-out point's
+/// error under the chosen position candidate (for the error map).
 #[derive(Debug, Clone)]
 pub struct Selection {
     pub report: CvReport,
-    pub folds: Vec<LeastSquares>,
-    /// Candidate degrees not tried because a training fold had fewer than
-    /// `min_points_per_term` points per basis term (or could not be solved).
-    pub skipped_degrees: Vec<u32>,
-    /// Plain-language remarks (skipped degrees, under-determined fits).
+    /// Held-out points of every fold (measured position, position error of
+    /// the chosen position candidate in mm, whether it was scored).
+    pub held_out: Vec<HeldOutPoint>,
+    /// Candidates not tried because a training fold had too few points
+    /// (or could not be solved).
+    pub skipped: Vec<FieldFamily>,
+    /// Plain-language remarks (skipped candidates, under-determined fits).
     pub notes: Vec<String>,
 }
 
-impl Selection {
-    /// The system of all points (union of the folds).
-    pub fn all(&self) -> Option<LeastSquares> {
-        let parts: Vec<&LeastSquares> = self.folds.iter().collect();
-        LeastSquares::combine(&parts)
-    }
+/// One held-out point of the cross-validation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HeldOutPoint {
+    pub measured_mm: [f64; 3],
+    /// Position error of the chosen candidate fitted without this point's fold (mm).
+    pub error_mm: f64,
+    /// Inside its training fold's region (scored).
+    pub scored: bool,
+    /// Distance to the nearest training point (mm, capped at 200).
+    pub distance_mm: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -280,7 +318,7 @@ fn bbox(points: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
     (lo, hi)
 }
 
-/// Held-out errors of one fold for one degree: sums over its points.
+/// Held-out error sums of one fold for one candidate.
 #[derive(Debug, Clone, Copy, Default)]
 struct HeldOut {
     position_mm: f64,
@@ -300,64 +338,132 @@ impl HeldOut {
     }
 }
 
-/// Cross-validated selection of the position and orientation degrees.
-/// `sweeps` holds one or two sets of pairs (non-finite pairs must have been
-/// removed by the caller); `normalisation` is shared by all fits.
-pub fn select(
-    sweeps: &[&[Pair]],
-    normalisation: &Normalisation,
-    options: &SelectionOptions,
-) -> Result<Selection, SelectionError> {
-    let max_degree = options.max_degree.min(MAX_DEGREE);
-    // fold membership: per sweep for two sweeps, spatial blocks for one
-    let (fold_pairs, scheme): (Vec<Vec<Pair>>, CvScheme) = match sweeps {
-        [one] => {
-            let pts: Vec<[f64; 3]> = one.iter().map(measured_position).collect();
-            let (folds, k) = spatial_folds(&pts, options.k_folds);
-            let mut out = vec![vec![]; k];
-            for (pair, f) in one.iter().zip(folds) {
-                out[f].push(*pair);
+/// The cross-validation folds: their pairs, positions and targets.
+struct Folds {
+    scheme: CvScheme,
+    points: Vec<Vec<[f64; 3]>>,
+    targets: Vec<Vec<[f64; 6]>>,
+}
+
+impl Folds {
+    fn of(sweeps: &[&[Pair]], k_folds: usize) -> Result<Self, SelectionError> {
+        let (fold_pairs, scheme): (Vec<Vec<Pair>>, CvScheme) = match sweeps {
+            [one] => {
+                let pts: Vec<[f64; 3]> = one.iter().map(measured_position).collect();
+                let (folds, k) = spatial_folds(&pts, k_folds);
+                let mut out = vec![vec![]; k];
+                for (pair, f) in one.iter().zip(folds) {
+                    out[f].push(*pair);
+                }
+                out.retain(|f| !f.is_empty());
+                let k = out.len();
+                (out, CvScheme::KFold { k })
             }
-            out.retain(|f| !f.is_empty());
-            let k = out.len();
-            (out, CvScheme::KFold { k })
+            [a, b] => (vec![a.to_vec(), b.to_vec()], CvScheme::TwoFold),
+            _ => return Err(SelectionError::Sweeps(sweeps.len())),
+        };
+        let total: usize = fold_pairs.iter().map(Vec::len).sum();
+        if fold_pairs.len() < 2 || fold_pairs.iter().any(Vec::is_empty) {
+            return Err(SelectionError::TooFewPoints(format!(
+                "cross-validation needs points in at least two folds ({total} points in {} non-empty)",
+                fold_pairs.iter().filter(|f| !f.is_empty()).count()
+            )));
         }
-        [a, b] => (vec![a.to_vec(), b.to_vec()], CvScheme::TwoFold),
-        _ => return Err(SelectionError::Sweeps(sweeps.len())),
-    };
-    let total: usize = fold_pairs.iter().map(Vec::len).sum();
-    if fold_pairs.len() < 2 || fold_pairs.iter().any(Vec::is_empty) {
-        return Err(SelectionError::TooFewPoints(format!(
-            "cross-validation needs points in at least two folds ({total} points in {} non-empty)",
-            fold_pairs.iter().filter(|f| !f.is_empty()).count()
-        )));
+        Ok(Self {
+            scheme,
+            points: fold_pairs
+                .iter()
+                .map(|f| f.iter().map(measured_position).collect())
+                .collect(),
+            targets: fold_pairs
+                .iter()
+                .map(|f| f.iter().map(pair_targets).collect())
+                .collect(),
+        })
     }
-    let systems: Vec<LeastSquares> = fold_pairs
-        .iter()
+
+    fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    fn total(&self) -> usize {
+        self.points.iter().map(Vec::len).sum()
+    }
+
+    fn all_points(&self) -> Vec<[f64; 3]> {
+        self.points.iter().flatten().copied().collect()
+    }
+
+    /// Points of every fold but `f`.
+    fn training_points(&self, f: usize) -> Vec<[f64; 3]> {
+        (0..self.len())
+            .filter(|&g| g != f)
+            .flat_map(|g| self.points[g].iter().copied())
+            .collect()
+    }
+}
+
+/// Which held-out points are scored, per fold: those inside the region of
+/// their training folds (the guard's own test), or all of a fold when too
+/// few are. Returns the masks and how many folds fell back.
+fn scored_masks(folds: &Folds, region: &Option<(TargetVolume, RegionOptions)>) -> (Vec<Vec<bool>>, usize) {
+    let mut fallback = 0;
+    let masks = (0..folds.len())
         .map(|f| {
-            let pts: Vec<[f64; 3]> = f.iter().map(measured_position).collect();
-            let vals: Vec<[f64; 6]> = f.iter().map(pair_targets).collect();
-            LeastSquares::new(max_degree, normalisation, &pts, &vals)
+            let Some((volume, options)) = region else {
+                return vec![true; folds.points[f].len()];
+            };
+            let region = SampledRegion::occupancy_of(&folds.training_points(f), *volume, options);
+            let inside: Vec<bool> = folds.points[f].iter().map(|p| region.inside(*p)).collect();
+            let n_in = inside.iter().filter(|v| **v).count();
+            if n_in < MIN_INSIDE_POINTS || (n_in as f64) < MIN_INSIDE_FRACTION * inside.len() as f64 {
+                fallback += 1;
+                vec![true; inside.len()]
+            } else {
+                inside
+            }
         })
         .collect();
-    let min_train = (0..fold_pairs.len())
-        .map(|f| total - fold_pairs[f].len())
-        .min()
-        .unwrap_or(0);
-    let candidates: Vec<u32> = (0..=max_degree)
-        .filter(|&d| min_train as f64 >= options.min_points_per_term * n_terms(d) as f64)
+    (masks, fallback)
+}
+
+/// Held-out errors of one candidate: per fold, per point `(mm, deg)`.
+struct CandidateErrors {
+    candidate: FieldFamily,
+    per_fold: Vec<Vec<(f64, f64)>>,
+    rank_deficient: bool,
+}
+
+fn held_out_error(target: &[f64; 6], pred: &[f64; 6]) -> (f64, f64) {
+    let de: f64 = (0..3).map(|a| (target[a] - pred[a]).powi(2)).sum::<f64>().sqrt();
+    let dq = vector_rotation_angle_deg([target[3], target[4], target[5]], [pred[3], pred[4], pred[5]]);
+    (de, dq)
+}
+
+/// Polynomial candidates: one QR per fold at the highest degree, every
+/// lower degree from its leading block (nested basis).
+fn polynomial_errors(
+    folds: &Folds,
+    normalisation: &Normalisation,
+    degrees: &[u32],
+) -> (Vec<CandidateErrors>, Vec<u32>) {
+    let Some(&max_degree) = degrees.iter().max() else {
+        return (vec![], vec![]);
+    };
+    let systems: Vec<LeastSquares> = (0..folds.len())
+        .map(|f| LeastSquares::new(max_degree, normalisation, &folds.points[f], &folds.targets[f]))
         .collect();
-    let mut skipped: Vec<u32> = (0..=max_degree).filter(|d| !candidates.contains(d)).collect();
-    let mut notes = vec![];
-    // held[f][d]: held-out error sums of fold f with the model of degree d
-    // (every held-out point, the scored ones)
-    let mut held =
-        vec![vec![(HeldOut::default(), HeldOut::default()); max_degree as usize + 1]; fold_pairs.len()];
-    let mut fallback_folds = 0;
-    let mut failed = vec![false; max_degree as usize + 1];
-    let mut rank_deficient = vec![false; max_degree as usize + 1];
+    let mut out: Vec<CandidateErrors> = degrees
+        .iter()
+        .map(|&d| CandidateErrors {
+            candidate: FieldFamily::Polynomial { degree: d },
+            per_fold: vec![vec![]; folds.len()],
+            rank_deficient: false,
+        })
+        .collect();
+    let mut failed = vec![];
     let mut row = vec![0.0; n_terms(max_degree)];
-    for f in 0..fold_pairs.len() {
+    for f in 0..folds.len() {
         let others: Vec<&LeastSquares> = (0..systems.len())
             .filter(|&g| g != f)
             .map(|g| &systems[g])
@@ -365,114 +471,198 @@ pub fn select(
         let Some(train) = LeastSquares::combine(&others) else {
             continue;
         };
-        let sols: Vec<Option<Solution>> = (0..=max_degree)
-            .map(|d| {
-                if candidates.contains(&d) {
-                    train.solve(d)
-                } else {
-                    None
-                }
-            })
-            .collect();
-        for &d in &candidates {
-            match &sols[d as usize] {
-                None => failed[d as usize] = true,
-                Some(s) => rank_deficient[d as usize] |= s.rank_deficient,
+        let sols: Vec<Option<Solution>> = degrees.iter().map(|&d| train.solve(d)).collect();
+        for (i, sol) in sols.iter().enumerate() {
+            match sol {
+                None => failed.push(degrees[i]),
+                Some(s) => out[i].rank_deficient |= s.rank_deficient,
             }
         }
-        let scored: Vec<bool> = match &options.held_out_region {
-            None => vec![true; fold_pairs[f].len()],
-            Some((volume, region_options)) => {
-                let train_pts: Vec<[f64; 3]> = (0..fold_pairs.len())
-                    .filter(|&g| g != f)
-                    .flat_map(|g| fold_pairs[g].iter().map(measured_position))
-                    .collect();
-                let region = SampledRegion::occupancy_of(&train_pts, *volume, region_options);
-                let inside: Vec<bool> = fold_pairs[f]
-                    .iter()
-                    .map(|p| region.inside(measured_position(p)))
-                    .collect();
-                let n_in = inside.iter().filter(|v| **v).count();
-                if n_in < MIN_INSIDE_POINTS || (n_in as f64) < MIN_INSIDE_FRACTION * inside.len() as f64 {
-                    fallback_folds += 1;
-                    vec![true; inside.len()]
-                } else {
-                    inside
-                }
-            }
-        };
-        for (pair, &is_scored) in fold_pairs[f].iter().zip(&scored) {
-            let u = normalisation.apply(measured_position(pair));
-            basis::eval_into(u, max_degree, &mut row);
-            let target = pair_targets(pair);
-            for (d, sol) in sols.iter().enumerate() {
+        for (p, target) in folds.points[f].iter().zip(&folds.targets[f]) {
+            basis::eval_into(normalisation.apply(*p), max_degree, &mut row);
+            for (i, sol) in sols.iter().enumerate() {
                 let Some(sol) = sol else { continue };
                 let c = &sol.coefficients;
                 let mut pred = [0.0; 6];
                 for (t, m) in row.iter().take(c.nrows()).enumerate() {
-                    for (j, p) in pred.iter_mut().enumerate() {
-                        *p += m * c[(t, j)];
+                    for (j, v) in pred.iter_mut().enumerate() {
+                        *v += m * c[(t, j)];
                     }
                 }
-                let de: f64 = (0..3).map(|a| (target[a] - pred[a]).powi(2)).sum::<f64>().sqrt();
-                let dq =
-                    vector_rotation_angle_deg([target[3], target[4], target[5]], [pred[3], pred[4], pred[5]]);
-                let (all, sc) = &mut held[f][d];
-                all.add(de, dq);
-                if is_scored {
-                    sc.add(de, dq);
-                }
+                out[i].per_fold[f].push(held_out_error(target, &pred));
             }
         }
     }
-    let mut rows = vec![];
-    let mut mean_squares = vec![];
-    for &d in &candidates {
-        if failed[d as usize] {
-            skipped.push(d);
+    failed.sort_unstable();
+    failed.dedup();
+    out.retain(|c| c.candidate.degree().is_some_and(|d| !failed.contains(&d)));
+    (out, failed)
+}
+
+/// Spline candidates of one centre spacing: one set of normal equations
+/// per fold, every smoothing from the same sums.
+fn spline_errors(
+    folds: &Folds,
+    spacing_mm: f64,
+    smoothings: &[f64],
+    tail_degree: u32,
+    normalisation: &Normalisation,
+) -> Vec<CandidateErrors> {
+    let all = folds.all_points();
+    let Some(scale) = SplineScale::from_points(&all) else {
+        return vec![];
+    };
+    let Some(basis) = SplineBasis::new(&all, scale, spacing_mm, tail_degree, *normalisation) else {
+        return vec![];
+    };
+    let systems: Vec<SplineSystem> = (0..folds.len())
+        .map(|f| basis.system(&folds.points[f], &folds.targets[f]))
+        .collect();
+    let mut out: Vec<CandidateErrors> = smoothings
+        .iter()
+        .map(|&s| CandidateErrors {
+            candidate: FieldFamily::Spline {
+                centre_spacing_mm: spacing_mm,
+                smoothing: s,
+                tail_degree: basis.tail_degree,
+            },
+            per_fold: vec![vec![]; folds.len()],
+            rank_deficient: false,
+        })
+        .collect();
+    let mut failed = vec![false; smoothings.len()];
+    let mut row = vec![];
+    for f in 0..folds.len() {
+        let others: Vec<&SplineSystem> = (0..systems.len())
+            .filter(|&g| g != f)
+            .map(|g| &systems[g])
+            .collect();
+        let Some(train) = SplineBasis::combine(&others) else {
+            return vec![];
+        };
+        let coefs: Vec<Option<nalgebra::DMatrix<f64>>> =
+            smoothings.iter().map(|&s| basis.solve(&train, s)).collect();
+        for (i, c) in coefs.iter().enumerate() {
+            failed[i] |= c.is_none();
+        }
+        for (p, target) in folds.points[f].iter().zip(&folds.targets[f]) {
+            for (i, coef) in coefs.iter().enumerate() {
+                let Some(coef) = coef else { continue };
+                let mut pred = [0.0; 6];
+                basis.predict_into(coef, *p, &mut row, &mut pred);
+                out[i].per_fold[f].push(held_out_error(target, &pred));
+            }
+        }
+    }
+    out.into_iter()
+        .zip(failed)
+        .filter(|(_, bad)| !bad)
+        .map(|(c, _)| c)
+        .collect()
+}
+
+/// Mean held-out position error of a candidate over all its points.
+fn mean_position_error(c: &CandidateErrors) -> f64 {
+    let (sum, n) = c
+        .per_fold
+        .iter()
+        .flatten()
+        .fold((0.0, 0usize), |(s, n), (de, _)| (s + de, n + 1));
+    if n == 0 { f64::INFINITY } else { sum / n as f64 }
+}
+
+/// Fit one candidate on a point set: the three columns `first_col..+3` of
+/// `values` (`[e_p; q_e]` rows). Polynomials use `normalisation`; splines
+/// their own isotropic scale and centres from the points.
+pub fn fit_candidate(
+    candidate: &FieldFamily,
+    points_mm: &[[f64; 3]],
+    values: &[[f64; 6]],
+    first_col: usize,
+    normalisation: &Normalisation,
+) -> Option<VectorField> {
+    match *candidate {
+        FieldFamily::Polynomial { degree } => {
+            let sys = LeastSquares::new(degree, normalisation, points_mm, values);
+            let sol = sys.solve(degree)?;
+            Some(VectorField::from_solution(&sol, first_col, *normalisation))
+        }
+        FieldFamily::Spline {
+            centre_spacing_mm,
+            smoothing,
+            tail_degree,
+        } => {
+            let scale = SplineScale::from_points(points_mm)?;
+            let basis = SplineBasis::new(points_mm, scale, centre_spacing_mm, tail_degree, *normalisation)?;
+            let sys = basis.system(points_mm, values);
+            let coef = basis.solve(&sys, smoothing)?;
+            basis
+                .field(&coef, first_col, smoothing, points_mm)
+                .map(VectorField::Spline)
+        }
+    }
+}
+
+/// Cross-validated selection of the position and orientation candidates
+/// (polynomials of every degree the folds support, then the splines),
+/// chosen independently. `sweeps` holds one or two sets of pairs
+/// (non-finite pairs removed by the caller); `normalisation` is shared by
+/// all polynomial fits.
+pub fn select(
+    sweeps: &[&[Pair]],
+    normalisation: &Normalisation,
+    options: &SelectionOptions,
+) -> Result<Selection, SelectionError> {
+    let folds = Folds::of(sweeps, options.k_folds)?;
+    let total = folds.total();
+    let (scored, fallback_folds) = scored_masks(&folds, &options.held_out_region);
+    let min_train = (0..folds.len())
+        .map(|f| total - folds.points[f].len())
+        .min()
+        .unwrap_or(0);
+    let enough = |terms: usize| min_train as f64 >= options.min_points_per_term * terms as f64;
+    let max_degree = options.max_degree.min(MAX_DEGREE);
+    let degrees: Vec<u32> = (0..=max_degree).filter(|&d| enough(n_terms(d))).collect();
+    let mut skipped: Vec<FieldFamily> = (0..=max_degree)
+        .filter(|d| !degrees.contains(d))
+        .map(|degree| FieldFamily::Polynomial { degree })
+        .collect();
+    let (mut errors, failed) = polynomial_errors(&folds, normalisation, &degrees);
+    skipped.extend(
+        failed
+            .into_iter()
+            .map(|degree| FieldFamily::Polynomial { degree }),
+    );
+    // splines on the tail of the best polynomial (by position CV), so
+    // heavy smoothing tends to it and light smoothing adds what it misses
+    let tail_degree = errors
+        .iter()
+        .map(|c| (c.candidate.degree().unwrap_or(0), mean_position_error(c)))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map_or(1, |(d, _)| d.clamp(1, crate::core::spline::MAX_TAIL_DEGREE));
+    let mut spacings = options.spline_spacings_mm.clone();
+    spacings.sort_by(|a, b| b.total_cmp(a));
+    for spacing in spacings {
+        let centres = crate::core::spline::centres_of(&folds.all_points(), spacing).map_or(0, |c| c.len());
+        if centres == 0 || !enough(centres + n_terms(tail_degree)) {
             continue;
         }
-        let average = |scored: bool, value: &dyn Fn(&HeldOut) -> f64| -> f64 {
-            let hs: Vec<HeldOut> = held
-                .iter()
-                .map(|h| if scored { h[d as usize].1 } else { h[d as usize].0 })
-                .collect();
-            match scheme {
-                // (eps + eps') / 2
-                CvScheme::TwoFold => {
-                    hs.iter().map(|h| value(h) / h.points.max(1) as f64).sum::<f64>() / hs.len() as f64
-                }
-                // pooled mean over every held-out point
-                CvScheme::KFold { .. } => {
-                    hs.iter().map(value).sum::<f64>()
-                        / hs.iter().map(|h| h.points).sum::<usize>().max(1) as f64
-                }
-            }
-        };
-        let position_mm = average(true, &|h| h.position_mm);
-        let orientation_deg = average(true, &|h| h.orientation_deg);
-        mean_squares.push((
-            average(true, &|h| h.position_sq),
-            average(true, &|h| h.orientation_sq),
+        let mut smoothings = options.spline_smoothings.clone();
+        smoothings.sort_by(|a, b| b.total_cmp(a));
+        errors.extend(spline_errors(
+            &folds,
+            spacing,
+            &smoothings,
+            tail_degree,
+            normalisation,
         ));
-        if rank_deficient[d as usize] {
-            notes.push(format!(
-                "degree {d}: the training points do not determine every term (too flat or too thin a sweep)"
-            ));
-        }
-        rows.push(CvRow {
-            degree: d,
-            position_mm,
-            orientation_deg,
-            all_position_mm: average(false, &|h| h.position_mm),
-            all_orientation_deg: average(false, &|h| h.orientation_deg),
-        });
     }
-    skipped.sort_unstable();
-    skipped.dedup();
+    let mut notes = vec![];
     if !skipped.is_empty() {
+        let names: Vec<String> = skipped.iter().map(FieldFamily::label).collect();
         notes.push(format!(
-            "degrees {skipped:?} not tried: a training fold has fewer than {} points per term ({min_train} points)",
+            "not tried: {} (a training fold has fewer than {} points per term; {min_train} points)",
+            names.join(", "),
             options.min_points_per_term
         ));
     }
@@ -482,43 +672,151 @@ pub fn select(
              their training points and were scored on all of them (extrapolation included)"
         ));
     }
+    for c in errors.iter().filter(|c| c.rank_deficient) {
+        notes.push(format!(
+            "{}: the training points do not determine every term (too flat or too thin a sweep)",
+            c.candidate.label()
+        ));
+    }
+    let summed: Vec<(Vec<HeldOut>, Vec<HeldOut>)> = errors
+        .iter()
+        .map(|c| {
+            let mut all = vec![HeldOut::default(); folds.len()];
+            let mut sc = vec![HeldOut::default(); folds.len()];
+            for (f, errs) in c.per_fold.iter().enumerate() {
+                for (i, (de, dq)) in errs.iter().enumerate() {
+                    all[f].add(*de, *dq);
+                    if scored[f].get(i).copied().unwrap_or(true) {
+                        sc[f].add(*de, *dq);
+                    }
+                }
+            }
+            (all, sc)
+        })
+        .collect();
+    let average = |hs: &[HeldOut], value: &dyn Fn(&HeldOut) -> f64| -> f64 {
+        match folds.scheme {
+            // (eps + eps') / 2
+            CvScheme::TwoFold => {
+                hs.iter().map(|h| value(h) / h.points.max(1) as f64).sum::<f64>() / hs.len() as f64
+            }
+            // pooled mean over every held-out point
+            CvScheme::KFold { .. } => {
+                hs.iter().map(value).sum::<f64>() / hs.iter().map(|h| h.points).sum::<usize>().max(1) as f64
+            }
+        }
+    };
+    let rows: Vec<CvRow> = errors
+        .iter()
+        .zip(&summed)
+        .map(|(c, (all, sc))| CvRow {
+            candidate: c.candidate,
+            position_mm: average(sc, &|h| h.position_mm),
+            orientation_deg: average(sc, &|h| h.orientation_deg),
+            all_position_mm: average(all, &|h| h.position_mm),
+            all_orientation_deg: average(all, &|h| h.orientation_deg),
+        })
+        .collect();
     if rows.is_empty() {
         return Err(SelectionError::TooFewPoints(format!(
-            "{total} points are not enough for any model degree"
+            "{total} points are not enough for any model"
         )));
     }
-    let pick = |score: &dyn Fn(&CvRow) -> f64| -> CvRow {
-        let best = rows.iter().map(score).fold(f64::INFINITY, f64::min);
-        let limit = best * (1.0 + options.tie_tolerance) + 1e-12;
-        *rows.iter().find(|r| score(r) <= limit).unwrap_or(&rows[0])
-    };
-    let pos = pick(&|r: &CvRow| r.position_mm);
-    let ori = pick(&|r: &CvRow| r.orientation_deg);
-    let ms_of = |degree: u32| -> (f64, f64) {
-        rows.iter()
-            .position(|r| r.degree == degree)
-            .and_then(|i| mean_squares.get(i).copied())
-            .unwrap_or((f64::NAN, f64::NAN))
-    };
+    let (pos, pos_why) = pick(&rows, options.tie_tolerance, "position", "mm", |r| r.position_mm);
+    let (ori, ori_why) = pick(&rows, options.tie_tolerance, "orientation", "deg", |r| {
+        r.orientation_deg
+    });
     let (noise_mm, noise_deg) = pair_noise_rms(sweeps).unwrap_or((0.0, 0.0));
-    let scored_points: usize = held.iter().map(|h| h[pos.degree as usize].1.points).sum();
-    let held_out_inside_fraction = scored_points as f64 / total.max(1) as f64;
+    let (_, pos_scored) = &summed[pos];
+    let (_, ori_scored) = &summed[ori];
+    let held_out: Vec<HeldOutPoint> = (0..folds.len())
+        .flat_map(|f| {
+            let errs = &errors[pos].per_fold[f];
+            let scored = &scored[f];
+            let distances = crate::core::coverage::nearest_distances_mm(
+                &folds.training_points(f),
+                &folds.points[f],
+                200.0,
+            );
+            folds.points[f]
+                .iter()
+                .zip(errs)
+                .zip(distances)
+                .enumerate()
+                .map(move |(i, ((p, (de, _)), d))| HeldOutPoint {
+                    measured_mm: *p,
+                    error_mm: *de,
+                    scored: scored.get(i).copied().unwrap_or(true),
+                    distance_mm: d,
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let scored_points: usize = pos_scored.iter().map(|h| h.points).sum();
     Ok(Selection {
         report: CvReport {
-            scheme,
-            chosen_position_degree: pos.degree,
-            chosen_orientation_degree: ori.degree,
-            estimated_accuracy_mm: noise_corrected(pos.position_mm, ms_of(pos.degree).0, noise_mm),
-            estimated_accuracy_deg: noise_corrected(ori.orientation_deg, ms_of(ori.degree).1, noise_deg),
-            eq18_position_mm: pos.all_position_mm,
-            eq18_orientation_deg: ori.all_orientation_deg,
+            scheme: folds.scheme,
+            chosen_position: rows[pos].candidate,
+            chosen_orientation: rows[ori].candidate,
+            reason: format!("{pos_why} {ori_why}"),
+            estimated_accuracy_mm: noise_corrected(
+                rows[pos].position_mm,
+                average(pos_scored, &|h| h.position_sq),
+                noise_mm,
+            ),
+            estimated_accuracy_deg: noise_corrected(
+                rows[ori].orientation_deg,
+                average(ori_scored, &|h| h.orientation_sq),
+                noise_deg,
+            ),
+            eq18_position_mm: rows[pos].all_position_mm,
+            eq18_orientation_deg: rows[ori].all_orientation_deg,
             noise_position_rms_mm: noise_mm,
             noise_orientation_rms_deg: noise_deg,
-            held_out_inside_fraction,
+            held_out_inside_fraction: scored_points as f64 / total.max(1) as f64,
             rows,
         },
-        folds: systems,
-        skipped_degrees: skipped,
+        held_out,
+        skipped,
         notes,
     })
+}
+
+/// The simplest row within `tolerance` of the best score (rows are in
+/// order of simplicity), and why, in words.
+fn pick(
+    rows: &[CvRow],
+    tolerance: f64,
+    what: &str,
+    unit: &str,
+    score: impl Fn(&CvRow) -> f64,
+) -> (usize, String) {
+    let (best_i, best) =
+        rows.iter()
+            .enumerate()
+            .map(|(i, r)| (i, score(r)))
+            .fold(
+                (0, f64::INFINITY),
+                |acc, (i, s)| if s < acc.1 { (i, s) } else { acc },
+            );
+    let limit = best * (1.0 + tolerance) + 1e-12;
+    let chosen = rows.iter().position(|r| score(r) <= limit).unwrap_or(best_i);
+    let why = if chosen == best_i {
+        format!(
+            "{what}: {} has the least cross-validated error ({:.3} {unit}).",
+            rows[chosen].candidate.label(),
+            best
+        )
+    } else {
+        format!(
+            "{what}: {} ({:.3} {unit}) is within {:.0}% of the least error ({}, {:.3} {unit}); the simpler \
+             candidate wins such ties, as it is the safer one between and beyond the data.",
+            rows[chosen].candidate.label(),
+            score(&rows[chosen]),
+            100.0 * tolerance,
+            rows[best_i].candidate.label(),
+            best
+        )
+    };
+    (chosen, why)
 }

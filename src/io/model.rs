@@ -10,10 +10,10 @@
 //! counts that do not match the degree and non-finite numbers, naming the
 //! file and, where it can, the line.
 
-use crate::core::basis::{Normalisation, n_terms};
 use crate::core::calibration::{FitReport, PointCounts};
 use crate::core::coverage::TargetVolume;
 use crate::core::model::{DistortionModel, FieldFamily, VectorField};
+use crate::core::robust::Rejections;
 use crate::core::selection::{CvReport, CvRow, CvScheme};
 use crate::core::temporal::LatencyReport;
 use crate::io::FormatError;
@@ -28,8 +28,6 @@ pub const MODEL_FORMAT: &str = "emcal-model";
 pub const REPORT_FORMAT: &str = "emcal-report";
 /// The version this emcal writes and reads.
 pub const VERSION: u32 = 1;
-/// Highest polynomial degree a model file may declare (guards allocation).
-pub const MAX_FILE_DEGREE: u32 = 16;
 
 /// The frame convention, in words, stored in every model file.
 pub const FRAME_CONVENTION: &str = "Poses are the receiver frame expressed in the EM transmitter frame \
@@ -58,6 +56,11 @@ impl Default for Units {
             time: "s (latency in ms)".into(),
         }
     }
+}
+
+/// Serde default of a flag that is true unless stated (older files).
+pub fn yes() -> bool {
+    true
 }
 
 /// The whole model file.
@@ -159,35 +162,10 @@ fn check_volume(v: &TargetVolume, what: &str) -> Result<(), String> {
     Ok(())
 }
 
-fn check_normalisation(n: &Normalisation, what: &str) -> Result<(), String> {
-    if !n.centre_mm.iter().all(|&x| finite(x)) || !n.half_extent_mm.iter().all(|&x| finite(x) && x > 0.0) {
-        return Err(format!(
-            "{what}: normalisation centre must be finite and half extents positive"
-        ));
-    }
-    Ok(())
-}
-
 fn check_field(f: &VectorField, what: &str) -> Result<(), String> {
-    match f.family {
-        FieldFamily::Polynomial { degree } => {
-            if degree > MAX_FILE_DEGREE {
-                return Err(format!("{what}: degree {degree} exceeds {MAX_FILE_DEGREE}"));
-            }
-            let want = n_terms(degree);
-            if f.coefficients.len() != want {
-                return Err(format!(
-                    "{what}: degree {degree} needs {want} coefficient rows, found {}",
-                    f.coefficients.len()
-                ));
-            }
-        }
-    }
-    check_normalisation(&f.normalisation, what)?;
-    if let Some(i) = f.coefficients.iter().position(|c| !c.iter().all(|&x| finite(x))) {
-        return Err(format!("{what}: coefficient row {i} is not finite"));
-    }
-    Ok(())
+    // one validation for the engine and files (degree limit, coefficient
+    // counts and sizes, normalisation, spline data)
+    f.validate().map_err(|e| format!("{what}: {e}"))
 }
 
 /// Semantic checks of a parsed model file: (message, key to locate the line).
@@ -253,11 +231,14 @@ pub struct ReportFile {
     pub latency_ms: f64,
     pub latency_sigma_ms: f64,
     pub drift_ppm: f64,
-    /// Per-degree cross-validated error: position (mm), orientation (deg).
+    /// Cross-validated error of every candidate: position (mm), orientation (deg).
     pub cv: Vec<CvRow>,
     pub cv_scheme: CvScheme,
-    pub chosen_position_degree: u32,
-    pub chosen_orientation_degree: u32,
+    pub chosen_position: FieldFamily,
+    pub chosen_orientation: FieldFamily,
+    /// Why those candidates won.
+    #[serde(default)]
+    pub selection_reason: String,
     /// Eq. 18 (mm and deg).
     pub estimated_accuracy_mm: f64,
     pub estimated_accuracy_deg: f64,
@@ -275,10 +256,19 @@ pub struct ReportFile {
     #[serde(default = "crate::core::selection::one")]
     pub held_out_inside_fraction: f64,
     pub points: PointCounts,
+    /// Pairs the robust gates removed, by reason.
+    #[serde(default)]
+    pub rejected: Rejections,
     pub coverage_fraction: f64,
+    /// Share of the target volume the model's guard counts as inside.
+    #[serde(default = "crate::core::selection::one")]
+    pub inside_fraction: f64,
     pub volume: TargetVolume,
     pub uncorrected_mean_mm: f64,
     pub corrected_residual_mean_mm: f64,
+    /// The held-out error beats no correction.
+    #[serde(default = "crate::io::model::yes")]
+    pub better_than_uncorrected: bool,
     pub warnings: Vec<String>,
     /// The whole temporal calibration (method, drift sigma, speed, notes).
     pub latency: LatencyReport,
@@ -296,8 +286,9 @@ impl ReportFile {
             drift_ppm: r.latency.drift_ppm,
             cv: r.cv.rows.clone(),
             cv_scheme: r.cv.scheme,
-            chosen_position_degree: r.cv.chosen_position_degree,
-            chosen_orientation_degree: r.cv.chosen_orientation_degree,
+            chosen_position: r.cv.chosen_position,
+            chosen_orientation: r.cv.chosen_orientation,
+            selection_reason: r.cv.reason.clone(),
             estimated_accuracy_mm: r.cv.estimated_accuracy_mm,
             estimated_accuracy_deg: r.cv.estimated_accuracy_deg,
             eq18_accuracy_mm: r.cv.eq18_position_mm,
@@ -306,10 +297,13 @@ impl ReportFile {
             noise_orientation_rms_deg: r.cv.noise_orientation_rms_deg,
             held_out_inside_fraction: r.cv.held_out_inside_fraction,
             points: r.points.clone(),
+            rejected: r.rejected,
             coverage_fraction: r.coverage_fraction,
+            inside_fraction: r.inside_fraction,
             volume: r.volume,
             uncorrected_mean_mm: r.uncorrected_mean_mm,
             corrected_residual_mean_mm: r.corrected_residual_mean_mm,
+            better_than_uncorrected: r.better_than_uncorrected,
             warnings: r.warnings.clone(),
             latency: r.latency.clone(),
         }
@@ -323,8 +317,9 @@ impl ReportFile {
             cv: CvReport {
                 scheme: self.cv_scheme,
                 rows: self.cv.clone(),
-                chosen_position_degree: self.chosen_position_degree,
-                chosen_orientation_degree: self.chosen_orientation_degree,
+                chosen_position: self.chosen_position,
+                chosen_orientation: self.chosen_orientation,
+                reason: self.selection_reason.clone(),
                 estimated_accuracy_mm: self.estimated_accuracy_mm,
                 estimated_accuracy_deg: self.estimated_accuracy_deg,
                 eq18_position_mm: self.eq18_accuracy_mm,
@@ -334,10 +329,13 @@ impl ReportFile {
                 held_out_inside_fraction: self.held_out_inside_fraction,
             },
             points: self.points.clone(),
+            rejected: self.rejected,
             volume: self.volume,
             coverage_fraction: self.coverage_fraction,
+            inside_fraction: self.inside_fraction,
             uncorrected_mean_mm: self.uncorrected_mean_mm,
             corrected_residual_mean_mm: self.corrected_residual_mean_mm,
+            better_than_uncorrected: self.better_than_uncorrected,
             warnings: self.warnings.clone(),
         }
     }

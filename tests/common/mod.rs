@@ -36,20 +36,22 @@ pub fn write_constant_model(
     use emcal::core::basis::Normalisation;
     use emcal::core::calibration::{FitReport, PointCounts};
     use emcal::core::coverage::{SampledRegion, TargetVolume};
-    use emcal::core::model::{DistortionModel, FieldFamily, VectorField};
+    use emcal::core::model::{DistortionModel, FieldFamily, PolynomialField, VectorField};
     use emcal::core::selection::{CvReport, CvScheme};
     use emcal::core::temporal::LatencyReport;
     let volume = TargetVolume {
         centre_mm,
         size_mm: TargetVolume::DEFAULT_SIZE_MM,
     };
-    let field = |c: [f64; 3]| VectorField {
-        family: FieldFamily::Polynomial { degree: 0 },
-        normalisation: Normalisation {
-            centre_mm,
-            half_extent_mm: [100.0, 100.0, 10.0],
-        },
-        coefficients: vec![c],
+    let field = |c: [f64; 3]| {
+        VectorField::Polynomial(PolynomialField {
+            degree: 0,
+            normalisation: Normalisation {
+                centre_mm,
+                half_extent_mm: [100.0, 100.0, 10.0],
+            },
+            coefficients: vec![c],
+        })
     };
     let model = DistortionModel {
         position: field(position_mm),
@@ -61,8 +63,9 @@ pub fn write_constant_model(
         cv: CvReport {
             scheme: CvScheme::TwoFold,
             rows: vec![],
-            chosen_position_degree: 0,
-            chosen_orientation_degree: 0,
+            chosen_position: FieldFamily::Polynomial { degree: 0 },
+            chosen_orientation: FieldFamily::Polynomial { degree: 0 },
+            reason: String::new(),
             estimated_accuracy_mm: 0.0,
             estimated_accuracy_deg: 0.0,
             eq18_position_mm: 0.0,
@@ -77,10 +80,13 @@ pub fn write_constant_model(
             dropped: 0,
             invalid: 0,
         },
+        rejected: Default::default(),
         volume,
         coverage_fraction: 1.0,
+        inside_fraction: 1.0,
         uncorrected_mean_mm: 0.0,
         corrected_residual_mean_mm: 0.0,
+        better_than_uncorrected: true,
         warnings: vec![],
     };
     emcal::io::model::save_model(path, &model, &report).unwrap();

@@ -116,10 +116,10 @@ pub fn show_calibration(ui: &mut egui::Ui, cal: &Calibration) {
         );
     });
     ui.label(format!(
-        "Chosen degree: position {}, orientation {} · {} pairs ({} per sweep) · coverage {:.0}% · \
+        "Chosen: position {}, orientation {} · {} pairs ({} per sweep) · coverage {:.0}% · \
          latency implies {:.2} mm",
-        r.cv.chosen_position_degree,
-        r.cv.chosen_orientation_degree,
+        r.cv.chosen_position.label(),
+        r.cv.chosen_orientation.label(),
         r.points.total,
         r.points
             .per_sweep
@@ -133,19 +133,23 @@ pub fn show_calibration(ui: &mut egui::Ui, cal: &Calibration) {
     ui.add_space(8.0);
     ui.columns(2, |cols| {
         let ui = &mut cols[0];
-        ui.label(RichText::new("Cross-validation per degree").strong().size(20.0));
+        ui.label(
+            RichText::new("Cross-validation per candidate")
+                .strong()
+                .size(20.0),
+        );
         egui::Grid::new("cv-table")
             .striped(true)
             .min_col_width(90.0)
             .show(ui, |ui| {
-                ui.label(RichText::new("Degree").strong());
+                ui.label(RichText::new("Candidate").strong());
                 ui.label(RichText::new("Position (mm)").strong());
                 ui.label(RichText::new("Orientation (°)").strong());
                 ui.label("");
                 ui.end_row();
                 for row in &r.cv.rows {
-                    let pos = row.degree == r.cv.chosen_position_degree;
-                    let ori = row.degree == r.cv.chosen_orientation_degree;
+                    let pos = row.candidate == r.cv.chosen_position;
+                    let ori = row.candidate == r.cv.chosen_orientation;
                     let cell = |v: f64, chosen: bool| {
                         let t = RichText::new(format!("{v:.3}"));
                         if chosen {
@@ -154,7 +158,7 @@ pub fn show_calibration(ui: &mut egui::Ui, cal: &Calibration) {
                             t
                         }
                     };
-                    ui.label(row.degree.to_string());
+                    ui.label(row.candidate.label());
                     ui.label(cell(row.position_mm, pos));
                     ui.label(cell(row.orientation_deg, ori));
                     let mark = match (pos, ori) {
@@ -170,18 +174,24 @@ pub fn show_calibration(ui: &mut egui::Ui, cal: &Calibration) {
         let pos: Vec<[f64; 2]> =
             r.cv.rows
                 .iter()
-                .map(|row| [row.degree as f64, row.position_mm])
+                .enumerate()
+                .map(|(i, row)| [i as f64, row.position_mm])
                 .collect();
         let ori: Vec<[f64; 2]> =
             r.cv.rows
                 .iter()
-                .map(|row| [row.degree as f64, row.orientation_deg])
+                .enumerate()
+                .map(|(i, row)| [i as f64, row.orientation_deg])
                 .collect();
-        let chosen = r.cv.chosen_position_degree as f64;
+        let chosen =
+            r.cv.rows
+                .iter()
+                .position(|row| row.candidate == r.cv.chosen_position)
+                .unwrap_or(0) as f64;
         Plot::new("cv-plot")
             .height(200.0)
             .legend(Legend::default())
-            .x_axis_label("degree")
+            .x_axis_label("candidate (table order)")
             .y_axis_label("CV error")
             .allow_drag(false)
             .allow_zoom(false)

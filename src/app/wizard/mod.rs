@@ -761,7 +761,7 @@ impl Wizard {
                     }
                 }
             }
-            Action::SetMaxDegree(d) => self.max_degree = d.min(8),
+            Action::SetMaxDegree(d) => self.max_degree = d.min(crate::core::basis::MAX_DEGREE),
             Action::DismissNotices => self.notices.clear(),
             Action::Continue => self.on_continue(fx),
             Action::SkipLatency => {
