@@ -11,6 +11,7 @@ mod io;
 mod ndi;
 mod plus;
 mod record;
+mod robust;
 mod sim;
 mod temporal;
 mod wizard;
