@@ -50,6 +50,26 @@ pub enum Pattern {
     E,
 }
 
+/// How the simulated operator sweeps (the paths of the patterns).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, clap::ValueEnum)]
+pub enum SweepStyle {
+    /// A free hand (the default, and what the accuracy tests were tuned on):
+    /// B a coarse zig-zag, C/D/E rasters of 3/5/9 rows; the hand sways off
+    /// its lines by +-12 mm and bobs up and down through the slab by +-70%
+    /// of its half thickness.
+    #[default]
+    Swaying,
+    /// A careful operator: straight passes without sideways sway, spanning
+    /// the volume edge to edge and evenly spaced from one edge to the other
+    /// (B 2 passes, so V and V' together go around the edge; C 3, ~100 mm
+    /// apart in the paper's 200 mm volume; D 5; E 9; A the same line).
+    /// Consecutive passes alternate between the heights
+    /// `+-SimOptions::straight_pass_z_mm` and the hand bobs slowly by
+    /// `SimOptions::straight_bob_mm` (300-500 mm wavelength). The hand's
+    /// tremor, slow wander (a few mm), speed variation and rod tilts stay.
+    Straight,
+}
+
 /// Kind of dedicated latency recording.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum LatencyKind {
@@ -109,6 +129,14 @@ pub struct SimOptions {
     pub metal_free_latency_s: f64,
     /// Length of the in-place latency strokes (s); 15.
     pub in_place_latency_s: f64,
+    /// How the operator sweeps; [`SweepStyle::Swaying`] by default.
+    pub sweep_style: SweepStyle,
+    /// [`SweepStyle::Straight`]: height of the passes above and below the
+    /// volume's mid-plane, alternating pass by pass (mm); 5.
+    pub straight_pass_z_mm: f64,
+    /// [`SweepStyle::Straight`]: amplitude of the hand's slow up-and-down
+    /// motion along the passes (mm, 0 for none); 3.
+    pub straight_bob_mm: f64,
 }
 
 impl Default for SimOptions {
@@ -140,6 +168,9 @@ impl Default for SimOptions {
             max_roll_deg: 20.0,
             metal_free_latency_s: 40.0,
             in_place_latency_s: 15.0,
+            sweep_style: SweepStyle::Swaying,
+            straight_pass_z_mm: 5.0,
+            straight_bob_mm: 3.0,
         }
     }
 }
@@ -417,14 +448,28 @@ impl Rig {
         let o = &self.inner.options;
         let flip = [rng.random_bool(0.5), rng.random_bool(0.5)];
         let shift = rng.random_range(-3.0..3.0);
-        let mut corners = motion::pattern_corners(pattern, path, &o.volume, flip, shift);
+        let mut corners = match o.sweep_style {
+            SweepStyle::Swaying => motion::pattern_corners(pattern, path, &o.volume, flip, shift),
+            SweepStyle::Straight => {
+                motion::straight_corners(pattern, path, &o.volume, flip, shift, o.straight_pass_z_mm)
+            }
+        };
         if let Some(p) = from {
             corners.insert(0, p);
         }
         let hand = hand.unwrap_or_else(|| self.sweep_hand(rng));
-        // the hand goes up and down through the slab's thickness as it sweeps
         let mut path = Path::rounded(&corners, 12.0);
-        if pattern != Pattern::A {
+        if pattern != Pattern::A && o.sweep_style == SweepStyle::Straight {
+            // a careful operator: no sway, at most a slow small bob
+            if o.straight_bob_mm != 0.0 {
+                path = path.with_bob(
+                    o.straight_bob_mm,
+                    rng.random_range(300.0..500.0),
+                    rng.random_range(0.0..std::f64::consts::TAU),
+                );
+            }
+        } else if pattern != Pattern::A {
+            // the hand goes up and down through the slab's thickness as it sweeps
             let amp = 0.7 * 0.5 * o.volume.size_mm[2];
             path = path.with_bob(
                 amp,

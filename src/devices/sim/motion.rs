@@ -244,10 +244,83 @@ pub enum SweepPath {
     VPrime,
 }
 
-/// Corner points of a pattern's path over `volume` (mm, transmitter frame).
-/// `flip` mirrors the start corner, `shift_mm` offsets the rows slightly, so
-/// repeated sweeps of one variant are not identical.
+/// Corner points of a pattern's path over `volume` (mm, transmitter frame),
+/// in the [`SweepStyle::Swaying`](super::SweepStyle::Swaying) layout: B a
+/// coarse zig-zag, C/D/E rasters of 3/5/9 rows at alternating heights of
+/// +-40% of the half thickness. `flip` mirrors the start corner, `shift_mm`
+/// offsets the rows slightly, so repeated sweeps of one variant are not
+/// identical.
 pub(crate) fn pattern_corners(
+    pattern: super::Pattern,
+    path: SweepPath,
+    volume: &TargetVolume,
+    flip: [bool; 2],
+    shift_mm: f64,
+) -> Vec<Vector3<f64>> {
+    use super::Pattern;
+    let local: Vec<[f64; 3]> = match pattern {
+        Pattern::A => line_a(),
+        Pattern::B => vec![[-0.9, -0.9, -0.35], [0.9, 0.0, 0.0], [-0.9, 0.9, 0.35]],
+        Pattern::C => rows(3, 0.4),
+        Pattern::D => rows(5, 0.4),
+        Pattern::E => rows(9, 0.4),
+    };
+    place(&local, pattern, path, volume, flip, shift_mm)
+}
+
+/// Corner points of a pattern's path in the
+/// [`SweepStyle::Straight`](super::SweepStyle::Straight) layout: straight
+/// passes spanning the volume edge to edge, evenly spaced from one edge to
+/// the other (B 2, C 3, D 5, E 9 passes; A the same single line as
+/// swaying), at alternating heights of `+-pass_z_mm` about the mid-plane.
+/// V runs its passes along x, V' along y (so pattern B's two sweeps go
+/// around the edge of the volume).
+pub(crate) fn straight_corners(
+    pattern: super::Pattern,
+    path: SweepPath,
+    volume: &TargetVolume,
+    flip: [bool; 2],
+    shift_mm: f64,
+    pass_z_mm: f64,
+) -> Vec<Vector3<f64>> {
+    use super::Pattern;
+    let half_z = 0.5 * volume.size_mm[2];
+    let z = if half_z > 0.0 { pass_z_mm / half_z } else { 0.0 };
+    let local = match pattern {
+        Pattern::A => line_a(),
+        Pattern::B => rows(2, z),
+        Pattern::C => rows(3, z),
+        Pattern::D => rows(5, z),
+        Pattern::E => rows(9, z),
+    };
+    place(&local, pattern, path, volume, flip, shift_mm)
+}
+
+/// Pattern A: one straight line through the middle of the volume.
+fn line_a() -> Vec<[f64; 3]> {
+    vec![[-0.7, 0.0, 0.0], [0.7, 0.0, 0.0]]
+}
+
+/// `n` raster rows `(a, b, z)`, `a` along the row direction (overshooting
+/// both edges by 3%), `b` across from edge to edge, both in -1..1, the
+/// rows alternately at heights `-z` and `z` (fractions of the half
+/// thickness).
+fn rows(n: usize, z: f64) -> Vec<[f64; 3]> {
+    let mut v = Vec::new();
+    for i in 0..n {
+        let b = -1.0 + 2.0 * i as f64 / (n.max(2) - 1) as f64;
+        let zi = if i % 2 == 0 { -z } else { z };
+        let (a0, a1) = if i % 2 == 0 { (-1.03, 1.03) } else { (1.03, -1.03) };
+        v.push([a0, b, zi]);
+        v.push([a1, b, zi]);
+    }
+    v
+}
+
+/// Map a local layout (`a`, `b`, `z` in -1..1) onto the volume for one of
+/// the two paths, mirrored by `flip` and shifted by `shift_mm`.
+fn place(
+    local: &[[f64; 3]],
     pattern: super::Pattern,
     path: SweepPath,
     volume: &TargetVolume,
@@ -260,25 +333,6 @@ pub(crate) fn pattern_corners(
         0.5 * volume.size_mm[1],
         0.5 * volume.size_mm[2],
     ];
-    // (a, b, z) with a along the sweep's row direction, b across, both in -1..1.
-    let rows = |n: usize| -> Vec<[f64; 3]> {
-        let mut v = Vec::new();
-        for i in 0..n {
-            let b = -1.0 + 2.0 * i as f64 / (n - 1) as f64;
-            let z = if i % 2 == 0 { -0.4 } else { 0.4 };
-            let (a0, a1) = if i % 2 == 0 { (-1.03, 1.03) } else { (1.03, -1.03) };
-            v.push([a0, b, z]);
-            v.push([a1, b, z]);
-        }
-        v
-    };
-    let local: Vec<[f64; 3]> = match pattern {
-        Pattern::A => vec![[-0.7, 0.0, 0.0], [0.7, 0.0, 0.0]],
-        Pattern::B => vec![[-0.9, -0.9, -0.35], [0.9, 0.0, 0.0], [-0.9, 0.9, 0.35]],
-        Pattern::C => rows(3),
-        Pattern::D => rows(5),
-        Pattern::E => rows(9),
-    };
     let reversed = path == SweepPath::VPrime && pattern == Pattern::A;
     let mut out: Vec<Vector3<f64>> = local
         .iter()
