@@ -7,8 +7,10 @@ use emcal::core::hybrid::{HybridOptions, build_pairs};
 use emcal::core::pose::Pose;
 use emcal::core::sample::{Recording, Tool};
 use emcal::core::temporal::ClockCorrection;
-use emcal::devices::sim::{LatencyKind, MagneticTruth, Pattern, Rig, SimOptions, SweepPath};
-use nalgebra::{DMatrix, DVector, Translation3, UnitQuaternion, Vector3};
+use emcal::devices::sim::{
+    LatencyKind, MagneticTruth, Pattern, ReferencePolynomial, Rig, SimOptions, SweepPath,
+};
+use nalgebra::{Translation3, UnitQuaternion, Vector3};
 use std::time::Instant;
 
 fn rig(options: SimOptions) -> Rig {
@@ -22,65 +24,6 @@ fn mean(v: impl IntoIterator<Item = f64>) -> f64 {
 
 fn position_error(a: &Pose, b: &Pose) -> f64 {
     (a.translation.vector - b.translation.vector).norm()
-}
-
-/// Monomials of total degree <= r of the normalised coordinate u.
-fn monomials(u: &Vector3<f64>, degree: u32) -> Vec<f64> {
-    let mut out = Vec::new();
-    for total in 0..=degree {
-        for i in (0..=total).rev() {
-            for j in (0..=total - i).rev() {
-                let k = total - i - j;
-                out.push(u.x.powi(i as i32) * u.y.powi(j as i32) * u.z.powi(k as i32));
-            }
-        }
-    }
-    out
-}
-
-/// Least-squares polynomial model of the displacement truth - measured as a
-/// function of the measured position (an independent, SVD-based fit).
-struct PolyFit {
-    degree: u32,
-    centre: Vector3<f64>,
-    half: Vector3<f64>,
-    coef: DMatrix<f64>,
-}
-
-impl PolyFit {
-    fn fit(
-        pairs: &[(Vector3<f64>, Vector3<f64>)],
-        degree: u32,
-        centre: Vector3<f64>,
-        half: Vector3<f64>,
-    ) -> Self {
-        let norm = |p: &Vector3<f64>| (p - centre).component_div(&half);
-        let n_terms = monomials(&Vector3::zeros(), degree).len();
-        let mut a = DMatrix::zeros(pairs.len(), n_terms);
-        let mut b = DMatrix::zeros(pairs.len(), 3);
-        for (r, (meas, truth)) in pairs.iter().enumerate() {
-            for (c, m) in monomials(&norm(meas), degree).into_iter().enumerate() {
-                a[(r, c)] = m;
-            }
-            let e = truth - meas;
-            for k in 0..3 {
-                b[(r, k)] = e[k];
-            }
-        }
-        let coef = a.svd(true, true).solve(&b, 1e-12).unwrap();
-        Self {
-            degree,
-            centre,
-            half,
-            coef,
-        }
-    }
-    fn correct(&self, meas: &Vector3<f64>) -> Vector3<f64> {
-        let u = (meas - self.centre).component_div(&self.half);
-        let m = DVector::from_vec(monomials(&u, self.degree));
-        let e = self.coef.transpose() * m;
-        meas + Vector3::new(e[0], e[1], e[2])
-    }
 }
 
 fn truth_at(truth: &[MagneticTruth], t_host_s: f64) -> &MagneticTruth {
@@ -214,14 +157,8 @@ fn distortion_is_smooth_but_not_a_polynomial() {
     let grid = sim.truth_grid(20.0);
     let mut errors = Vec::new();
     for degree in 0..=5 {
-        let fit = PolyFit::fit(&train, degree, centre, half);
-        let e = mean(
-            grid.measured
-                .iter()
-                .zip(&grid.truth)
-                .map(|(m, t)| (fit.correct(&m.translation.vector) - t.translation.vector).norm()),
-        );
-        errors.push(e);
+        let fit = ReferencePolynomial::fit(&train, degree, centre.into(), half.into()).unwrap();
+        errors.push(grid.mean_error_mm(|m| fit.correct(m)));
     }
     eprintln!("noise-free polynomial residual per degree (mm): {errors:.3?}");
     assert!(errors.windows(2).all(|w| w[1] < w[0]), "{errors:?}");
@@ -558,13 +495,8 @@ fn a_polynomial_fitted_on_two_pattern_c_sweeps_reaches_the_papers_accuracy() {
     let half = Vector3::from(o.volume.size_mm) * 0.5;
     let errors: Vec<f64> = (0..=4)
         .map(|degree| {
-            let fit = PolyFit::fit(&train, degree, centre, half);
-            mean(
-                grid.measured
-                    .iter()
-                    .zip(&grid.truth)
-                    .map(|(m, t)| (fit.correct(&m.translation.vector) - t.translation.vector).norm()),
-            )
+            let fit = ReferencePolynomial::fit(&train, degree, centre.into(), half.into()).unwrap();
+            grid.mean_error_mm(|m| fit.correct(m))
         })
         .collect();
     eprintln!("{} pairs; grid error per degree (mm): {errors:.3?}", train.len());
@@ -645,4 +577,235 @@ fn more_coverage_gives_a_higher_degree_and_a_lower_error() {
     }
     assert!(rows[0].0 > rows[1].0 && rows[1].0 > rows[2].0, "{rows:?}");
     assert!(rows[0].1 <= rows[1].1 && rows[1].1 <= rows[2].1, "{rows:?}");
+}
+
+/// Positions of the true receiver across the passes of a sweep: for the
+/// samples in the middle part of the passes (more than 25 mm from both ends
+/// along the pass direction `along`), the coordinate across (`across`),
+/// relative to the volume's centre.
+fn across_in_the_middle(
+    r: &emcal::devices::sim::SimulatedRecording,
+    centre: [f64; 3],
+    half: [f64; 3],
+    along: usize,
+    across: usize,
+) -> Vec<f64> {
+    r.magnetic_truth
+        .iter()
+        .map(|m| m.receiver_in_transmitter.translation.vector)
+        .filter(|p| (p[along] - centre[along]).abs() < half[along] - 25.0)
+        .map(|p| p[across] - centre[across])
+        .collect()
+}
+
+/// Gaps over `gap_mm` split sorted values into clusters: (centre, spread) of each.
+fn clusters(mut v: Vec<f64>, gap_mm: f64) -> Vec<(f64, f64)> {
+    v.sort_by(f64::total_cmp);
+    let mut out: Vec<Vec<f64>> = vec![];
+    for x in v {
+        match out.last_mut() {
+            Some(c) if x - c[c.len() - 1] <= gap_mm => c.push(x),
+            _ => out.push(vec![x]),
+        }
+    }
+    out.iter()
+        .map(|c| (0.5 * (c[0] + c[c.len() - 1]), c[c.len() - 1] - c[0]))
+        .collect()
+}
+
+#[test]
+fn straight_sweeps_make_evenly_spaced_passes_edge_to_edge_without_sway() {
+    use emcal::devices::sim::SweepStyle;
+    let straight = rig(SimOptions {
+        sweep_style: SweepStyle::Straight,
+        ..SimOptions::default()
+    });
+    let volume = straight.options().volume;
+    let (c, half) = (volume.centre_mm, volume.size_mm.map(|s| 0.5 * s));
+    for (pattern, passes) in [(Pattern::B, 2), (Pattern::C, 3), (Pattern::D, 5), (Pattern::E, 9)] {
+        for (path, along, across) in [(SweepPath::V, 0, 1), (SweepPath::VPrime, 1, 0)] {
+            let r = straight.sweep_path(pattern, path, 40.0, 3, 0.0);
+            let found = clusters(across_in_the_middle(&r, c, half, along, across), 8.0);
+            let what = format!("{pattern:?} {path:?}");
+            assert_eq!(found.len(), passes, "{what}: passes at {found:.1?}");
+            // from edge to edge (the hand's slow wander and a row shift of a few mm)
+            let spacing = 2.0 * half[across] / (passes - 1) as f64;
+            for (k, (at, width)) in found.iter().enumerate() {
+                let planned = -half[across] + spacing * k as f64;
+                assert!((at - planned).abs() < 10.0, "{what}: pass {k} at {at:.1} mm");
+                // straight: the hand stays within a few mm of its line
+                assert!(*width < 12.0, "{what}: pass {k} spreads over {width:.1} mm");
+            }
+            // the passes run the whole length of the volume
+            let reach = r
+                .magnetic_truth
+                .iter()
+                .map(|m| m.receiver_in_transmitter.translation.vector[along] - c[along]);
+            let (lo, hi) = reach.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), x| {
+                (l.min(x), h.max(x))
+            });
+            assert!(
+                lo < -half[along] + 5.0 && hi > half[along] - 5.0,
+                "{what}: {lo:.1}..{hi:.1}"
+            );
+            // and stay in the slab, at more than one height
+            let z: Vec<f64> = r
+                .magnetic_truth
+                .iter()
+                .map(|m| m.receiver_in_transmitter.translation.vector.z - c[2])
+                .collect();
+            let (zlo, zhi) = z.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), x| {
+                (l.min(*x), h.max(*x))
+            });
+            assert!(
+                zlo > -half[2] - 2.0 && zhi < half[2] + 2.0,
+                "{what}: z {zlo:.1}..{zhi:.1}"
+            );
+            assert!(zhi - zlo > 8.0, "{what}: z {zlo:.1}..{zhi:.1}");
+        }
+    }
+    // the free hand's sway blurs the passes of the same pattern together
+    let swaying = rig(SimOptions::default());
+    let r = swaying.sweep_path(Pattern::E, SweepPath::V, 40.0, 3, 0.0);
+    let found = clusters(across_in_the_middle(&r, c, half, 0, 1), 8.0);
+    assert!(
+        found.len() < 9,
+        "swaying passes should not be straight: {found:.1?}"
+    );
+}
+
+/// Grid error (mm) per degree 0..=4 of free polynomials fitted on all pairs
+/// (true clock) of two sweeps of `pattern`, on the rig's 10 mm truth grid,
+/// with the uncorrected error and the grid.
+fn free_polynomials_on(sim: &Rig, pattern: Pattern, seed: u64) -> (Vec<f64>, f64, emcal::devices::sim::TruthGrid) {
+    let o = sim.options();
+    let [v, w] = sim.sweep_pair(pattern, 40.0, seed);
+    let mut pairs = sim.true_clock_pairs(&v);
+    pairs.extend(sim.true_clock_pairs(&w));
+    let grid = sim.truth_grid(10.0);
+    let half = o.volume.size_mm.map(|s| 0.5 * s);
+    let errors = (0..=4)
+        .map(|d| {
+            let fit = ReferencePolynomial::fit(&pairs, d, o.volume.centre_mm, half).unwrap();
+            grid.mean_error_mm(|m| fit.correct(m))
+        })
+        .collect();
+    let uncorrected = grid.mean_error_mm(|m| *m);
+    (errors, uncorrected, grid)
+}
+
+#[test]
+fn the_harder_field_defeats_polynomials_on_pattern_e_but_not_the_tracker() {
+    use emcal::devices::sim::{FieldKind, SweepStyle};
+    for style in [SweepStyle::Swaying, SweepStyle::Straight] {
+        let options = |field: FieldKind| SimOptions {
+            sweep_style: style,
+            metal: field.metal(),
+            ..SimOptions::default()
+        };
+        let harder = rig(options(FieldKind::Harder));
+        let (errors, uncorrected, grid) = free_polynomials_on(&harder, Pattern::E, 1);
+        let best = errors.iter().copied().fold(f64::INFINITY, f64::min);
+        eprintln!("harder field, {style:?} E: uncorrected {uncorrected:.2} mm, polynomials {errors:.2?}");
+        // the tracker's solve converged at every node of the whole volume
+        assert_eq!(grid.failed, 0);
+        assert!((20.0..=30.0).contains(&uncorrected), "{uncorrected}");
+        assert!(best >= 3.0, "best polynomial {best:.2} mm");
+        // the same sweeps on the default field: polynomials do follow it
+        let default = rig(options(FieldKind::Default));
+        let (errors, _, _) = free_polynomials_on(&default, Pattern::E, 1);
+        let best_default = errors.iter().copied().fold(f64::INFINITY, f64::min);
+        assert!(best_default < 1.5, "default field: {errors:.2?}");
+    }
+    // the distortion stays continuous up to the corner by the object (the
+    // solve finds one smooth minimum, no jumps to another)
+    let sim = rig(SimOptions {
+        metal: FieldKind::Harder.metal(),
+        ..SimOptions::noise_free()
+    });
+    let o = sim.options().clone();
+    let rotation = UnitQuaternion::from_euler_angles(2.9, 0.2, 0.4);
+    let corner = Vector3::new(
+        o.volume.centre_mm[0] - 0.5 * o.volume.size_mm[0],
+        o.volume.centre_mm[1] + 0.5 * o.volume.size_mm[1],
+        o.volume.centre_mm[2] + 0.5 * o.volume.size_mm[2],
+    );
+    let centre = Vector3::from(o.volume.centre_mm);
+    let n = 150;
+    let step_mm = (corner - centre).norm() / n as f64;
+    let mut previous: Option<Vector3<f64>> = None;
+    let mut steepest: f64 = 0.0;
+    for k in 0..=n {
+        let p = centre + (corner - centre) * (k as f64 / n as f64);
+        let truth = Pose::from_parts(Translation3::from(p), rotation);
+        let error = sim.reading_noise_free(&truth, true).unwrap().translation.vector - p;
+        if let Some(e) = previous {
+            steepest = steepest.max((error - e).norm() / step_mm);
+        }
+        previous = Some(error);
+    }
+    eprintln!(
+        "harder field: error {:.1} mm at the corner, steepest change {steepest:.2} mm/mm",
+        previous.unwrap().norm()
+    );
+    assert!(steepest < 6.0, "{steepest}");
+    assert!(previous.unwrap().norm() > 30.0, "the object distorts its corner strongly");
+}
+
+#[test]
+fn simulate_and_headless_run_take_the_sweep_style_and_the_field() {
+    use emcal::devices::sim::FieldKind;
+    use emcal::io::pose_csv::read_poses;
+    use std::process::Command;
+    let dir = tempfile::tempdir().unwrap();
+    let simulate = |style: &str, field: &str| {
+        let out = dir.path().join(format!("{style}-{field}"));
+        let o = Command::new(crate::common::emcal_bin())
+            .args(["simulate", "--pattern", "B", "--seed", "4", "--style", style, "--field", field])
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        out
+    };
+    let straight_harder = simulate("straight", "harder");
+    let swaying_harder = simulate("swaying", "harder");
+    let straight_default = simulate("straight", "default");
+    let grid = |dir: &std::path::Path| read_poses(&dir.join("truth/grid_measured.csv")).unwrap();
+    // the field reaches the rig: the grid is the harder rig's own truth grid
+    let expected = rig(SimOptions {
+        seed: 4,
+        metal: FieldKind::Harder.metal(),
+        ..SimOptions::default()
+    })
+    .truth_grid(20.0);
+    let written = grid(&straight_harder);
+    assert_eq!(written.len(), expected.measured.len());
+    for (row, m) in written.iter().zip(&expected.measured) {
+        assert!(position_error(&row.receiver_in_transmitter, m) < 1e-6);
+    }
+    assert!(position_error(&grid(&straight_default)[0].receiver_in_transmitter, &expected.measured[0]) > 0.1);
+    // the style reaches the operator (and only the sweeps)
+    let sweep = |dir: &std::path::Path| std::fs::read(dir.join("V.csv")).unwrap();
+    assert_ne!(sweep(&straight_harder), sweep(&swaying_harder));
+    assert_eq!(grid(&straight_harder), grid(&swaying_harder));
+    // bad names are usage errors naming the choices
+    let o = Command::new(crate::common::emcal_bin())
+        .args(["simulate", "--style", "wobbly", "--out"])
+        .arg(dir.path().join("x"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("straight"));
+    // the headless wizard runs on the same options
+    let out = dir.path().join("run");
+    let o = Command::new(crate::common::emcal_bin())
+        .args(["run", "--headless", "--sim", "--skip-latency", "--pattern", "C"])
+        .args(["--style", "straight", "--field", "harder", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(out.join("model.json").is_file());
 }

@@ -9,13 +9,7 @@ pub fn mean_grid_error_mm(
     grid: &emcal::devices::sim::TruthGrid,
     correct: impl Fn(&emcal::core::pose::Pose) -> emcal::core::pose::Pose,
 ) -> f64 {
-    let sum: f64 = grid
-        .measured
-        .iter()
-        .zip(&grid.truth)
-        .map(|(m, t)| (correct(m).translation.vector - t.translation.vector).norm())
-        .sum();
-    sum / grid.truth.len().max(1) as f64
+    grid.mean_error_mm(correct)
 }
 
 /// Path of the built `emcal` binary.

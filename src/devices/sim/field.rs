@@ -86,6 +86,61 @@ impl Default for MetalGeometry {
     }
 }
 
+impl MetalGeometry {
+    /// [`FieldKind::Harder`]: the plate nearer to the volume (its plane
+    /// through x = 190 mm instead of 230, a weaker image) and a ferromagnetic object
+    /// just outside one corner of the paper's volume (centred at (0, 0,
+    /// 200) mm, 200 x 200 x 20 mm), whose local distortion polynomials of
+    /// degree <= 4 cannot follow.
+    pub fn harder() -> Self {
+        Self {
+            plate_point_mm: HARDER_PLATE_POINT_MM,
+            plate_normal: [1.0, 0.15, -0.3],
+            image_scale: HARDER_IMAGE_SCALE,
+            induced_point_mm: HARDER_OBJECT_MM,
+            induced_polarisability: HARDER_POLARISABILITY,
+        }
+    }
+}
+
+// Tuned so that, on the 10 mm truth grid of the paper's volume, the mean
+// uncorrected error is ~26 mm (up to ~80 mm at the corner by the object)
+// and the best free polynomial of degree <= 4 on two pattern E sweeps
+// leaves ~3.5-4 mm (swaying) / ~5 mm (straight); the default field leaves
+// under 1 mm there.
+const HARDER_PLATE_POINT_MM: [f64; 3] = [190.0, 0.0, 200.0];
+const HARDER_IMAGE_SCALE: f64 = 0.4;
+/// ~33 mm beyond the volume's corner at (-100, 100, 210) mm.
+const HARDER_OBJECT_MM: [f64; 3] = [-122.0, 122.0, 222.0];
+const HARDER_POLARISABILITY: [f64; 3] = [0.07, 0.07, 0.08];
+
+/// Named metal set-ups of the simulated rig (for the CLI and the wizard).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, clap::ValueEnum)]
+pub enum FieldKind {
+    /// [`MetalGeometry::default`]: the paper-like plate to the side.
+    #[default]
+    Default,
+    /// [`MetalGeometry::harder`]: a nearer plate and an object by a corner.
+    Harder,
+}
+
+impl FieldKind {
+    /// The metal of this set-up.
+    pub fn metal(self) -> MetalGeometry {
+        match self {
+            FieldKind::Default => MetalGeometry::default(),
+            FieldKind::Harder => MetalGeometry::harder(),
+        }
+    }
+
+    /// Which named set-up `metal` is, if any.
+    pub fn of(metal: &MetalGeometry) -> Option<Self> {
+        [FieldKind::Default, FieldKind::Harder]
+            .into_iter()
+            .find(|k| k.metal() == *metal)
+    }
+}
+
 /// The field of the rig: transmitter dipoles plus (scaled) metal sources.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Field {

@@ -16,8 +16,11 @@
 //! B a coarse zig-zag (~10 s), C/D/E rasters of 3/5/9 rows (~20/30/50 s);
 //! V runs its rows along x, V' along y. The hand varies its speed by +-30%,
 //! wanders, trembles (8-12 Hz, sub-mm), sways off the ideal line (+-12 mm),
-//! goes up and down through the slab and tilts the rod by up to ~25 deg.
-//! Defaults give a mean uncorrected error of ~22 mm on the truth grid.
+//! goes up and down through the slab and tilts the rod by up to ~25 deg
+//! ([`SweepStyle::Swaying`], the default). [`SweepStyle::Straight`] is a
+//! careful operator instead: straight passes edge to edge (B/C/D/E: 2/3/5/9)
+//! without sway. Defaults give a mean uncorrected error of ~22 mm on the
+//! truth grid; [`FieldKind::Harder`] puts metal nearer to the volume.
 //!
 //! Clocks follow [`crate::core::temporal::ClockCorrection`] exactly: optical
 //! stamps are the physical time (plus jitter); a magnetic sample stamped
@@ -25,9 +28,11 @@
 
 mod field;
 mod motion;
+mod reference;
 
-pub use field::{Field, MetalGeometry, Solution};
+pub use field::{Field, FieldKind, MetalGeometry, Solution};
 pub use motion::SweepPath;
+pub use reference::{PositionPair, ReferencePolynomial, paper_method};
 
 use crate::core::coverage::TargetVolume;
 use crate::core::hybrid::Setup;
@@ -202,6 +207,9 @@ impl SimOptions {
 pub struct TruthGrid {
     pub measured: Vec<Pose>,
     pub truth: Vec<Pose>,
+    /// Nodes where the tracker's pose solve failed (far outside its range);
+    /// their `measured` pose is the truth. 0 on the defined set-ups.
+    pub failed: usize,
 }
 
 /// Ground truth of one magnetic sample of a simulated recording.
@@ -588,6 +596,7 @@ impl Rig {
         let mut grid = TruthGrid {
             measured: Vec::with_capacity(counts.iter().product()),
             truth: Vec::with_capacity(counts.iter().product()),
+            failed: 0,
         };
         for iz in 0..counts[2] {
             for iy in 0..counts[1] {
@@ -608,7 +617,10 @@ impl Rig {
                         Translation3::from(p),
                         UnitQuaternion::from_scaled_axis(tilt) * self.inner.base_rotation,
                     );
-                    let reading = self.reading_noise_free(&truth, true).unwrap_or(truth);
+                    let reading = self.reading_noise_free(&truth, true).unwrap_or_else(|| {
+                        grid.failed += 1;
+                        truth
+                    });
                     grid.measured.push(self.static_average(&mut rng, &reading));
                     grid.truth.push(truth);
                 }
