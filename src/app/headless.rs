@@ -6,7 +6,7 @@
 use crate::app::session::Session;
 use crate::app::wizard::{Action, Capture, Step, Wizard};
 use crate::devices::replay::{Pacing, ScriptHandle};
-use crate::devices::sim::{Pattern, Rig, SimOptions};
+use crate::devices::sim::{FieldKind, Pattern, Rig, SimOptions, SweepStyle};
 use anyhow::{Context, bail};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{Receiver, sync_channel};
@@ -19,6 +19,10 @@ pub struct HeadlessOptions {
     pub pattern: Pattern,
     pub seed: u64,
     pub speed_mm_s: f64,
+    /// How the simulated operator sweeps.
+    pub sweep_style: SweepStyle,
+    /// The simulated metal.
+    pub field: FieldKind,
     pub out_dir: PathBuf,
     pub skip_latency: bool,
     pub max_degree: u32,
@@ -32,6 +36,8 @@ impl HeadlessOptions {
             pattern: Pattern::C,
             seed: 1,
             speed_mm_s: 40.0,
+            sweep_style: SweepStyle::Swaying,
+            field: FieldKind::Default,
             out_dir: out_dir.to_path_buf(),
             skip_latency: false,
             max_degree: 4,
@@ -111,7 +117,11 @@ impl Driver {
 /// The whole guided calibration on simulated devices, headless.
 pub fn run_simulated(opts: &HeadlessOptions) -> anyhow::Result<HeadlessOutcome> {
     std::fs::create_dir_all(&opts.out_dir).with_context(|| format!("{}", opts.out_dir.display()))?;
-    let sim = sim_options(opts.seed);
+    let sim = SimOptions {
+        sweep_style: opts.sweep_style,
+        metal: opts.field.metal(),
+        ..sim_options(opts.seed)
+    };
     let rig = Arc::new(Rig::new(&sim));
     let mut wizard = Wizard::new(sim.volume);
     wizard.max_degree = opts.max_degree;

@@ -1,7 +1,7 @@
 //! `emcal run`: the whole guided calibration through the wizard, headless
 //! (`--headless`) or in the GUI.
 
-use crate::devices::sim::Pattern;
+use crate::devices::sim::{FieldKind, Pattern, SweepStyle};
 use anyhow::bail;
 use std::path::PathBuf;
 
@@ -16,6 +16,14 @@ pub struct RunArgs {
     /// Sweep pattern of the simulated operator (A: one line ... E: dense).
     #[arg(long, value_enum, default_value = "c", ignore_case = true)]
     pub pattern: Pattern,
+    /// How the simulated operator sweeps: `swaying` (a free hand) or
+    /// `straight` (careful straight passes edge to edge).
+    #[arg(long, value_enum, default_value = "swaying", ignore_case = true)]
+    pub style: SweepStyle,
+    /// The simulated metal: `default` (a plate to the side) or `harder`
+    /// (a nearer plate and an object by a corner).
+    #[arg(long, value_enum, default_value = "default", ignore_case = true)]
+    pub field: FieldKind,
     /// Seed of the simulation.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -50,6 +58,8 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     opts.pattern = args.pattern;
     opts.seed = args.seed;
     opts.speed_mm_s = args.speed;
+    opts.sweep_style = args.style;
+    opts.field = args.field;
     opts.skip_latency = args.skip_latency;
     opts.max_degree = args.max_degree;
     let o = crate::app::headless::run_simulated(&opts)?;

@@ -6,7 +6,7 @@
 use crate::cli::progress;
 use crate::core::pose::Pose;
 use crate::core::sample::Recording;
-use crate::devices::sim::{LatencyKind, Pattern, Rig, SimOptions};
+use crate::devices::sim::{FieldKind, LatencyKind, Pattern, Rig, SimOptions, SweepStyle};
 use crate::io::pose_csv::{PoseRow, write_poses};
 use crate::io::recording::write_recording;
 use crate::io::setup::write_setup;
@@ -18,6 +18,14 @@ pub struct SimulateArgs {
     /// Sweep pattern of the paper (A: one straight line ... E: dense).
     #[arg(long, value_enum, ignore_case = true, default_value = "c")]
     pub pattern: Pattern,
+    /// How the operator sweeps: `swaying` (a free hand, +-12 mm off its
+    /// lines) or `straight` (careful straight passes edge to edge).
+    #[arg(long, value_enum, ignore_case = true, default_value = "swaying")]
+    pub style: SweepStyle,
+    /// The metal near the volume: `default` (a plate to the side) or
+    /// `harder` (a nearer plate and an object by a corner).
+    #[arg(long, value_enum, ignore_case = true, default_value = "default")]
+    pub field: FieldKind,
     /// Target hand speed of the sweeps (mm/s).
     #[arg(long = "speed", value_name = "MM_PER_S", default_value_t = 40.0)]
     pub speed_mm_s: f64,
@@ -79,6 +87,8 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
         seed: args.seed,
         latency_s: args.latency_ms * 1e-3,
         drift_ppm: args.drift_ppm,
+        sweep_style: args.style,
+        metal: args.field.metal(),
         ..SimOptions::default()
     };
     let pb = progress::bar(6, "simulating");
@@ -112,8 +122,11 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
     write_grid(&truth_dir, &grid.measured, &grid.truth)?;
     pb.finish_and_clear();
     eprintln!(
-        "emcal simulate: pattern {:?} at {} mm/s, seed {}: V {} + W {} samples, grid {} nodes -> {}",
+        "emcal simulate: pattern {:?} ({:?} style, {:?} field) at {} mm/s, seed {}: V {} + W {} samples, \
+         grid {} nodes -> {}",
         args.pattern,
+        args.style,
+        args.field,
         args.speed_mm_s,
         args.seed,
         v.samples.len(),
