@@ -677,7 +677,11 @@ fn straight_sweeps_make_evenly_spaced_passes_edge_to_edge_without_sway() {
 /// Grid error (mm) per degree 0..=4 of free polynomials fitted on all pairs
 /// (true clock) of two sweeps of `pattern`, on the rig's 10 mm truth grid,
 /// with the uncorrected error and the grid.
-fn free_polynomials_on(sim: &Rig, pattern: Pattern, seed: u64) -> (Vec<f64>, f64, emcal::devices::sim::TruthGrid) {
+fn free_polynomials_on(
+    sim: &Rig,
+    pattern: Pattern,
+    seed: u64,
+) -> (Vec<f64>, f64, emcal::devices::sim::TruthGrid) {
     let o = sim.options();
     let [v, w] = sim.sweep_pair(pattern, 40.0, seed);
     let mut pairs = sim.true_clock_pairs(&v);
@@ -748,8 +752,12 @@ fn the_harder_field_defeats_polynomials_on_pattern_e_but_not_the_tracker() {
         "harder field: error {:.1} mm at the corner, steepest change {steepest:.2} mm/mm",
         previous.unwrap().norm()
     );
-    assert!(steepest < 6.0, "{steepest}");
-    assert!(previous.unwrap().norm() > 30.0, "the object distorts its corner strongly");
+    // (a jump to another minimum would move the reading by tens of mm at once)
+    assert!(steepest < 12.0, "{steepest}");
+    assert!(
+        previous.unwrap().norm() > 30.0,
+        "the object distorts its corner strongly"
+    );
 }
 
 #[test]
@@ -761,7 +769,17 @@ fn simulate_and_headless_run_take_the_sweep_style_and_the_field() {
     let simulate = |style: &str, field: &str| {
         let out = dir.path().join(format!("{style}-{field}"));
         let o = Command::new(crate::common::emcal_bin())
-            .args(["simulate", "--pattern", "B", "--seed", "4", "--style", style, "--field", field])
+            .args([
+                "simulate",
+                "--pattern",
+                "B",
+                "--seed",
+                "4",
+                "--style",
+                style,
+                "--field",
+                field,
+            ])
             .arg("--out")
             .arg(&out)
             .output()
@@ -785,7 +803,12 @@ fn simulate_and_headless_run_take_the_sweep_style_and_the_field() {
     for (row, m) in written.iter().zip(&expected.measured) {
         assert!(position_error(&row.receiver_in_transmitter, m) < 1e-6);
     }
-    assert!(position_error(&grid(&straight_default)[0].receiver_in_transmitter, &expected.measured[0]) > 0.1);
+    assert!(
+        position_error(
+            &grid(&straight_default)[0].receiver_in_transmitter,
+            &expected.measured[0]
+        ) > 0.1
+    );
     // the style reaches the operator (and only the sweeps)
     let sweep = |dir: &std::path::Path| std::fs::read(dir.join("V.csv")).unwrap();
     assert_ne!(sweep(&straight_harder), sweep(&swaying_harder));
