@@ -165,6 +165,30 @@ fn bench_fit(c: &mut Criterion) {
             })
         });
     }
+    {
+        // the spline family competing: the harder field's two straight
+        // pattern D sweeps (~2 x 2,000 pairs), latency given
+        use emcal::devices::sim::{FieldKind, Pattern, Rig, SimOptions, SweepStyle};
+        let rig = Rig::new(&SimOptions {
+            metal: FieldKind::Harder.metal(),
+            sweep_style: SweepStyle::Straight,
+            ..SimOptions::default()
+        });
+        let sv = rig.sweep(Pattern::D, 40.0, 2, 0.0);
+        let sw = rig.sweep(Pattern::D, 40.0, 3, 80.0);
+        let setup = rig.nominal_setup();
+        g.bench_function("calibrate_harder_straight_d_with_splines", |b| {
+            b.iter(|| {
+                calibrate(
+                    &[black_box(&sv), black_box(&sw)],
+                    &setup,
+                    LatencySource::FixedMs(28.0),
+                    &opts,
+                )
+                .unwrap()
+            })
+        });
+    }
     g.bench_function("build_pairs_2x1600", |b| {
         b.iter(|| (pairs(black_box(&v)), pairs(black_box(&w))))
     });
@@ -207,8 +231,77 @@ fn bench_correct(c: &mut Criterion) {
     let poses: Vec<Pose> = (0..10_000)
         .map(|i| measure(&path(i % 2 == 0, i as f64 * 0.0041)))
         .collect();
+    // the spline family for both fields (the harder field's pattern E)
+    let spline_model = {
+        use emcal::devices::sim::{FieldKind, Pattern, Rig, SimOptions};
+        let rig = Rig::new(&SimOptions {
+            metal: FieldKind::Harder.metal(),
+            ..SimOptions::default()
+        });
+        let sv = rig.sweep(Pattern::E, 40.0, 2, 0.0);
+        let sw = rig.sweep(Pattern::E, 40.0, 3, 120.0);
+        let mut m = calibrate(
+            &[&sv, &sw],
+            &rig.nominal_setup(),
+            LatencySource::FixedMs(28.0),
+            &CalibrationOptions::default(),
+        )
+        .unwrap()
+        .model;
+        let fit_spline = |first: usize| {
+            let cal_pairs: Vec<Pair> = [&sv, &sw]
+                .iter()
+                .flat_map(|r| {
+                    emcal::core::hybrid::build_pairs(
+                        r,
+                        &rig.nominal_setup(),
+                        &emcal::core::temporal::LatencyReport::fixed(28.0).clock(),
+                        &Default::default(),
+                    )
+                    .unwrap()
+                    .pairs
+                })
+                .collect();
+            let pts: Vec<[f64; 3]> = cal_pairs.iter().map(emcal::core::model::measured_position).collect();
+            let vals: Vec<[f64; 6]> = cal_pairs.iter().map(emcal::core::model::pair_targets).collect();
+            let norm = emcal::core::basis::Normalisation::from_points(&pts).unwrap();
+            let family = emcal::core::model::FieldFamily::Spline {
+                centre_spacing_mm: 25.0,
+                smoothing: 1e-5,
+                tail_degree: 4,
+            };
+            emcal::core::selection::fit_candidate(&family, &pts, &vals, first, &norm).unwrap()
+        };
+        m.position = fit_spline(0);
+        m.orientation = fit_spline(3);
+        m
+    };
+    let sim_poses: Vec<Pose> = (0..10_000)
+        .map(|i| {
+            let t = i as f64 * 0.0041;
+            let mut p = measure(&path(i % 2 == 0, t));
+            // the harder rig's volume is centred at (0, 0, 200) mm
+            p.translation.vector += nalgebra::Vector3::from(CENTRE) * -1.0 + nalgebra::Vector3::new(0.0, 0.0, 200.0);
+            p
+        })
+        .collect();
     let mut g = c.benchmark_group("correct");
     g.throughput(Throughput::Elements(poses.len() as u64));
+    g.bench_function("spline_both_fields_10k_poses", |b| {
+        b.iter_batched_ref(
+            || vec![0.0f64; 1],
+            |acc| {
+                let mut inside = 0usize;
+                for p in &sim_poses {
+                    let c = spline_model.correct(black_box(p));
+                    inside += usize::from(c.inside);
+                    acc[0] += c.receiver_in_transmitter.translation.x;
+                }
+                inside
+            },
+            BatchSize::SmallInput,
+        )
+    });
     g.bench_function("degree4_10k_poses", |b| {
         b.iter_batched_ref(
             || vec![0.0f64; 1],

@@ -34,6 +34,10 @@ use std::time::Instant;
 #[derive(Debug, Parser)]
 #[command(about = "Accuracy of emcal and of the paper's method on the simulator's truth grid")]
 struct Args {
+    /// Cross-validate emcal's fit by spatial blocks of both sweeps pooled
+    /// (instead of the paper's 2-fold scheme).
+    #[arg(long)]
+    pool: bool,
     /// Seeds 1..=N of the rig (set-up errors, grid orientations, sweeps).
     #[arg(long, default_value_t = 3)]
     seeds: u64,
@@ -106,6 +110,8 @@ struct Run {
     emcal_inside_share: f64,
     emcal_estimate_mm: f64,
     emcal_degree: u32,
+    /// The chosen position candidate's label.
+    emcal_candidate: String,
     emcal_latency_ms: f64,
     /// Error message when emcal's pipeline refused the data.
     emcal_error: Option<String>,
@@ -172,12 +178,14 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
         emcal_inside_share: f64::NAN,
         emcal_estimate_mm: f64::NAN,
         emcal_degree: 0,
+        emcal_candidate: String::new(),
         emcal_latency_ms: f64::NAN,
         emcal_error: None,
         seconds: 0.0,
     };
     let cal_options = CalibrationOptions {
         max_degree: args.max_degree,
+        pool_two_sweeps: args.pool,
         ..CalibrationOptions::default()
     };
     match calibrate(
@@ -197,7 +205,8 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
                 .count();
             run.emcal_inside_share = inside as f64 / grid.measured.len().max(1) as f64;
             run.emcal_estimate_mm = cal.report.cv.estimated_accuracy_mm;
-            run.emcal_degree = cal.report.cv.chosen_position_degree;
+            run.emcal_degree = cal.report.cv.chosen_position.polynomial_degree();
+            run.emcal_candidate = cal.report.cv.chosen_position.label();
             run.emcal_latency_ms = cal.report.latency.latency_ms;
         }
         Err(e) => run.emcal_error = Some(e.to_string()),
@@ -296,7 +305,7 @@ fn main() -> anyhow::Result<()> {
                     let run = one_run(&args, pattern, field, style, seed);
                     eprintln!(
                         "[{:>3}/{}] {:?} {} {} seed {}: uncorrected {:.2}, best poly {:.2} (deg {}), paper {:.2} \
-                         (deg {}), emcal {:.2} (deg {}, inside {:.0}%, estimate {:.2}){} in {:.1} s",
+                         (deg {}), emcal {:.2} ({}, inside {:.0}%, estimate {:.2}){} in {:.1} s",
                         i + 1,
                         jobs.len(),
                         pattern,
@@ -309,7 +318,7 @@ fn main() -> anyhow::Result<()> {
                         run.paper_mm,
                         run.paper_degree,
                         run.emcal_mm,
-                        run.emcal_degree,
+                        run.emcal_candidate,
                         100.0 * run.emcal_inside_share,
                         run.emcal_estimate_mm,
                         run.emcal_error
@@ -342,9 +351,9 @@ fn main() -> anyhow::Result<()> {
     ));
     out.push_str(
         "| field | style | pattern | uncorrected | best poly | best deg | paper method | paper deg | emcal | \
-         emcal, no guard | inside | estimate | emcal deg |\n",
+         emcal, no guard | inside | estimate | emcal poly deg | spline chosen |\n",
     );
-    out.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    out.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     let mut summaries = vec![];
     for &field in &args.fields {
         for &style in &args.styles {
@@ -362,7 +371,7 @@ fn main() -> anyhow::Result<()> {
                 }
                 let col = |f: fn(&Run) -> f64| rs.iter().map(|r| f(r)).collect::<Vec<f64>>();
                 out.push_str(&format!(
-                    "| {} | {} | {:?} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                    "| {} | {} | {:?} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {}/{} |\n",
                     name(&field),
                     name(&style),
                     pattern,
@@ -376,6 +385,8 @@ fn main() -> anyhow::Result<()> {
                     cell(col(|r| 100.0 * r.emcal_inside_share), 0, "%"),
                     cell(col(|r| r.emcal_estimate_mm), 2, ""),
                     degrees(&rs, |r| r.emcal_degree),
+                    rs.iter().filter(|r| r.emcal_candidate.starts_with("spline")).count(),
+                    rs.len(),
                 ));
                 summaries.push(Summary {
                     kind: "summary",

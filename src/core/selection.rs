@@ -207,7 +207,7 @@ impl Default for SelectionOptions {
             max_degree: 4,
             k_folds: 5,
             min_points_per_term: 3.0,
-            tie_tolerance: 0.02,
+            tie_tolerance: 0.005,
             held_out_region: None,
             spline_spacings_mm: SPLINE_SPACINGS_MM.to_vec(),
             spline_smoothings: SPLINE_SMOOTHINGS.to_vec(),
