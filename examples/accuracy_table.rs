@@ -112,6 +112,10 @@ struct Run {
     emcal_degree: u32,
     /// The chosen position candidate's label.
     emcal_candidate: String,
+    /// Spearman rank correlation of the expected error per pose with the true per-node error.
+    emcal_rank_corr: f64,
+    /// 90th percentile of true / expected error over the grid nodes.
+    emcal_p90_ratio: f64,
     emcal_latency_ms: f64,
     /// Error message when emcal's pipeline refused the data.
     emcal_error: Option<String>,
@@ -179,6 +183,8 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
         emcal_estimate_mm: f64::NAN,
         emcal_degree: 0,
         emcal_candidate: String::new(),
+        emcal_rank_corr: f64::NAN,
+        emcal_p90_ratio: f64::NAN,
         emcal_latency_ms: f64::NAN,
         emcal_error: None,
         seconds: 0.0,
@@ -207,12 +213,52 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
             run.emcal_estimate_mm = cal.report.cv.estimated_accuracy_mm;
             run.emcal_degree = cal.report.cv.chosen_position.polynomial_degree();
             run.emcal_candidate = cal.report.cv.chosen_position.label();
+            let (true_mm, expected_mm): (Vec<f64>, Vec<f64>) = grid
+                .measured
+                .iter()
+                .zip(&grid.truth)
+                .map(|(m, t)| {
+                    let c = cal.model.correct(m);
+                    (
+                        (c.receiver_in_transmitter.translation.vector - t.translation.vector).norm(),
+                        c.expected_error_mm,
+                    )
+                })
+                .unzip();
+            run.emcal_rank_corr = spearman(&true_mm, &expected_mm);
+            let mut ratio: Vec<f64> = true_mm
+                .iter()
+                .zip(&expected_mm)
+                .map(|(t, e)| t / e)
+                .filter(|r| r.is_finite())
+                .collect();
+            ratio.sort_by(f64::total_cmp);
+            run.emcal_p90_ratio = ratio.get(ratio.len() * 9 / 10).copied().unwrap_or(f64::NAN);
             run.emcal_latency_ms = cal.report.latency.latency_ms;
         }
         Err(e) => run.emcal_error = Some(e.to_string()),
     }
     run.seconds = t.elapsed().as_secs_f64();
     run
+}
+
+/// Spearman rank correlation of two equally long samples.
+fn spearman(a: &[f64], b: &[f64]) -> f64 {
+    let rank = |v: &[f64]| {
+        let mut idx: Vec<usize> = (0..v.len()).collect();
+        idx.sort_by(|&i, &j| v[i].total_cmp(&v[j]));
+        let mut r = vec![0.0; v.len()];
+        for (k, &i) in idx.iter().enumerate() {
+            r[i] = k as f64;
+        }
+        r
+    };
+    let (ra, rb) = (rank(a), rank(b));
+    let n = ra.len() as f64;
+    let m = (n - 1.0) / 2.0;
+    let cov: f64 = ra.iter().zip(&rb).map(|(x, y)| (x - m) * (y - m)).sum();
+    let var: f64 = ra.iter().map(|x| (x - m).powi(2)).sum();
+    cov / var
 }
 
 /// Median, min and max of the finite values (NaN when none).
@@ -351,9 +397,9 @@ fn main() -> anyhow::Result<()> {
     ));
     out.push_str(
         "| field | style | pattern | uncorrected | best poly | best deg | paper method | paper deg | emcal | \
-         emcal, no guard | inside | estimate | emcal poly deg | spline chosen |\n",
+         emcal, no guard | inside | estimate | emcal poly deg | spline chosen | rank corr. expected | p90 true/expected |\n",
     );
-    out.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    out.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     let mut summaries = vec![];
     for &field in &args.fields {
         for &style in &args.styles {
@@ -371,7 +417,7 @@ fn main() -> anyhow::Result<()> {
                 }
                 let col = |f: fn(&Run) -> f64| rs.iter().map(|r| f(r)).collect::<Vec<f64>>();
                 out.push_str(&format!(
-                    "| {} | {} | {:?} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {}/{} |\n",
+                    "| {} | {} | {:?} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {}/{} | {} | {} |\n",
                     name(&field),
                     name(&style),
                     pattern,
@@ -387,6 +433,8 @@ fn main() -> anyhow::Result<()> {
                     degrees(&rs, |r| r.emcal_degree),
                     rs.iter().filter(|r| r.emcal_candidate.starts_with("spline")).count(),
                     rs.len(),
+                    cell(col(|r| r.emcal_rank_corr), 2, ""),
+                    cell(col(|r| r.emcal_p90_ratio), 2, ""),
                 ));
                 summaries.push(Summary {
                     kind: "summary",
