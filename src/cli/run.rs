@@ -18,11 +18,23 @@ pub struct RunArgs {
     pub pattern: Pattern,
     /// How the simulated operator sweeps: `swaying` (a free hand) or
     /// `straight` (careful straight passes edge to edge).
-    #[arg(long, value_enum, default_value = "swaying", ignore_case = true)]
+    #[arg(
+        long,
+        value_enum,
+        default_value = "swaying",
+        ignore_case = true,
+        hide_possible_values = true
+    )]
     pub style: SweepStyle,
     /// The simulated metal: `default` (a plate to the side) or `harder`
     /// (a nearer plate and an object by a corner).
-    #[arg(long, value_enum, default_value = "default", ignore_case = true)]
+    #[arg(
+        long,
+        value_enum,
+        default_value = "default",
+        ignore_case = true,
+        hide_possible_values = true
+    )]
     pub field: FieldKind,
     /// Seed of the simulation.
     #[arg(long, default_value_t = 1)]

@@ -20,11 +20,23 @@ pub struct SimulateArgs {
     pub pattern: Pattern,
     /// How the operator sweeps: `swaying` (a free hand, +-12 mm off its
     /// lines) or `straight` (careful straight passes edge to edge).
-    #[arg(long, value_enum, ignore_case = true, default_value = "swaying")]
+    #[arg(
+        long,
+        value_enum,
+        ignore_case = true,
+        default_value = "swaying",
+        hide_possible_values = true
+    )]
     pub style: SweepStyle,
     /// The metal near the volume: `default` (a plate to the side) or
     /// `harder` (a nearer plate and an object by a corner).
-    #[arg(long, value_enum, ignore_case = true, default_value = "default")]
+    #[arg(
+        long,
+        value_enum,
+        ignore_case = true,
+        default_value = "default",
+        hide_possible_values = true
+    )]
     pub field: FieldKind,
     /// Target hand speed of the sweeps (mm/s).
     #[arg(long = "speed", value_name = "MM_PER_S", default_value_t = 40.0)]
