@@ -19,7 +19,10 @@
 //! progress on stderr, and one JSON object per run and per table row to
 //! `--json PATH` (or `$EMCAL_ACCURACY_JSON`).
 //!
-//! `cargo run --release --example accuracy_table -- --seeds 3`
+//! `cargo run --release --example accuracy_table -- --seeds 3` (60 runs,
+//! ~20 s on two cores). An example links the dev-dependencies, so the first
+//! release build also compiles the GUI test stack; `cargo run --profile test
+//! --example accuracy_table` reuses the test build and is about as fast.
 
 use anyhow::Context;
 use clap::Parser;
