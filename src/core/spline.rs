@@ -94,8 +94,8 @@ pub fn centres_of(points_mm: &[[f64; 3]], spacing_mm: f64) -> Option<Vec<[f64; 3
     for p in points_mm.iter().filter(|p| p.iter().all(|v| v.is_finite())) {
         let key: [i64; 3] = std::array::from_fn(|a| ((p[a] - lo[a]) / spacing_mm).floor() as i64);
         let e = cells.entry(key).or_insert(([0.0; 3], 0));
-        for a in 0..3 {
-            e.0[a] += p[a];
+        for (sum, v) in e.0.iter_mut().zip(p) {
+            *sum += v;
         }
         e.1 += 1;
     }
