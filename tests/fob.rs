@@ -681,3 +681,170 @@ fn runs_on_the_device_stream_thread_and_reports_closing() {
     assert!(m.contains("Flock of Birds"), "{m}");
     h.stop();
 }
+
+// ---------------------------------------------------------------- measurement rate, faults, unplug (issue 10)
+
+#[test]
+fn point_mode_records_each_measurement_once() {
+    let _serial = crate::common::serial_devices();
+    // the bird measures at 100 Hz; polling faster returns the same measurement
+    let emu = FobEmulator::start(EmulatorConfig {
+        measure_hz: Some(100.0),
+        ..EmulatorConfig::default()
+    })
+    .unwrap();
+    let opts = FobOptions {
+        mode: FobMode::Point,
+        ..fast_options()
+    };
+    let mut t = FobTracker::open(emu.path(), &opts).unwrap();
+    let _ = t.read().unwrap(); // the record in flight at start-up
+    let want = poses(60, 200.0);
+    emu.push_poses(want.clone());
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let mut got: Vec<Sample> = Vec::new();
+    while emu.queued() > 0 && Instant::now() < deadline {
+        got.extend(t.read().unwrap());
+    }
+    got.extend(t.read().unwrap());
+    let polls = emu.commands().iter().filter(|c| **c == Command::Point).count();
+    // share of samples that repeat the previous measurement
+    let repeats = got
+        .windows(2)
+        .filter(|w| w[0].tool_in_device.translation.vector == w[1].tool_in_device.translation.vector)
+        .count();
+    let share = repeats as f64 / got.len().max(1) as f64;
+    assert!(
+        share <= 0.02,
+        "{repeats} of {} samples repeat a measurement",
+        got.len()
+    );
+    // and hardly a measurement is missed
+    let step = PositionRange::Inches36.resolution_mm();
+    let recorded = want
+        .iter()
+        .filter(|p| {
+            got.iter()
+                .any(|s| (s.tool_in_device.translation.vector - p.translation.vector).amax() <= step)
+        })
+        .count();
+    assert!(
+        recorded >= 57,
+        "{recorded} of 60 measurements recorded ({polls} polls)"
+    );
+    // time stamps move on with the measurements
+    assert!(got.windows(2).all(|w| w[1].t_host_s > w[0].t_host_s));
+}
+
+#[test]
+fn garbage_bursts_are_counted_and_their_log_rate_limited() {
+    let _serial = crate::common::serial_devices();
+    let emu = FobEmulator::start(EmulatorConfig::default()).unwrap();
+    let mut t = FobTracker::open(emu.path(), &fast_options()).unwrap();
+    let want = poses(200, 300.0);
+    let started = Instant::now();
+    let served_at_start = emu.served().len();
+    for (k, chunk) in want.chunks(4).enumerate() {
+        // 7-bit line noise (no phasing bit): one burst before every 4th record
+        emu.inject(Fault::Garbage(vec![0x11, 0x22, 0x33, 0x44, 0x55]));
+        emu.push_poses(chunk.to_vec());
+        // one burst at a time (the emulator would merge queued ones)
+        assert!(emu.wait_served(served_at_start + 4 * (k + 1), Duration::from_secs(5)));
+    }
+    let run = read_all(&mut t, &emu, 0, Duration::from_secs(10));
+    let secs = started.elapsed().as_secs_f64();
+    assert!(run.error.is_none(), "{:?}", run.error);
+    assert_nothing_lost(&run, &emu, &want, PositionRange::Inches36);
+    let counted = t
+        .status()
+        .faults
+        .iter()
+        .find(|(k, _)| k == "garbage")
+        .map_or(0, |(_, n)| *n);
+    assert!(
+        (50..=100).contains(&counted),
+        "{counted} garbage reports for 50 bursts"
+    );
+    let lines = run.warnings.iter().filter(|w| w.contains("garbage")).count();
+    assert!(
+        lines as f64 <= (secs + 1.0) * 4.0,
+        "{lines} garbage lines in {secs:.1} s"
+    );
+    assert_eq!(
+        run.warnings
+            .iter()
+            .filter(|w| w.contains("garbage (first of this kind)"))
+            .count(),
+        1
+    );
+}
+
+#[test]
+fn an_unplug_longer_than_2_s_is_waited_out_and_tracking_resumes() {
+    let _serial = crate::common::serial_devices();
+    use emcal::devices::{DeviceEvent, spawn_stream};
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("ttyFOB");
+    let first = FobEmulator::start(EmulatorConfig::default()).unwrap();
+    std::os::unix::fs::symlink(first.path(), &link).unwrap();
+    let opts = FobOptions {
+        max_reconnects: FobOptions::default().max_reconnects, // until stopped
+        reconnect_backoff: FobOptions::default().reconnect_backoff,
+        ..fast_options()
+    };
+    let t = FobTracker::open(link.to_str().unwrap(), &opts).unwrap();
+    let h = spawn_stream(Box::new(t), 16, std::sync::Arc::new(|| {}));
+    let before = poses(30, 100.0);
+    first.push_poses(before.clone());
+    let mut got: Vec<Sample> = Vec::new();
+    let mut messages: Vec<String> = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let event = |got: &mut Vec<Sample>, messages: &mut Vec<String>| match h
+        .events
+        .recv_timeout(Duration::from_millis(100))
+    {
+        Ok(DeviceEvent::Samples(s)) => got.extend(s),
+        Ok(DeviceEvent::Status(s)) => messages.push(s.message),
+        Ok(DeviceEvent::Closed(why)) => panic!("the stream ended: {why:?}"),
+        _ => {}
+    };
+    while got.len() < before.len() + 1 {
+        assert!(Instant::now() < deadline, "only {} samples", got.len());
+        event(&mut got, &mut messages);
+    }
+    first.inject(Fault::ClosePort);
+    while !messages.iter().any(|m| m.starts_with("reconnecting")) {
+        assert!(Instant::now() < deadline, "never reconnecting: {messages:?}");
+        event(&mut got, &mut messages);
+    }
+    let unplugged = Instant::now();
+    std::fs::remove_file(&link).unwrap();
+    drop(first);
+    while unplugged.elapsed() < Duration::from_millis(2500) {
+        event(&mut got, &mut messages);
+    }
+    let second = FobEmulator::start(EmulatorConfig::default()).unwrap();
+    std::os::unix::fs::symlink(second.path(), &link).unwrap();
+    let after = poses(60, 150.0)[30..].to_vec();
+    second.push_poses(after.clone());
+    let step = PositionRange::Inches36.resolution_mm();
+    let has = |got: &[Sample], p: &Pose| {
+        got.iter()
+            .any(|s| (s.tool_in_device.translation.vector - p.translation.vector).amax() <= step)
+    };
+    while !after.iter().all(|p| has(&got, p)) {
+        assert!(Instant::now() < deadline, "tracking never resumed: {messages:?}");
+        event(&mut got, &mut messages);
+    }
+    h.stop();
+    assert!(before.iter().chain(&after).all(|p| has(&got, p)));
+    let attempts = messages
+        .iter()
+        .filter(|m| m.starts_with("reconnecting ("))
+        .count();
+    assert!(attempts >= 3, "{messages:?}");
+    assert!(
+        messages.last().is_some_and(|m| m.starts_with("tracking")),
+        "{messages:?}"
+    );
+}

@@ -214,10 +214,12 @@ fn huge_declared_bodies_are_skipped_without_allocating_them() {
     absurd[42..50].copy_from_slice(&u64::MAX.to_be_bytes());
     let mut d = Decoder::default();
     d.push(&absurd);
+    // (a TRANSFORM that size is a corrupt header: fatal, not skipped)
     assert!(matches!(
         d.next_message(),
-        Some(Err(CodecError::BodyTooLarge { .. }))
+        Some(Err(CodecError::AbsurdBody { .. }))
     ));
+    assert!(d.is_broken());
     d.push(&[0u8; 4096]);
     assert!(d.next_message().is_none());
     assert!(d.buffered() == 0);
@@ -598,8 +600,10 @@ fn server_answers_queries_negotiates_v3_and_rejects_oversized_input() {
     let mut rest = Vec::new();
     let _ = c.read_to_end(&mut rest); // ends: the server closed the connection
     let log = log.lock().unwrap();
+    // STP_TDATA bodies are never big: an absurd size, not a body to skip
     assert!(
-        log.iter().any(|l| l.contains("over the 65536-byte cap")),
+        log.iter()
+            .any(|l| l.contains("declares an absurd 1073741824-byte body")),
         "{log:?}"
     );
     assert!(

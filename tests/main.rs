@@ -12,5 +12,6 @@ mod ndi;
 mod plus;
 mod record;
 mod sim;
+mod streams;
 mod temporal;
 mod wizard;

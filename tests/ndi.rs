@@ -962,3 +962,214 @@ fn ndicapi_parses_the_emulators_bx_and_tx_replies() {
         }
     }
 }
+
+// ---------------------------------------------------------------- faults, counted and rate-limited (issue 10)
+
+/// A Polaris emulator with both passive tools and a tracker on it, the
+/// driver's settings adjusted by `tune`.
+fn polaris_tuned(opts: EmulatorOptions, tune: impl FnOnce(&mut NdiConfig)) -> (Emulator, NdiTracker) {
+    let emu = Emulator::start(opts).unwrap();
+    let mut cfg = fast_config(emu.path(), Device::Optical, ReplyMode::Binary);
+    cfg.passive_tools = vec![(Tool::Stylus, rom(1, 752)), (Tool::Generator, rom(2, 600))];
+    tune(&mut cfg);
+    let tracker = NdiTracker::open(cfg).unwrap();
+    (emu, tracker)
+}
+
+fn fault_count(t: &NdiTracker, kind: &str) -> u64 {
+    t.status()
+        .faults
+        .iter()
+        .find(|(k, _)| k == kind)
+        .map_or(0, |(_, n)| *n)
+}
+
+/// Lines mentioning `kind` must stay within the limiter's budget: a few per
+/// second (plus one "more not shown" line per second).
+fn assert_rate_limited(warnings: &[String], kind: &str, secs: f64) {
+    let lines = warnings.iter().filter(|w| w.contains(kind)).count();
+    let budget = ((secs + 1.0) * 4.0).ceil() as usize;
+    assert!(
+        lines <= budget,
+        "{lines} lines about {kind} in {secs:.1} s (budget {budget})"
+    );
+    let named = warnings
+        .iter()
+        .filter(|w| w.contains(&format!("{kind} (first of this kind)")))
+        .count();
+    assert_eq!(named, 1, "{kind} named once: {warnings:?}");
+}
+
+#[test]
+fn one_bad_header_crc_in_40_replies_loses_at_most_3_percent_of_frames() {
+    let _serial = crate::common::serial_devices();
+    // frames due in real time at 60 Hz (a Polaris Vega's rate); every 40th
+    // reply has a bad header CRC
+    let n = 240;
+    let opts = EmulatorOptions {
+        frames: frames(n, 2),
+        frame_times_s: Some((0..n).map(|i| i as f64 / 60.0).collect()),
+        faults: (0..40_000)
+            .filter(|i| i % 40 == 20)
+            .map(|i| (i, Fault::BadHeaderCrc))
+            .collect(),
+        ..EmulatorOptions::default()
+    };
+    let (emu, mut tracker) = polaris_tuned(opts, |c| {
+        c.reply_timeout = Duration::from_secs(2); // ndicapi's, as in the report
+        c.silence_timeout = Duration::from_secs(3);
+    });
+    let started = Instant::now();
+    let r = run(&mut tracker, n as u64 - 1);
+    let secs = started.elapsed().as_secs_f64();
+    assert_eq!(r.error, None);
+    let log = emu.stop();
+    let polls = log.commands.iter().filter(|c| c.starts_with("BX")).count();
+    let bad_headers = (0..polls.min(40_000)).filter(|i| i % 40 == 20).count() as u64;
+    assert!(bad_headers >= 5, "only {polls} polls");
+    let frames_got: std::collections::BTreeSet<u64> = r
+        .samples
+        .iter()
+        .filter(|s| s.tool == Tool::Stylus)
+        .filter_map(|s| s.frame)
+        .filter(|f| *f < n as u64)
+        .collect();
+    let first = *frames_got.first().unwrap();
+    let due = n as u64 - first;
+    let lost = due - frames_got.len() as u64;
+
+    assert!(
+        lost as f64 <= 0.03 * due as f64,
+        "{lost} of {due} frames lost ({bad_headers} bad headers in {polls} polls)"
+    );
+    let counted = fault_count(&tracker, "bad header CRC");
+    assert!(
+        counted + 1 >= bad_headers && counted <= bad_headers,
+        "{counted} counted, {bad_headers} sent"
+    );
+    assert_rate_limited(&r.warnings, "bad header CRC", secs);
+}
+
+#[test]
+fn bad_body_crcs_and_garbage_bursts_are_counted_rate_limited_and_repeats_reinitialise() {
+    let _serial = crate::common::serial_devices();
+    let n = 600;
+    let mut faults: Vec<(usize, Fault)> = (10..25).map(|i| (i, Fault::BadCrc)).collect();
+    faults.extend((100..400).filter(|i| i % 3 == 0).map(|i| (i, Fault::BadCrc)));
+    faults.extend([450, 460, 470].map(|i| (i, Fault::Garbage(vec![0xFF; 200]))));
+    let opts = EmulatorOptions {
+        frames: frames(n, 2),
+        faults,
+        ..EmulatorOptions::default()
+    };
+    let (emu, mut tracker) = polaris_tuned(opts, |_| {});
+    let started = Instant::now();
+    let r = run(&mut tracker, n as u64 - 1);
+    let secs = started.elapsed().as_secs_f64();
+    assert_eq!(r.error, None);
+    let log = emu.stop();
+    // 10 corrupted replies in a row re-initialised the device, once
+    assert_eq!(log.inits, 2, "{:?}", r.warnings);
+    assert_eq!(fault_count(&tracker, "repeated faults"), 1);
+    // the 15 + 100 corrupted replies, each counted once
+    assert_eq!(fault_count(&tracker, "bad body CRC"), 115);
+    // 3 bursts of 200 bytes: 3 garbage reports, not 600
+    assert_eq!(
+        fault_count(&tracker, "garbage"),
+        3,
+        "{:?}",
+        tracker.status().faults
+    );
+    assert!(
+        r.warnings.iter().any(|w| w.contains("burst of 200 byte(s)")),
+        "{:?}",
+        r.warnings
+    );
+    assert_rate_limited(&r.warnings, "bad body CRC", secs);
+    assert_rate_limited(&r.warnings, "garbage", secs);
+    // nothing delivered intact was lost
+    let want = expected_samples(&log, &polaris_tools());
+    assert_samples_match(&r.samples, &want, Device::Optical, 1e-3);
+}
+
+#[test]
+fn an_unplug_longer_than_2_s_is_waited_out_and_tracking_resumes() {
+    let _serial = crate::common::serial_devices();
+    use emcal::devices::{DeviceEvent, spawn_stream};
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("ttyNDI");
+    let first = Emulator::start(EmulatorOptions {
+        frames: frames(20, 2),
+        faults: vec![(20, Fault::ClosePort)],
+        ..EmulatorOptions::default()
+    })
+    .unwrap();
+    std::os::unix::fs::symlink(first.path(), &link).unwrap();
+    let mut cfg = fast_config(link.to_str().unwrap(), Device::Optical, ReplyMode::Binary);
+    cfg.passive_tools = vec![(Tool::Stylus, rom(1, 752)), (Tool::Generator, rom(2, 600))];
+    let defaults = NdiConfig::new("x", Device::Optical);
+    cfg.reconnect_attempts = defaults.reconnect_attempts; // until stopped
+    cfg.reconnect_delay = defaults.reconnect_delay;
+    cfg.reconnect_delay_max = defaults.reconnect_delay_max;
+    let handle = spawn_stream(
+        Box::new(NdiTracker::open(cfg).unwrap()),
+        8,
+        std::sync::Arc::new(|| {}),
+    );
+    let mut samples: Vec<Sample> = Vec::new();
+    let mut messages: Vec<String> = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let event = |samples: &mut Vec<Sample>, messages: &mut Vec<String>| match handle
+        .events
+        .recv_timeout(Duration::from_millis(100))
+    {
+        Ok(DeviceEvent::Samples(s)) => samples.extend(s),
+        Ok(DeviceEvent::Status(s)) => messages.push(s.message),
+        Ok(DeviceEvent::Closed(why)) => panic!("the stream ended: {why:?}"),
+        _ => {}
+    };
+    while !messages.iter().any(|m| m.starts_with("reconnecting")) {
+        assert!(Instant::now() < deadline, "never reconnecting: {messages:?}");
+        event(&mut samples, &mut messages);
+    }
+    // unplugged: the port is gone for 2.5 s
+    let unplugged = Instant::now();
+    std::fs::remove_file(&link).unwrap();
+    drop(first);
+    while unplugged.elapsed() < Duration::from_millis(2500) {
+        event(&mut samples, &mut messages);
+    }
+    let second = Emulator::start(EmulatorOptions {
+        frames: frames(20, 2),
+        first_frame: 1000,
+        ..EmulatorOptions::default()
+    })
+    .unwrap();
+    std::os::unix::fs::symlink(second.path(), &link).unwrap();
+    while !samples.iter().any(|s| s.frame == Some(1019)) {
+        assert!(Instant::now() < deadline, "tracking never resumed: {messages:?}");
+        event(&mut samples, &mut messages);
+    }
+    handle.stop();
+    let frames_of = |tool: Tool| -> Vec<u64> {
+        samples
+            .iter()
+            .filter(|s| s.tool == tool)
+            .filter_map(|s| s.frame)
+            .collect()
+    };
+    let want: Vec<u64> = (0..20).chain(1000..1020).collect();
+    assert_eq!(frames_of(Tool::Stylus), want);
+    assert_eq!(frames_of(Tool::Generator), want);
+    // the status said so while it waited, with the attempt number
+    let attempts: Vec<&String> = messages
+        .iter()
+        .filter(|m| m.starts_with("reconnecting ("))
+        .collect();
+    assert!(attempts.len() >= 3, "{messages:?}");
+    assert_eq!(
+        messages.last().map(String::as_str),
+        Some("tracking"),
+        "{messages:?}"
+    );
+}

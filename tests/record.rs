@@ -597,3 +597,79 @@ fn record_from_the_flock_of_birds_and_ndi_emulators_keeps_every_record() {
     );
     assert!(magnetic.windows(2).all(|w| w[0].t <= w[1].t));
 }
+
+#[cfg(unix)]
+#[test]
+fn an_unplug_longer_than_2_s_is_waited_out_and_recording_goes_on_in_the_same_file() {
+    let _serial = crate::common::serial_devices();
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("ttyAURORA");
+    let first = Emulator::start(EmulatorOptions {
+        wired_handles: 1,
+        frames: frames(20, 1),
+        faults: vec![(20, Fault::ClosePort)],
+        ..EmulatorOptions::default()
+    })
+    .unwrap();
+    std::os::unix::fs::symlink(first.path(), &link).unwrap();
+    let out = dir.path().join("rec.csv");
+    let mut child = emcal()
+        .args(["record", "--magnetic"])
+        .arg(format!("ndi:{}", link.display()))
+        .arg("--out")
+        .arg(&out)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (tx, lines) = std::sync::mpsc::channel::<String>();
+    let stderr = child.stderr.take().unwrap();
+    std::thread::spawn(move || {
+        for l in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = tx.send(l);
+        }
+    });
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let mut seen = Vec::new();
+    while !seen.iter().any(|l: &String| l.contains("reconnecting (")) {
+        let left = deadline.saturating_duration_since(Instant::now());
+        seen.push(
+            lines
+                .recv_timeout(left)
+                .expect("record never said it is reconnecting"),
+        );
+    }
+    let unplugged = Instant::now();
+    std::fs::remove_file(&link).unwrap();
+    let first_log = first.stop();
+    while unplugged.elapsed() < Duration::from_millis(2500) {
+        if let Ok(l) = lines.recv_timeout(Duration::from_millis(100)) {
+            seen.push(l);
+        }
+    }
+    let second = Emulator::start(EmulatorOptions {
+        wired_handles: 1,
+        frames: frames(20, 1),
+        first_frame: 1000,
+        ..EmulatorOptions::default()
+    })
+    .unwrap();
+    std::os::unix::fs::symlink(second.path(), &link).unwrap();
+    while second.log().delivered.len() < 21 {
+        assert!(Instant::now() < deadline, "recording never resumed: {seen:?}");
+        std::thread::sleep(Duration::from_millis(5)); // polling interval
+    }
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+    let status = child.wait().unwrap();
+    seen.extend(lines.try_iter());
+    let err = seen.join("\n");
+    assert!(status.success(), "{err}");
+    assert!(err.contains("reconnected"), "{err}");
+    assert!(!err.contains("tracker failed"), "{err}");
+    let second_log = second.stop();
+    let rows = read_rows(&out);
+    let mut want = delivered(&first_log, &[(0x01, "receiver")]);
+    want.extend(delivered(&second_log, &[(0x01, "receiver")]));
+    assert_eq!(want.len(), 40);
+    assert_rows_match(&rows, "magnetic", &want);
+}

@@ -3,12 +3,15 @@
 //! Each device runs on its own thread ([`spawn_stream`]); samples are
 //! appended to the file (and flushed) as they arrive, so Ctrl-C, the
 //! `--duration` limit, a device failing or the program being killed all
-//! leave everything received so far in the file. A device that fails
-//! mid-run is reported; the other keeps recording.
+//! leave everything received so far in the file. A device that is
+//! unplugged is reconnected (its status lines say "reconnecting (n)") and
+//! recording resumes into the same file; one that fails for good is
+//! reported and the other keeps recording. The summary counts each
+//! device's faults by kind (bad CRCs, garbage bursts, reconnects, ...).
 
 use crate::core::sample::{Device, Sample, Tool};
 use crate::devices::open::{load_roms, open_tracker, parse_spec};
-use crate::devices::{DeviceEvent, StreamHandle, spawn_stream};
+use crate::devices::{DeviceEvent, DeviceStatus, StreamHandle, spawn_stream};
 use crate::io::recording::RecordingWriter;
 use anyhow::{Context, bail};
 use std::collections::BTreeMap;
@@ -64,6 +67,10 @@ struct Running {
     device: Device,
     stream: Option<StreamHandle>,
     failure: Option<String>,
+    /// Latest status (message changes are printed; faults go in the summary).
+    status: Option<DeviceStatus>,
+    /// Set when the recording stopped while the device was disconnected.
+    lost_at_stop: Option<String>,
 }
 
 pub fn run(args: RecordArgs) -> anyhow::Result<()> {
@@ -102,6 +109,8 @@ pub fn run(args: RecordArgs) -> anyhow::Result<()> {
             device,
             stream: Some(spawn_stream(tracker, 64, waker.clone())),
             failure: None,
+            status: None,
+            lost_at_stop: None,
         });
     }
     let mut writer = RecordingWriter::create(&args.out)
@@ -141,9 +150,14 @@ pub fn run(args: RecordArgs) -> anyhow::Result<()> {
     // Keep what is still queued, then stop the device threads.
     for r in running.iter_mut() {
         drain(r, &mut writer, &mut counts, &args.out)?;
-        if let Some(s) = r.stream.take() {
-            s.stop();
+        if r.stream.is_some() {
+            r.lost_at_stop = r
+                .status
+                .as_ref()
+                .filter(|s| !s.connected)
+                .map(|s| s.message.clone());
         }
+        finish(r, &mut writer, &mut counts, &args.out)?;
     }
     let total: usize = counts.values().map(|c| c.0).sum();
     let mut summary = format!(
@@ -153,13 +167,23 @@ pub fn run(args: RecordArgs) -> anyhow::Result<()> {
     for ((d, t), (n, v)) in &counts {
         summary.push_str(&format!("; {} {}: {n} ({v} valid)", d.as_str(), t.as_str()));
     }
+    for r in &running {
+        let faults = r.status.as_ref().map(|s| s.faults.as_slice()).unwrap_or_default();
+        if !faults.is_empty() {
+            let list: Vec<String> = faults.iter().map(|(k, n)| format!("{k} x{n}")).collect();
+            summary.push_str(&format!("; {} faults: {}", r.device.as_str(), list.join(", ")));
+        }
+    }
     eprintln!("{summary}");
     let failures: Vec<String> = running
         .iter()
-        .filter_map(|r| {
-            r.failure
-                .as_ref()
-                .map(|f| format!("the {} tracker failed: {f}", r.device.as_str()))
+        .filter_map(|r| match (&r.failure, &r.lost_at_stop) {
+            (Some(f), _) => Some(format!("the {} tracker failed: {f}", r.device.as_str())),
+            (None, Some(state)) => Some(format!(
+                "the {} tracker failed: it was lost and had not come back when the recording stopped ({state})",
+                r.device.as_str(),
+            )),
+            _ => None,
         })
         .collect();
     if !failures.is_empty() {
@@ -182,9 +206,35 @@ fn drain(
     let Some(stream) = &r.stream else {
         return Ok(());
     };
+    let events: Vec<DeviceEvent> = stream.events.try_iter().collect();
+    handle_events(r, events, writer, counts, out, false)
+}
+
+/// Stop one device, keeping what it still had queued (and its final status).
+fn finish(
+    r: &mut Running,
+    writer: &mut RecordingWriter,
+    counts: &mut BTreeMap<(Device, Tool), (usize, usize)>,
+    out: &Path,
+) -> anyhow::Result<()> {
+    if let Some(s) = r.stream.take() {
+        let events = s.finish();
+        handle_events(r, events, writer, counts, out, true)?;
+    }
+    Ok(())
+}
+
+fn handle_events(
+    r: &mut Running,
+    events: Vec<DeviceEvent>,
+    writer: &mut RecordingWriter,
+    counts: &mut BTreeMap<(Device, Tool), (usize, usize)>,
+    out: &Path,
+    stopping: bool,
+) -> anyhow::Result<()> {
     let name = r.device.as_str();
     let mut closed = None;
-    while let Ok(ev) = stream.events.try_recv() {
+    for ev in events {
         match ev {
             DeviceEvent::Samples(samples) => {
                 write_samples(writer, &samples, counts)
@@ -192,13 +242,14 @@ fn drain(
             }
             DeviceEvent::Warning(w) => eprintln!("emcal record: {name}: warning: {w}"),
             DeviceEvent::Status(s) => {
-                if !s.connected || s.message != "tracking" {
+                let changed = r.status.as_ref().is_none_or(|old| old.message != s.message);
+                if changed && !stopping && (!s.connected || !s.message.starts_with("tracking")) {
                     eprintln!("emcal record: {name}: {}", s.message);
                 }
+                r.status = Some(s);
             }
             DeviceEvent::Closed(why) => {
                 closed = Some(why);
-                break;
             }
         }
     }
@@ -209,7 +260,12 @@ fn drain(
         }
         r.failure = why;
         if let Some(s) = r.stream.take() {
-            s.stop();
+            // the thread has ended; keep its last status
+            for ev in s.finish() {
+                if let DeviceEvent::Status(st) = ev {
+                    r.status = Some(st);
+                }
+            }
         }
     }
     Ok(())

@@ -7,6 +7,15 @@
 //! paced by their time stamps, `--replay-speed 0` = as fast as possible),
 //! `sim` (the simulated rig, live) and `igtl:HOST[:PORT]` (the receiver of
 //! an OpenIGTLink server such as PLUS, mapped with `--igtl-map`).
+//!
+//! Misbehaving peers cannot stall the stream: a client that closes at once
+//! frees its slot at once, one that leaves a message unfinished for 5 s or
+//! whose socket accepts nothing for 5 s is dropped, and when all
+//! `--max-clients` slots are taken a newcomer evicts a stalled client (see
+//! `devices::igtl::server` for the limits). An `igtl:` upstream that sends
+//! an absurd header (a 4 GiB TRANSFORM) or bytes that are not OpenIGTLink is
+//! named, reconnected with backoff, and serving goes on; transforms under
+//! names nobody mapped are counted and logged a few lines per second.
 
 use crate::core::sample::{Sample, Tool};
 use crate::devices::igtl::client::{IgtlOptions, IgtlTracker, parse_tool_map};
@@ -44,6 +53,9 @@ pub struct ServeArgs {
     /// Messages queued per client before its oldest are dropped.
     #[arg(long, default_value_t = 256)]
     pub queue: usize,
+    /// Clients served at once; when all slots are taken a newcomer evicts a
+    /// stalled client (not reading, or a message left unfinished), else it
+    /// is refused.
     #[arg(long, default_value_t = 16)]
     pub max_clients: usize,
     /// Wait for this many clients before starting the EM source.
@@ -270,6 +282,7 @@ impl Tracker for ReplayReceiver {
             } else {
                 "replaying".into()
             },
+            faults: Vec::new(),
         }
     }
 }
@@ -324,6 +337,7 @@ impl Tracker for SimReceiver {
             rate_hz: 40.0,
             tools_visible: vec![(Tool::Receiver, true)],
             message: "simulating".into(),
+            faults: Vec::new(),
         }
     }
 }

@@ -292,6 +292,7 @@ impl Tracker for Replay {
             } else {
                 "idle".into()
             },
+            faults: Vec::new(),
         }
     }
 }

@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Third-party OpenIGTLink client for emcal's tests: connects to emcal's
 server on 127.0.0.1, optionally says hello with a header-version-2 message
-(as 3D Slicer does, so the server switches to v3 metadata), and decodes
+(as 3D Slicer does, so the server switches to v3 metadata; `--hello-string`
+sends a v2 STRING, a type emcal does not decode), and decodes
 every message with pyigtl (header parse, CRC-64 check, unpack).
 
 Prints "CONNECTED", then one JSON line per TRANSFORM:
@@ -34,12 +35,19 @@ def main():
     ap.add_argument("--port", type=int, required=True)
     ap.add_argument("--count", type=int, required=True)
     ap.add_argument("--hello", action="store_true")
+    ap.add_argument("--hello-string", action="store_true",
+                    help="say hello with a header-version-2 STRING (a type emcal does not decode)")
     ap.add_argument("--timeout", type=float, default=20.0)
     a = ap.parse_args()
 
     sock = socket.create_connection(("127.0.0.1", a.port), timeout=a.timeout)
     if a.hello:
         hello = pyigtl.TransformMessage(device_name="Hello")
+        hello.header_version = 2
+        hello.metadata = {"Client": "pyigtl"}
+        sock.sendall(hello.pack())
+    if a.hello_string:
+        hello = pyigtl.StringMessage("hello from pyigtl", device_name="Hello")
         hello.header_version = 2
         hello.metadata = {"Client": "pyigtl"}
         sock.sendall(hello.pack())

@@ -50,6 +50,12 @@ pub struct EmulatorConfig {
     pub rotation: RotationConvention,
     /// Stream pacing; `None` = as fast as the line takes records.
     pub rate_hz: Option<f64>,
+    /// Point mode like a real bird: it measures at this rate (one queued
+    /// pose per measurement, from the first `B` after poses were queued)
+    /// and `B` answers the latest measurement, so polling faster returns
+    /// the same measurement again. Also what MEASUREMENT RATE COUNT reports
+    /// (CRYSTAL SPEED 25 MHz). `None` = every `B` takes the next pose.
+    pub measure_hz: Option<f64>,
     /// Software revision reported by `O 1`.
     pub revision: (u8, u8),
 }
@@ -60,6 +66,7 @@ impl Default for EmulatorConfig {
             range: PositionRange::Inches36,
             rotation: RotationConvention::default(),
             rate_hz: None,
+            measure_hz: None,
             revision: (3, 67),
         }
     }
@@ -203,6 +210,9 @@ struct Bird {
     error_code: u8,
     garbage: Vec<u8>,
     next_due: Instant,
+    /// Point-mode measurement clock: start and measurements taken.
+    measure_t0: Option<Instant>,
+    measured: u64,
 }
 
 impl Bird {
@@ -226,6 +236,8 @@ impl Bird {
             error_code: 0,
             garbage: Vec::new(),
             next_due: Instant::now(),
+            measure_t0: None,
+            measured: 0,
         }
     }
 
@@ -318,6 +330,11 @@ impl Bird {
         match c {
             Command::Point => {
                 self.streaming = false;
+                if let Some(hz) = self.config.measure_hz {
+                    self.measure(hz);
+                    self.send_record(self.last, false);
+                    return;
+                }
                 match self.queue.pop_front() {
                     Some(p) => self.send_record(p, true),
                     None => self.send_record(self.last, false),
@@ -357,6 +374,30 @@ impl Bird {
         }
     }
 
+    /// Take the measurements due by now (one queued pose each) into `last`.
+    fn measure(&mut self, hz: f64) {
+        let now = Instant::now();
+        if self.queue.is_empty() {
+            // idle: the clock restarts with the next poses
+            self.measure_t0 = None;
+            return;
+        }
+        let t0 = *self.measure_t0.get_or_insert_with(|| {
+            self.measured = 0;
+            now
+        });
+        let due = (now.duration_since(t0).as_secs_f64() * hz) as u64 + 1;
+        while self.measured < due {
+            let Some(p) = self.queue.pop_front() else { break };
+            self.last = p;
+            self.measured += 1;
+            if let Ok(mut s) = self.shared.0.lock() {
+                s.queued = s.queued.saturating_sub(1);
+            }
+        }
+        self.shared.1.notify_all();
+    }
+
     fn examine(&mut self, p: u8) -> Vec<u8> {
         let (n, _) = super::codec::parameter_len(p).unwrap_or((1, 1));
         let mut v = vec![0u8; n];
@@ -375,6 +416,14 @@ impl Bird {
                 v[0] = u8::from(self.config.range == PositionRange::Inches72);
             }
             param::CRYSTAL_SPEED => v[0] = 25,
+            param::MEASUREMENT_RATE_COUNT => {
+                // invert rate = 1000 / (4 (n 8 / c) / 1000 + 0.3) for c = 25 MHz
+                let hz = self.config.measure_hz.unwrap_or(103.3);
+                let n = ((1000.0 / hz - 0.3) * 1000.0 * 25.0 / 32.0)
+                    .round()
+                    .clamp(0.0, 65535.0) as u16;
+                v[..2].copy_from_slice(&n.to_le_bytes());
+            }
             _ => {}
         }
         v

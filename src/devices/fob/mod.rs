@@ -15,19 +15,31 @@
 //! counter of records received (the bird has no frame counter); it keeps
 //! counting across re-initialisations.
 //!
+//! Point mode: the bird measures at its MEASUREMENT RATE (read at start-up
+//! from CRYSTAL SPEED and MEASUREMENT RATE COUNT, 100 Hz if it cannot be
+//! read), whatever the host polls. Polls are paced to at most twice that
+//! rate, and a record repeating the previous one exactly within three
+//! measurement periods (the same measurement polled again) is dropped and
+//! counted, so no measurement is recorded twice under two time stamps.
+//!
 //! Recovery: garbage is skipped by the codec (resync on the phasing bit) and
-//! reported as a warning. When no record arrives for
+//! reported once per burst. Every fault is counted by kind in
+//! [`DeviceStatus::faults`] and logged at most a few lines per second per
+//! kind ([`crate::devices::FaultLog`]). When no record arrives for
 //! [`FobOptions::silence_timeout`], the driver stops the stream, reads the
 //! ERROR CODE (reporting it in words), and reconfigures; if the bird does
-//! not answer, or the port fails, it closes and reopens the port (with an RTS
-//! reset) up to [`FobOptions::max_reconnects`] times before giving up with
-//! a clear error. Records decoded before any failure are always returned first.
+//! not answer, or the port fails (unplugged), it closes the port and
+//! reopens it (with an RTS reset) with a pause growing from
+//! [`FobOptions::reconnect_backoff`] to 2 s, one attempt per `read` (the
+//! status says "reconnecting (3)"), by default until the stream is stopped
+//! ([`FobOptions::max_reconnects`] bounds it). Records decoded before any
+//! failure are always returned first.
 
 pub mod codec;
 pub mod emulator;
 
 use crate::core::sample::{Device, Sample, Tool};
-use crate::devices::{DeviceError, DeviceStatus, Tracker};
+use crate::devices::{DeviceError, DeviceStatus, FaultLog, Tracker};
 use codec::{
     Command, Decoded, Hemisphere, PositionRange, Reading, RecordDecoder, RecordFormat, RecordLayout,
     RotationConvention, error_is_fatal, error_message, param,
@@ -68,9 +80,11 @@ pub struct FobOptions {
     pub quiet: Duration,
     /// No record for this long (stream mode) triggers recovery.
     pub silence_timeout: Duration,
-    /// Consecutive failed reconnects before giving up.
+    /// Consecutive failed reconnects before giving up (`u32::MAX`, the
+    /// default: until the stream is stopped).
     pub max_reconnects: u32,
-    /// Pause between reconnect attempts.
+    /// Pause before the second reconnect attempt; it doubles after each
+    /// failed one, up to 2 s.
     pub reconnect_backoff: Duration,
 }
 
@@ -88,8 +102,8 @@ impl Default for FobOptions {
             reply_timeout: Duration::from_millis(500),
             quiet: Duration::from_millis(50),
             silence_timeout: Duration::from_secs(1),
-            max_reconnects: 5,
-            reconnect_backoff: Duration::from_millis(500),
+            max_reconnects: u32::MAX,
+            reconnect_backoff: Duration::from_millis(250),
         }
     }
 }
@@ -178,7 +192,21 @@ pub struct FobTracker {
     /// previous sample (timestamps never go back).
     prev_chunk_t: f64,
     prev_sample_t: f64,
+    faults: FaultLog,
+    /// Point mode: the bird's measurement period, the earliest next poll
+    /// and the last record kept (raw words, host time).
+    measure_period: Duration,
+    next_poll: Instant,
+    last_point: Option<(codec::PqRecord, f64)>,
+    /// Records decoded (kept or not), to tell a reply came.
+    records_seen: u64,
+    /// Reconnecting: earliest next attempt and the pause after it.
+    next_attempt: Option<Instant>,
+    backoff: Duration,
 }
+
+/// Longest pause between reconnect attempts.
+const MAX_BACKOFF: Duration = Duration::from_secs(2);
 
 const LAYOUT: RecordLayout = RecordLayout {
     button: false,
@@ -207,6 +235,13 @@ impl FobTracker {
             deferred: None,
             prev_chunk_t: f64::NEG_INFINITY,
             prev_sample_t: f64::NEG_INFINITY,
+            faults: FaultLog::new(),
+            measure_period: Duration::from_millis(10),
+            next_poll: Instant::now(),
+            last_point: None,
+            records_seen: 0,
+            next_attempt: None,
+            backoff: options.reconnect_backoff,
         };
         let mut out = Vec::new();
         t.connect(&mut out)?;
@@ -280,6 +315,8 @@ impl FobTracker {
         self.check_error_code(out)?;
         if self.options.mode == FobMode::Stream {
             self.send(&Command::Stream)?;
+        } else {
+            self.measure_period = self.measurement_period(out);
         }
         self.last_record = Instant::now();
         self.failed_reconnects = 0;
@@ -293,6 +330,33 @@ impl FobTracker {
         )
         .to_lowercase();
         Ok(())
+    }
+
+    /// The bird's measurement period from CRYSTAL SPEED and MEASUREMENT
+    /// RATE COUNT (spec section 4); 10 ms (100 Hz) when they cannot be read
+    /// or give a rate outside 20 .. 200 Hz.
+    fn measurement_period(&mut self, out: &mut Vec<Sample>) -> Duration {
+        let fallback = Duration::from_millis(10);
+        let Ok(crystal) = self.examine_with(param::CRYSTAL_SPEED, out, false) else {
+            return fallback;
+        };
+        let Ok(count) = self.examine_with(param::MEASUREMENT_RATE_COUNT, out, false) else {
+            return fallback;
+        };
+        let c_mhz = f64::from(crystal[0]);
+        let n = f64::from(u16::from_le_bytes([count[0], count.get(1).copied().unwrap_or(0)]));
+        let rate_hz = 1000.0 / (4.0 * (n * 8.0 / c_mhz.max(1.0)) / 1000.0 + 0.3);
+        if (20.0..=200.0).contains(&rate_hz) {
+            Duration::from_secs_f64(1.0 / rate_hz)
+        } else {
+            let path = self.path.clone();
+            self.faults.note(
+                "measurement rate unknown",
+                || format!("{path}: the bird reports a measurement rate of {rate_hz:.0} Hz; pacing polls for 100 Hz"),
+                &mut self.warnings,
+            );
+            fallback
+        }
     }
 
     /// Read the ERROR CODE; warn about recoverable codes, fail on fatal ones.
@@ -333,6 +397,17 @@ impl FobTracker {
     /// to a `B`): those bytes are decoded as a record into `out`, not taken
     /// as the reply.
     fn examine(&mut self, parameter: u8, out: &mut Vec<Sample>) -> Result<Vec<u8>, DeviceError> {
+        self.examine_with(parameter, out, true)
+    }
+
+    /// EXAMINE VALUE; with `records_in_flight` false (point mode, line
+    /// drained) every byte is the reply, so 8-bit replies come through.
+    fn examine_with(
+        &mut self,
+        parameter: u8,
+        out: &mut Vec<Sample>,
+        records_in_flight: bool,
+    ) -> Result<Vec<u8>, DeviceError> {
         let (n, _) = codec::parameter_len(parameter)
             .ok_or_else(|| DeviceError::Protocol(format!("unknown parameter {parameter}")))?;
         self.send(&Command::Examine(parameter))?;
@@ -359,7 +434,7 @@ impl FobTracker {
             match port.read(&mut b) {
                 Ok(0) => return Err(DeviceError::Closed(format!("{}: port closed", self.path))),
                 Ok(_) => {
-                    if b[0] & 0x80 != 0 {
+                    if records_in_flight && b[0] & 0x80 != 0 {
                         in_record = record_len;
                     }
                     if in_record > 0 {
@@ -405,8 +480,12 @@ impl FobTracker {
             self.decoder.reset();
             let skipped = self.decoder.take_skipped();
             if skipped > 0 {
-                self.warnings
-                    .push(format!("{}: {skipped} stray bytes skipped", self.path));
+                let path = &self.path;
+                self.faults.note(
+                    "garbage",
+                    || format!("{path}: a burst of {skipped} stray bytes skipped"),
+                    &mut self.warnings,
+                );
             }
         }
         Ok(samples)
@@ -445,11 +524,16 @@ impl FobTracker {
         let prev_chunk = self.prev_chunk_t;
         for d in decoded {
             match d {
-                Decoded::Skipped(k) => self.warnings.push(format!(
-                    "{}: {k} bytes of garbage skipped (resynchronised on the phasing bit)",
-                    self.path
-                )),
+                Decoded::Skipped(k) => {
+                    let path = &self.path;
+                    self.faults.note(
+                        "garbage",
+                        || format!("{path}: a burst of {k} bytes of garbage skipped (resynchronised on the phasing bit)"),
+                        &mut self.warnings,
+                    );
+                }
                 Decoded::Record { record, tag, offset } => {
+                    self.records_seen += 1;
                     // Back off by the bytes that followed the first one in
                     // this chunk, but not before the previous chunk was read
                     // (the byte was not there yet) nor before the last sample.
@@ -460,6 +544,23 @@ impl FobTracker {
                             f64::NEG_INFINITY
                         })
                         .max(self.prev_sample_t);
+                    if self.options.mode == FobMode::Point {
+                        let period_s = self.measure_period.as_secs_f64();
+                        if let Some((prev, prev_t)) = self.last_point
+                            && prev == record
+                            && t - prev_t <= 3.0 * period_s
+                        {
+                            // the same measurement polled again
+                            let path = &self.path;
+                            self.faults.note(
+                                "repeated measurement",
+                                || format!("{path}: a poll returned the previous measurement again; dropped"),
+                                &mut self.warnings,
+                            );
+                            continue;
+                        }
+                        self.last_point = Some((record, t));
+                    }
                     self.prev_sample_t = t;
                     let reading = Reading::from_record(&record, self.options.range);
                     match reading.to_pose(self.options.rotation) {
@@ -477,9 +578,14 @@ impl FobTracker {
                                 frame: Some(self.frame),
                             });
                         }
-                        Err(e) => self
-                            .warnings
-                            .push(format!("{}: corrupt record dropped ({e})", self.path)),
+                        Err(e) => {
+                            let path = &self.path;
+                            self.faults.note(
+                                "corrupt record",
+                                || format!("{path}: corrupt record dropped ({e})"),
+                                &mut self.warnings,
+                            );
+                        }
                     }
                 }
             }
@@ -500,31 +606,49 @@ impl FobTracker {
         self.configure(out)
     }
 
-    /// Everything failed: reopen the port and start again.
+    /// Everything failed: reopen the port and start again, one attempt per
+    /// call (waiting at most ~100 ms for the next one).
     fn reconnect(&mut self, out: &mut Vec<Sample>) -> Result<(), DeviceError> {
+        let now = Instant::now();
+        if let Some(at) = self.next_attempt
+            && now < at
+        {
+            std::thread::sleep((at - now).min(Duration::from_millis(100)));
+            return Ok(());
+        }
         self.failed_reconnects += 1;
         let attempt = self.failed_reconnects;
-        if attempt > self.options.max_reconnects {
+        let max = self.options.max_reconnects;
+        if attempt > max {
             return Err(DeviceError::Closed(format!(
-                "Flock of Birds on {} lost: gave up after {} reconnect attempts ({})",
-                self.path, self.options.max_reconnects, self.message
+                "Flock of Birds on {} lost: gave up after {max} reconnect attempts ({})",
+                self.path, self.message
             )));
         }
-        self.message = format!("reconnecting ({attempt}/{})", self.options.max_reconnects);
-        if attempt > 1 {
-            std::thread::sleep(self.options.reconnect_backoff);
-        }
+        self.message = if max == u32::MAX {
+            format!("reconnecting ({attempt})")
+        } else {
+            format!("reconnecting ({attempt}/{max})")
+        };
         match self.connect(out) {
             Ok(()) => {
+                self.next_attempt = None;
+                self.backoff = self.options.reconnect_backoff;
                 self.warnings.push(format!("{}: reconnected", self.path));
                 Ok(())
             }
             Err(e @ DeviceError::Device(_)) => Err(e),
             Err(e) => {
                 self.close_port();
-                let m = format!("{}: reconnect {attempt} failed: {e}", self.path);
-                self.message = m.clone();
-                self.warnings.push(m);
+                let path = &self.path;
+                self.faults.note(
+                    "reconnect failed",
+                    || format!("{path}: reconnect {attempt} failed: {e}"),
+                    &mut self.warnings,
+                );
+                self.message = format!("{}: {e}", self.message);
+                self.next_attempt = Some(Instant::now() + self.backoff);
+                self.backoff = (self.backoff * 2).min(MAX_BACKOFF.max(self.options.reconnect_backoff));
                 Ok(())
             }
         }
@@ -540,6 +664,8 @@ impl FobTracker {
         self.warnings.push(format!("{}: {e}; reconnecting", self.path));
         self.close_port();
         self.message = "disconnected".into();
+        self.next_attempt = None;
+        self.backoff = self.options.reconnect_backoff;
         self.reconnect(out)
     }
 
@@ -559,16 +685,23 @@ impl FobTracker {
     }
 
     fn read_point(&mut self, out: &mut Vec<Sample>) -> Result<(), DeviceError> {
+        // the bird has nothing new before its next measurement: poll at
+        // most twice per measurement period
+        let now = Instant::now();
+        if now < self.next_poll {
+            std::thread::sleep(self.next_poll - now);
+        }
+        self.next_poll = Instant::now() + self.measure_period / 2;
         self.send(&Command::Point)?;
         let deadline = Instant::now() + self.options.reply_timeout;
-        let before = out.len();
-        while out.len() == before && Instant::now() < deadline {
+        let before = self.records_seen;
+        while self.records_seen == before && Instant::now() < deadline {
             let n = self.read_chunk()?;
             if n > 0 {
                 self.decode_chunk(n, out);
             }
         }
-        if out.len() == before {
+        if self.records_seen == before {
             return Err(DeviceError::Protocol(format!(
                 "no record from the bird on {} within {} ms of a POINT request",
                 self.path,
@@ -601,6 +734,7 @@ impl Tracker for FobTracker {
     }
 
     fn take_warnings(&mut self) -> Vec<String> {
+        self.faults.flush(&mut self.warnings);
         std::mem::take(&mut self.warnings)
     }
 
@@ -613,6 +747,7 @@ impl Tracker for FobTracker {
             rate_hz: self.recent.len() as f64,
             tools_visible: vec![(Tool::Receiver, visible)],
             message: self.message.clone(),
+            faults: self.faults.counts(),
         }
     }
 

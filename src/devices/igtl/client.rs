@@ -19,7 +19,7 @@ use super::codec::{Body, CodecError, Decoder, HeaderVersion, Message, STATUS_OK,
 use crate::core::pose::Pose;
 use crate::core::sample::{Sample, Tool};
 use crate::devices::host_time_s;
-use crate::devices::{DeviceError, DeviceStatus, Tracker};
+use crate::devices::{DeviceError, DeviceStatus, FaultLog, Tracker};
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
@@ -147,9 +147,18 @@ pub struct IgtlTracker {
     // tools expected in TDATA frames (seen in one since connecting); PLUS
     // names frames TDATA_<n>Elem, so this is not keyed by device name
     tdata_tools: BTreeSet<Tool>,
+    /// Unmapped names already reported (at most [`MAX_NAMES_KEPT`]).
     unmapped: BTreeSet<String>,
+    /// Unknown message types already reported (at most [`MAX_NAMES_KEPT`]).
+    unknown_types: BTreeSet<String>,
+    faults: FaultLog,
     buf: Vec<u8>,
 }
+
+/// Names remembered so that each is reported once; a sender inventing new
+/// names forever gets counted and rate-limited lines instead, so memory
+/// and the log stay bounded.
+const MAX_NAMES_KEPT: usize = 64;
 
 impl IgtlTracker {
     /// Connect to `addr` (`host`, `host:port`; default port 18944). Fails if
@@ -181,6 +190,8 @@ impl IgtlTracker {
             rate_hz: 0.0,
             tdata_tools: BTreeSet::new(),
             unmapped: BTreeSet::new(),
+            unknown_types: BTreeSet::new(),
+            faults: FaultLog::new(),
             buf: vec![0u8; 64 * 1024],
         };
         t.try_connect().map_err(|e| {
@@ -204,7 +215,6 @@ impl IgtlTracker {
                     self.decoder = Decoder::new(self.options.max_body);
                     self.tdata_tools.clear();
                     self.attempts = 0;
-                    self.delay = self.options.reconnect_initial;
                     self.message = format!("connected to {}", self.addr);
                     self.send_hello()?;
                     return Ok(());
@@ -256,6 +266,9 @@ impl IgtlTracker {
             .push(format!("OpenIGTLink {}: {why}; reconnecting", self.addr));
         self.message = format!("disconnected: {why}");
         self.next_attempt = Instant::now() + self.delay;
+        // reset by the next message that decodes, so an upstream that keeps
+        // breaking the stream is retried ever more slowly
+        self.delay = (self.delay * 2).min(self.options.reconnect_max);
     }
 
     fn reconnect_step(&mut self) {
@@ -309,11 +322,26 @@ impl IgtlTracker {
                 .flatten()
                 .map(|(_, &t)| t)
         });
-        if t.is_none() && self.unmapped.insert(name.to_string()) {
-            self.warnings.push(format!(
-                "OpenIGTLink {}: ignoring transform '{name}' (not mapped to a tool)",
-                self.addr
-            ));
+        if t.is_none() && !self.unmapped.contains(name) {
+            let kept = self.unmapped.len() < MAX_NAMES_KEPT;
+            if kept {
+                self.unmapped.insert(name.to_string());
+            }
+            let addr = &self.addr;
+            self.faults.note(
+                "unmapped transform name",
+                || {
+                    format!(
+                        "OpenIGTLink {addr}: ignoring transform '{name}' (not mapped to a tool){}",
+                        if kept {
+                            ""
+                        } else {
+                            "; too many names to remember, counting only"
+                        }
+                    )
+                },
+                &mut self.warnings,
+            );
         }
         t
     }
@@ -332,8 +360,11 @@ impl IgtlTracker {
                     Ok(p) => p,
                     Err(e) => {
                         if valid {
-                            self.warnings
-                                .push(format!("TRANSFORM '{name}': {e}; sample marked invalid"));
+                            self.faults.note(
+                                "unusable matrix",
+                                || format!("TRANSFORM '{name}': {e}; sample marked invalid"),
+                                &mut self.warnings,
+                            );
                         }
                         valid = false;
                         Pose::identity()
@@ -356,8 +387,11 @@ impl IgtlTracker {
                         Ok(p) => p,
                         Err(err) => {
                             if valid {
-                                self.warnings
-                                    .push(format!("TDATA '{}': {err}; sample marked invalid", e.name));
+                                self.faults.note(
+                                    "unusable matrix",
+                                    || format!("TDATA '{}': {err}; sample marked invalid", e.name),
+                                    &mut self.warnings,
+                                );
                             }
                             valid = false;
                             Pose::identity()
@@ -379,10 +413,17 @@ impl IgtlTracker {
                     let s = self.sample(tool, false, Pose::identity(), &msg, arrival_s);
                     out.push(s);
                 } else {
-                    self.warnings.push(format!(
-                        "OpenIGTLink {}: status {} from '{}': {} {}",
-                        self.addr, st.code, msg.device_name, st.error_name, st.message
-                    ));
+                    let addr = &self.addr;
+                    self.faults.note(
+                        "error status",
+                        || {
+                            format!(
+                                "OpenIGTLink {addr}: status {} from '{}': {} {}",
+                                st.code, msg.device_name, st.error_name, st.message
+                            )
+                        },
+                        &mut self.warnings,
+                    );
                 }
             }
             Body::RtsTrackingData { status } if *status != 0 => {
@@ -448,16 +489,35 @@ impl Tracker for IgtlTracker {
         self.decoder.push(&self.buf[..n]);
         while let Some(r) = self.decoder.next_message() {
             match r {
-                Ok(msg) => self.handle(msg, arrival_s, &mut out),
+                Ok(msg) => {
+                    // a healthy stream: the next drop starts the backoff afresh
+                    self.delay = self.options.reconnect_initial;
+                    self.handle(msg, arrival_s, &mut out)
+                }
                 Err(e) => {
-                    let fatal = e.is_fatal();
-                    self.warnings.push(format!("OpenIGTLink {}: {e}", self.addr));
-                    if fatal {
-                        self.disconnect("the byte stream is not OpenIGTLink".into());
-                        break;
-                    }
-                    if matches!(e, CodecError::BodyTooLarge { .. }) {
+                    if let CodecError::UnknownType { type_name, .. } = &e {
+                        // ordinary (PLUS sends IMAGE, STRING, ...): named once per type
+                        if self.unknown_types.len() < MAX_NAMES_KEPT
+                            && self.unknown_types.insert(type_name.clone())
+                        {
+                            self.warnings.push(format!("OpenIGTLink {}: {e}", self.addr));
+                        }
                         continue;
+                    }
+                    let kind = match &e {
+                        CodecError::AbsurdBody { .. } => "absurd message size",
+                        CodecError::BadVersion(_) | CodecError::BadText { .. } => "not OpenIGTLink",
+                        CodecError::BodyTooLarge { .. } => "message over the size cap",
+                        CodecError::BadCrc { .. } => "bad CRC",
+                        _ => "malformed message",
+                    };
+                    let addr = &self.addr;
+                    self.faults
+                        .note(kind, || format!("OpenIGTLink {addr}: {e}"), &mut self.warnings);
+                    if e.is_fatal() {
+                        // the bytes are out of step: a fresh connection resynchronises
+                        self.disconnect(format!("{kind}; the stream cannot be trusted past this point"));
+                        break;
                     }
                 }
             }
@@ -470,6 +530,7 @@ impl Tracker for IgtlTracker {
     }
 
     fn take_warnings(&mut self) -> Vec<String> {
+        self.faults.flush(&mut self.warnings);
         std::mem::take(&mut self.warnings)
     }
 
@@ -494,6 +555,7 @@ impl Tracker for IgtlTracker {
             rate_hz: self.rate_hz,
             tools_visible: tools,
             message: self.message.clone(),
+            faults: self.faults.counts(),
         }
     }
 

@@ -28,6 +28,10 @@ pub const TDATA_ELEMENT_SIZE: usize = 70;
 pub const STT_TDATA_SIZE: usize = 36;
 /// Default cap on a message body the decoder will buffer (1 MiB).
 pub const DEFAULT_MAX_BODY: usize = 1 << 20;
+/// Largest body a [`Decoder`] skips (of a type it does not buffer, e.g. an
+/// IMAGE over the cap): a header declaring more cannot be a real message
+/// (a 512^3 16-bit volume is 256 MiB), so the stream is out of step.
+pub const MAX_SKIP: u64 = 256 << 20;
 /// STATUS code "OK".
 pub const STATUS_OK: u16 = 1;
 /// IANA MIBenum of US-ASCII and UTF-8, the metadata value encodings.
@@ -169,6 +173,17 @@ pub enum CodecError {
         device: String,
         size: u64,
     },
+    /// A header declaring a body no sender would send (a TRANSFORM of 4 GiB):
+    /// the bytes are not where a message starts; fatal to the stream.
+    #[error(
+        "{type_name} message from '{device}' declares an absurd {declared}-byte body (limit {limit} for this type): the stream is out of step"
+    )]
+    AbsurdBody {
+        type_name: String,
+        device: String,
+        declared: u64,
+        limit: u64,
+    },
     #[error("cannot encode: {0}")]
     Encode(String),
 }
@@ -178,7 +193,10 @@ impl CodecError {
     /// header): the connection should be dropped. Other errors concern one
     /// message whose bytes were consumed; decoding can go on.
     pub fn is_fatal(&self) -> bool {
-        matches!(self, CodecError::BadVersion(_) | CodecError::BadText { .. })
+        matches!(
+            self,
+            CodecError::BadVersion(_) | CodecError::BadText { .. } | CodecError::AbsurdBody { .. }
+        )
     }
 }
 
@@ -809,6 +827,18 @@ pub struct Decoder {
     pos: usize,
     state: State,
     max_body: usize,
+    /// Header version of the last header parsed (any type, even one whose
+    /// body is skipped or fails its CRC).
+    last_version: Option<HeaderVersion>,
+}
+
+/// Types whose bodies are never big (emcal decodes them): one declaring
+/// more than the buffering cap is a corrupt header, not a message to skip.
+fn is_small_type(type_name: &str) -> bool {
+    matches!(type_name, "TRANSFORM" | "STATUS" | "TDATA" | "STP_TDATA")
+        || ["GET_", "STT_", "STP_", "RTS_"]
+            .iter()
+            .any(|p| type_name.starts_with(p))
 }
 
 impl Default for Decoder {
@@ -825,6 +855,22 @@ impl Decoder {
             pos: 0,
             state: State::Header,
             max_body,
+            last_version: None,
+        }
+    }
+
+    /// Header version of the last header seen, whatever its type or fate
+    /// (PLUS raises a client's version from any message's header).
+    pub fn last_header_version(&self) -> Option<HeaderVersion> {
+        self.last_version
+    }
+
+    /// True while part of a message has arrived and the rest has not.
+    pub fn mid_message(&self) -> bool {
+        match self.state {
+            State::Header => self.buffered() > 0,
+            State::Body(_) | State::Skip(_) => true,
+            State::Broken => false,
         }
     }
 
@@ -896,7 +942,28 @@ impl Decoder {
                             self.pos = 0;
                             return Some(Err(e));
                         }
+                        Ok(header)
+                            if header.body_size > self.max_body as u64
+                                && (is_small_type(&header.type_name) || header.body_size > MAX_SKIP) =>
+                        {
+                            self.last_version = Some(header.version);
+                            self.state = State::Broken;
+                            self.buf.clear();
+                            self.pos = 0;
+                            let limit = if is_small_type(&header.type_name) {
+                                self.max_body as u64
+                            } else {
+                                MAX_SKIP
+                            };
+                            return Some(Err(CodecError::AbsurdBody {
+                                type_name: header.type_name,
+                                device: header.device_name,
+                                declared: header.body_size,
+                                limit,
+                            }));
+                        }
                         Ok(header) if header.body_size > self.max_body as u64 => {
+                            self.last_version = Some(header.version);
                             self.state = State::Skip(header.body_size);
                             return Some(Err(CodecError::BodyTooLarge {
                                 type_name: header.type_name,
@@ -905,7 +972,10 @@ impl Decoder {
                                 cap: self.max_body,
                             }));
                         }
-                        Ok(header) => self.state = State::Body(header),
+                        Ok(header) => {
+                            self.last_version = Some(header.version);
+                            self.state = State::Body(header);
+                        }
                     }
                 }
                 State::Body(header) => {

@@ -14,10 +14,30 @@
 //!   `INSIDE`, code 1 with subcode 0 / `OUTSIDE`, or code 13 ("device not
 //!   ready") / `INVALID` while the EM sample is invalid (no TRANSFORM is sent
 //!   for invalid samples, as PLUS does by default).
+//! - Header version per client is raised from the header of *any* message
+//!   the client sends (as PLUS does), whether emcal decodes its type or not.
 //! - Incoming messages are decoded with a size cap (64 KiB by default); a
 //!   client that declares a bigger body, or sends bytes that are not
 //!   OpenIGTLink, is logged and disconnected. `GET_TRANS` gets the latest
 //!   transform, `GET_STATUS` the current state, `STT_TDATA` a refusal.
+//!
+//! Limits that keep misbehaving clients from starving the others (defaults
+//! in [`ServerOptions::default`]):
+//! - at most `max_clients` (16) at once; a client is registered before its
+//!   threads start, so one that closes at once frees its slot at once
+//!   (no leak however fast clients connect and close);
+//! - a message a client has started must be complete within
+//!   `request_timeout` (5 s), else the client is dropped (slowloris);
+//! - a client whose socket accepts nothing for `write_timeout` (5 s) is
+//!   dropped; its kernel send buffer is limited to [`SEND_BUFFER_BYTES`] so
+//!   a client that never reads shows up within seconds, not minutes;
+//! - when every slot is taken, a newcomer evicts a *stalled* client (one in
+//!   the middle of a message for over [`STALL_AFTER`], or with over
+//!   [`STALLED_BACKLOG_BYTES`] unread or over half its queue waiting), the
+//!   most stalled first; if every client is healthy the newcomer is refused.
+//!   An idle client that reads what it is sent (3D Slicer) is healthy.
+//! - connection log lines are rate-limited per kind (a few per second,
+//!   with counts of what was held back).
 
 use super::codec::{Body, Decoder, HeaderVersion, Message, STATUS_OK, Status, Timestamp, Transform};
 use crate::core::pose::Pose;
@@ -28,6 +48,13 @@ use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
+
+/// Kernel send buffer asked for each client socket (the kernel doubles it).
+pub const SEND_BUFFER_BYTES: usize = 64 * 1024;
+/// A client this far into a message without finishing it is stalled.
+pub const STALL_AFTER: Duration = Duration::from_secs(1);
+/// A client with this many bytes sent but not yet read by it is stalled.
+pub const STALLED_BACKLOG_BYTES: usize = 32 * 1024;
 
 /// emcal's default serving port (PLUS uses 18944, so emcal can sit beside it).
 pub const DEFAULT_SERVE_PORT: u16 = 18945;
@@ -63,6 +90,8 @@ pub struct ServerOptions {
     pub max_clients: usize,
     /// A client whose socket accepts nothing for this long is dropped.
     pub write_timeout: Duration,
+    /// A message a client started sending must be complete within this.
+    pub request_timeout: Duration,
     pub log: LogFn,
 }
 
@@ -76,6 +105,7 @@ impl Default for ServerOptions {
             max_incoming_body: 64 * 1024,
             max_clients: 16,
             write_timeout: Duration::from_secs(5),
+            request_timeout: Duration::from_secs(5),
             log: Arc::new(|line: &str| eprintln!("emcal serve: {line}")),
         }
     }
@@ -135,6 +165,11 @@ struct Client {
     closed: AtomicBool,
     sent: AtomicU64,
     dropped: AtomicU64,
+    /// Milliseconds since the server started at which the client began the
+    /// message it has not finished (0 = none pending).
+    partial_since_ms: AtomicU64,
+    /// Same clock: when the queue last overflowed (0 = never).
+    last_drop_ms: AtomicU64,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -157,6 +192,34 @@ struct Shared {
     latest: Mutex<Latest>,
     stop: AtomicBool,
     next_id: AtomicU64,
+    started: Instant,
+    /// Rate limiter of the connection log.
+    log_limit: Mutex<crate::devices::FaultLog>,
+}
+
+impl Shared {
+    fn now_ms(&self) -> u64 {
+        // +1 so that 0 can mean "none"
+        self.started.elapsed().as_millis() as u64 + 1
+    }
+
+    /// A log line of `kind`, at most a few per second per kind.
+    fn log(&self, kind: &'static str, line: impl FnOnce() -> String) {
+        let mut out = Vec::new();
+        lock(&self.log_limit).note(kind, line, &mut out);
+        for l in out {
+            (self.options.log)(&l);
+        }
+    }
+
+    /// Write the counts of held-back lines whose window is over.
+    fn flush_log(&self) {
+        let mut out = Vec::new();
+        lock(&self.log_limit).flush(&mut out);
+        for l in out {
+            (self.options.log)(&l);
+        }
+    }
 }
 
 /// A running server. Dropping it disconnects every client.
@@ -187,6 +250,8 @@ impl IgtlServer {
             latest: Mutex::new(Latest::default()),
             stop: AtomicBool::new(false),
             next_id: AtomicU64::new(1),
+            started: Instant::now(),
+            log_limit: Mutex::new(crate::devices::FaultLog::plain()),
         });
         let sh = shared.clone();
         let accept = std::thread::Builder::new()
@@ -291,6 +356,7 @@ impl IgtlServer {
             latest.state = Some(state);
             latest.t_s = pose.t_s;
         }
+        self.shared.flush_log();
         let clients = lock(&self.shared.clients).clone();
         for c in clients {
             let v2 = c.version.load(Ordering::Relaxed) == 2;
@@ -380,14 +446,17 @@ fn enqueue(shared: &Shared, c: &Client, bytes: Bytes) {
     }
     c.ready.notify_one();
     if dropped_now > 0 {
+        c.last_drop_ms.store(shared.now_ms(), Ordering::Relaxed);
         let before = c.dropped.fetch_add(dropped_now, Ordering::Relaxed);
         let after = before + dropped_now;
         // log the first drop, then at every power of two
         if before == 0 || after.ilog2() != before.ilog2() {
-            (shared.options.log)(&format!(
-                "client {} ({}) is too slow: dropped its {after} oldest message(s) so far",
-                c.id, c.peer
-            ));
+            shared.log("slow client", || {
+                format!(
+                    "client {} ({}) is too slow: dropped its {after} oldest message(s) so far",
+                    c.id, c.peer
+                )
+            });
         }
     }
 }
@@ -400,7 +469,9 @@ fn close(c: &Client) {
 
 fn remove(shared: &Shared, c: &Client, why: &str) {
     if !c.closed.swap(true, Ordering::Relaxed) {
-        (shared.options.log)(&format!("client {} ({}) disconnected: {why}", c.id, c.peer));
+        shared.log("client disconnected", || {
+            format!("client {} ({}) disconnected: {why}", c.id, c.peer)
+        });
     }
     close(c);
     lock(&shared.clients).retain(|x| x.id != c.id);
@@ -412,32 +483,125 @@ fn accept_loop(listener: TcpListener, shared: Arc<Shared>) {
         if shared.stop.load(Ordering::Relaxed) {
             return;
         }
+        shared.flush_log();
         let stream = match conn {
             Ok(s) => s,
             Err(e) => {
-                (shared.options.log)(&format!("accept failed: {e}"));
+                shared.log("accept failed", || format!("accept failed: {e}"));
+                if matches!(e.raw_os_error(), Some(23 | 24)) {
+                    // out of file descriptors: give closing clients a moment
+                    std::thread::sleep(Duration::from_millis(50));
+                }
                 continue;
             }
         };
         let peer = stream
             .peer_addr()
             .unwrap_or_else(|_| SocketAddr::from(([0, 0, 0, 0], 0)));
-        if lock(&shared.clients).len() >= shared.options.max_clients {
-            (shared.options.log)(&format!(
-                "refusing client {peer}: already {} clients",
-                shared.options.max_clients
-            ));
+        if !make_room(&shared) {
+            shared.log("client refused", || {
+                format!(
+                    "refusing client {peer}: already {} clients, none of them stalled",
+                    shared.options.max_clients
+                )
+            });
             let _ = stream.shutdown(Shutdown::Both);
             continue;
         }
         if let Err(e) = start_client(&shared, stream, peer) {
-            (shared.options.log)(&format!("cannot serve client {peer}: {e}"));
+            shared.log("client failed", || format!("cannot serve client {peer}: {e}"));
         }
+    }
+}
+
+/// Bytes written to the socket that the peer has not acknowledged yet
+/// (Linux `SIOCOUTQ`); None where that cannot be asked.
+fn unacked_bytes(stream: &TcpStream) -> Option<usize> {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::fd::AsRawFd;
+        let mut n: libc::c_int = 0;
+        // SAFETY: SIOCOUTQ (= TIOCOUTQ) writes one int through the pointer.
+        let r = unsafe { libc::ioctl(stream.as_raw_fd(), libc::TIOCOUTQ, &mut n) };
+        if r == 0 {
+            return usize::try_from(n).ok();
+        }
+    }
+    let _ = stream;
+    None
+}
+
+fn set_send_buffer(stream: &TcpStream, bytes: usize) {
+    #[cfg(unix)]
+    {
+        use std::os::fd::AsRawFd;
+        let v = libc::c_int::try_from(bytes).unwrap_or(libc::c_int::MAX);
+        // SAFETY: setsockopt reads one int from the pointer we pass.
+        unsafe {
+            libc::setsockopt(
+                stream.as_raw_fd(),
+                libc::SOL_SOCKET,
+                libc::SO_SNDBUF,
+                (&v as *const libc::c_int).cast(),
+                std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+            );
+        }
+    }
+    let _ = (stream, bytes);
+}
+
+/// How stalled a client is (None = healthy): larger is worse.
+fn stall_score(shared: &Shared, c: &Client) -> Option<u64> {
+    let now = shared.now_ms();
+    let partial = c.partial_since_ms.load(Ordering::Relaxed);
+    if partial != 0 && now.saturating_sub(partial) >= STALL_AFTER.as_millis() as u64 {
+        // slowloris: worst, and the longer the worse
+        return Some(1 << 40 | now.saturating_sub(partial));
+    }
+    let queued = lock(&c.queue).items.len();
+    let unacked = unacked_bytes(&c.stream).unwrap_or(0);
+    let dropped_lately = {
+        let d = c.last_drop_ms.load(Ordering::Relaxed);
+        d != 0 && now.saturating_sub(d) < 10_000
+    };
+    let half_queue = queued * 2 >= shared.options.queue_capacity.max(2);
+    if unacked >= STALLED_BACKLOG_BYTES || half_queue || dropped_lately {
+        return Some(unacked as u64 + queued as u64 * 100);
+    }
+    None
+}
+
+/// True if a slot is free, making one by evicting the most stalled client
+/// when every slot is taken.
+fn make_room(shared: &Shared) -> bool {
+    let clients = lock(&shared.clients).clone();
+    let live: Vec<&Arc<Client>> = clients
+        .iter()
+        .filter(|c| !c.closed.load(Ordering::Relaxed))
+        .collect();
+    if live.len() < shared.options.max_clients {
+        return true;
+    }
+    let worst = live
+        .iter()
+        .filter_map(|c| stall_score(shared, c).map(|s| (s, *c)))
+        .max_by_key(|(s, _)| *s);
+    match worst {
+        Some((_, c)) => {
+            remove(
+                shared,
+                c,
+                "evicted to make room: it was stalled (not reading, or a message left unfinished)",
+            );
+            true
+        }
+        None => false,
     }
 }
 
 fn start_client(shared: &Arc<Shared>, stream: TcpStream, peer: SocketAddr) -> std::io::Result<()> {
     let _ = stream.set_nodelay(true);
+    set_send_buffer(&stream, SEND_BUFFER_BYTES);
     stream.set_write_timeout(Some(shared.options.write_timeout))?;
     stream.set_read_timeout(Some(Duration::from_millis(200)))?;
     let reader = stream.try_clone()?;
@@ -456,23 +620,33 @@ fn start_client(shared: &Arc<Shared>, stream: TcpStream, peer: SocketAddr) -> st
         closed: AtomicBool::new(false),
         sent: AtomicU64::new(0),
         dropped: AtomicU64::new(0),
+        partial_since_ms: AtomicU64::new(0),
+        last_drop_ms: AtomicU64::new(0),
     });
-    (shared.options.log)(&format!("client {} connected from {peer}", client.id));
-    {
+    shared.log("client connected", || {
+        format!("client {} connected from {peer}", client.id)
+    });
+    // Registered before its threads start: a client that closes at once is
+    // removed by its reader after this, never before (which leaked a slot).
+    lock(&shared.clients).push(client.clone());
+    shared.changed.notify_all();
+    let spawned = (|| {
         let (sh, c) = (shared.clone(), client.clone());
         std::thread::Builder::new()
             .name(format!("igtl write {}", client.id))
+            .stack_size(256 * 1024)
             .spawn(move || writer_loop(&sh, &c))?;
-    }
-    {
         let (sh, c) = (shared.clone(), client.clone());
         std::thread::Builder::new()
             .name(format!("igtl read {}", client.id))
+            .stack_size(256 * 1024)
             .spawn(move || reader_loop(&sh, &c, reader))?;
+        Ok(())
+    })();
+    if let Err(e) = &spawned {
+        remove(shared, &client, &format!("cannot start its threads: {e}"));
     }
-    lock(&shared.clients).push(client);
-    shared.changed.notify_all();
-    Ok(())
+    spawned
 }
 
 fn writer_loop(shared: &Shared, c: &Client) {
@@ -526,33 +700,61 @@ fn reader_loop(shared: &Shared, c: &Client, mut stream: TcpStream) {
         let n = match stream.read(&mut buf) {
             Ok(0) => return remove(shared, c, "closed by the client"),
             Ok(n) => n,
-            Err(e) if crate::devices::igtl::is_quiet_read_error(&e) => {
-                continue;
-            }
+            Err(e) if crate::devices::igtl::is_quiet_read_error(&e) => 0,
             Err(e) => return remove(shared, c, &format!("read failed: {e}")),
         };
-        decoder.push(&buf[..n]);
+        if n > 0 {
+            decoder.push(&buf[..n]);
+        }
         while let Some(r) = decoder.next_message() {
+            raise_version(shared, c, decoder.last_header_version());
             match r {
                 Ok(msg) => handle_request(shared, c, &msg),
                 Err(e) => {
-                    (shared.options.log)(&format!("client {} ({}): {e}", c.id, c.peer));
+                    shared.log("malformed input", || format!("client {} ({}): {e}", c.id, c.peer));
                     if e.is_fatal() || matches!(e, super::codec::CodecError::BodyTooLarge { .. }) {
                         return remove(shared, c, "rejected malformed input");
                     }
                 }
             }
         }
+        // a header whose body is still coming counts too
+        raise_version(shared, c, decoder.last_header_version());
+        let now = shared.now_ms();
+        if decoder.mid_message() {
+            let since = c.partial_since_ms.load(Ordering::Relaxed);
+            if since == 0 {
+                c.partial_since_ms.store(now, Ordering::Relaxed);
+            } else if now.saturating_sub(since) > shared.options.request_timeout.as_millis() as u64 {
+                return remove(
+                    shared,
+                    c,
+                    &format!(
+                        "a message left unfinished for over {:?} (slowloris?)",
+                        shared.options.request_timeout
+                    ),
+                );
+            }
+        } else {
+            c.partial_since_ms.store(0, Ordering::Relaxed);
+        }
+    }
+}
+
+/// Raise the client to v2 (v3 metadata) when it sends a v2 header.
+fn raise_version(shared: &Shared, c: &Client, seen: Option<HeaderVersion>) {
+    if seen == Some(HeaderVersion::V2)
+        && shared.options.version == VersionPolicy::Auto
+        && c.version.swap(2, Ordering::Relaxed) != 2
+    {
+        shared.log("client speaks v3", || {
+            format!("client {} speaks protocol v3: sending metadata", c.id)
+        });
     }
 }
 
 fn handle_request(shared: &Shared, c: &Client, msg: &Message) {
-    if msg.version == HeaderVersion::V2
-        && shared.options.version == VersionPolicy::Auto
-        && c.version.swap(2, Ordering::Relaxed) != 2
-    {
-        (shared.options.log)(&format!("client {} speaks protocol v3: sending metadata", c.id));
-    }
+    raise_version(shared, c, Some(msg.version));
     let v2 = c.version.load(Ordering::Relaxed) == 2;
     match &msg.body {
         Body::Get { suffix } if suffix == "TRANS" => {

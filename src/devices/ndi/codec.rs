@@ -863,6 +863,10 @@ pub enum DecodeError {
     TextCrc { line_len: usize },
     /// A binary reply whose body CRC did not match.
     BinaryCrc { body_len: usize },
+    /// A binary reply start (`A5 C4`) whose header CRC did not match: the
+    /// length cannot be trusted, so the reply is lost; its start is skipped
+    /// and the rest comes out as garbage.
+    BinaryHeaderCrc,
     /// Bytes that start no reply (skipped to resynchronise).
     Garbage { skipped: usize },
 }
@@ -875,6 +879,12 @@ impl fmt::Display for DecodeError {
             }
             DecodeError::BinaryCrc { body_len } => {
                 write!(f, "bad body CRC on a {body_len}-byte binary reply (dropped)")
+            }
+            DecodeError::BinaryHeaderCrc => {
+                write!(
+                    f,
+                    "bad header CRC on a binary reply (reply lost, resynchronising)"
+                )
             }
             DecodeError::Garbage { skipped } => write!(f, "skipped {skipped} byte(s) of garbage"),
         }
@@ -915,6 +925,18 @@ impl ReplyDecoder {
         self.buf.drain(..n.min(self.buf.len()));
     }
 
+    /// Skip `n` bytes of garbage and every following byte that cannot start
+    /// a reply (neither text nor the binary start byte), as one burst.
+    fn skip_garbage(&mut self, n: usize) -> Option<Result<Frame, DecodeError>> {
+        let n = n.min(self.buf.len());
+        let more = self.buf[n..]
+            .iter()
+            .take_while(|&&b| !is_text_byte(b) && b != BINARY_START[0] && b != CR)
+            .count();
+        self.consume(n + more);
+        Some(Err(DecodeError::Garbage { skipped: n + more }))
+    }
+
     /// The next complete reply or the next thing that was dropped;
     /// `None` when more bytes are needed.
     pub fn next_frame(&mut self) -> Option<Result<Frame, DecodeError>> {
@@ -924,8 +946,7 @@ impl ReplyDecoder {
             if second == BINARY_START[1] {
                 return self.next_binary();
             }
-            self.consume(1);
-            return Some(Err(DecodeError::Garbage { skipped: 1 }));
+            return self.skip_garbage(1);
         }
         // ASCII: up to CR, stopping early at a byte no text reply contains.
         let stop = self.buf.iter().position(|&b| b == CR || !is_text_byte(b));
@@ -938,16 +959,14 @@ impl ReplyDecoder {
                 }
                 None
             }
+            // a lone CR starts no reply
+            Some(0) if self.buf.first() == Some(&CR) => self.skip_garbage(1),
             Some(pos) if self.buf.get(pos) == Some(&CR) => {
                 let line: Vec<u8> = self.buf[..pos].to_vec();
                 self.consume(pos + 1);
                 Some(check_text_line(&line))
             }
-            Some(pos) => {
-                let n = pos.max(1);
-                self.consume(n);
-                Some(Err(DecodeError::Garbage { skipped: n }))
-            }
+            Some(pos) => self.skip_garbage(pos.max(1)),
         }
     }
 
@@ -958,9 +977,10 @@ impl ReplyDecoder {
         let n = usize::from(u16::from_le_bytes([self.buf[2], self.buf[3]]));
         let hcrc = u16::from_le_bytes([self.buf[4], self.buf[5]]);
         if hcrc != crc16(&self.buf[..4]) {
-            // Not a real header: skip the start byte and resynchronise.
-            self.consume(1);
-            return Some(Err(DecodeError::Garbage { skipped: 1 }));
+            // The length cannot be trusted: skip the start and resynchronise
+            // on whatever follows (the rest of this reply is garbage).
+            self.consume(2);
+            return Some(Err(DecodeError::BinaryHeaderCrc));
         }
         if self.buf.len() < n + 8 {
             return None;

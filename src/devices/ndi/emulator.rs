@@ -38,6 +38,9 @@ pub enum EmulatedPose {
 pub enum Fault {
     /// Send the reply with a corrupted CRC (the frame is consumed).
     BadCrc,
+    /// Send a BX reply with a corrupted header CRC (the frame is consumed;
+    /// for TX the same as [`Fault::BadCrc`]).
+    BadHeaderCrc,
     /// Answer `ERRORxx` instead (the frame is not consumed).
     Error(u8),
     /// Send these bytes before the reply.
@@ -455,6 +458,7 @@ impl DeviceState {
             .collect();
         let mut prefix = Vec::new();
         let mut corrupt = false;
+        let mut corrupt_header = false;
         for f in &faults {
             match f {
                 Fault::Error(code) => {
@@ -472,6 +476,7 @@ impl DeviceState {
                 Fault::SkipFrames(n) => self.frame_index += *n as usize,
                 Fault::Garbage(g) => prefix.extend_from_slice(g),
                 Fault::BadCrc => corrupt = true,
+                Fault::BadHeaderCrc => corrupt_header = true,
             }
         }
         let n_frames = self.options.frames.len();
@@ -549,7 +554,9 @@ impl DeviceState {
         } else {
             codec::encode_text_reply(&codec::encode_tx_payload(&reply))
         };
-        if corrupt {
+        if corrupt_header && binary && bytes.len() > 4 {
+            bytes[4] ^= 0x5A;
+        } else if corrupt || corrupt_header {
             // Flip bits of the CRC (last two bytes for BX; a CRC digit for TX).
             let n = bytes.len();
             if binary {

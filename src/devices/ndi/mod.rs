@@ -10,15 +10,28 @@
 //! into a [`Sample`]: missing, disabled or out-of-volume tools become invalid
 //! samples, the device frame number is kept, repeated frames are dropped and
 //! gaps are reported. The host timestamp of a reply is taken when its first
-//! byte is read. When the device goes silent or the port disappears the
-//! tracker reconnects a few times before it gives up with a clear error;
-//! samples already returned are never touched again.
+//! byte is read.
+//!
+//! Faults: a binary reply whose header CRC fails is lost at once and the
+//! poll is sent again (no wait for the reply timeout); bytes that start no
+//! reply are skipped and reported once per burst; every fault is counted by
+//! kind in [`DeviceStatus::faults`] and logged at most a few lines per
+//! second per kind ([`FaultLog`]). [`NdiConfig::max_consecutive_faults`]
+//! corrupted replies in a row re-initialise the device.
+//!
+//! When the device goes silent or the port disappears (unplugged) the
+//! tracker reconnects with a growing pause (up to
+//! [`NdiConfig::reconnect_delay_max`]), each attempt in its own `read` so
+//! the status ("reconnecting (3)") reaches the user and a stop request is
+//! honoured; by default it keeps trying until stopped
+//! ([`NdiConfig::reconnect_attempts`] bounds it). Samples already returned
+//! are never touched again, and frame bookkeeping survives the reconnect.
 
 pub mod codec;
 pub mod emulator;
 
 use crate::core::pose::{Pose, pose_from_parts};
-use crate::devices::{Device, DeviceError, DeviceStatus, Sample, Tool, Tracker};
+use crate::devices::{Device, DeviceError, DeviceStatus, FaultLog, Sample, Tool, Tracker};
 use codec::{
     Baud, Command, DecodeError, EnableMode, Frame, HandleRecord, HandleState, OPTION_OUT_OF_VOLUME,
     OPTION_TRANSFORMS, ReplyDecoder, TextStatus, TrackingReply,
@@ -60,10 +73,16 @@ pub struct NdiConfig {
     pub reset_timeout: Duration,
     /// No tracking reply for this long: the device is silent; reconnect.
     pub silence_timeout: Duration,
-    /// Reconnect attempts before giving up.
+    /// Reconnect attempts before giving up (`u32::MAX`, the default: until
+    /// the stream is stopped).
     pub reconnect_attempts: u32,
-    /// Pause between reconnect attempts.
+    /// Pause before the first reconnect attempt; it doubles after each
+    /// failed one up to `reconnect_delay_max`.
     pub reconnect_delay: Duration,
+    pub reconnect_delay_max: Duration,
+    /// This many corrupted replies in a row (bad CRCs, garbage instead of a
+    /// reply) re-initialise the device.
+    pub max_consecutive_faults: u32,
     /// Report a drop when a handle's frame number jumps by more than this.
     pub max_frame_step: u32,
     /// Send a serial break when the device does not answer `INIT`.
@@ -84,8 +103,10 @@ impl NdiConfig {
             probe_timeout: Duration::from_millis(500),
             reset_timeout: Duration::from_secs(7),
             silence_timeout: Duration::from_secs(3),
-            reconnect_attempts: 3,
-            reconnect_delay: Duration::from_millis(500),
+            reconnect_attempts: u32::MAX,
+            reconnect_delay: Duration::from_millis(250),
+            reconnect_delay_max: Duration::from_secs(2),
+            max_consecutive_faults: 10,
             max_frame_step: 4,
             use_break: true,
         }
@@ -201,6 +222,27 @@ pub struct NdiTracker {
     reply_times: VecDeque<Instant>,
     message: String,
     unknown_handles_reported: bool,
+    faults: FaultLog,
+    /// Garbage bytes of the burst being skipped (reported when it ends).
+    garbage_burst: usize,
+    /// A header CRC failed: what follows, up to the next good reply, is the
+    /// rest of that reply.
+    resyncing: bool,
+    /// Corrupted replies since the last good one.
+    consecutive_faults: u32,
+    /// Set while the link is down: why, attempts so far, next attempt, pause.
+    lost: Option<Lost>,
+}
+
+#[derive(Debug, Clone)]
+struct Lost {
+    why: String,
+    attempts: u32,
+    next_attempt: Instant,
+    delay: Duration,
+    since: Instant,
+    /// Last frame per tool before the loss (repeats stay dropped after it).
+    frames: BTreeMap<Tool, Option<u32>>,
 }
 
 impl NdiTracker {
@@ -216,6 +258,11 @@ impl NdiTracker {
             reply_times: VecDeque::new(),
             message: "connecting".into(),
             unknown_handles_reported: false,
+            faults: FaultLog::new(),
+            garbage_burst: 0,
+            resyncing: false,
+            consecutive_faults: 0,
+            lost: None,
         };
         t.connect()?;
         Ok(t)
@@ -259,10 +306,20 @@ impl NdiTracker {
                     };
                 }
                 Got::Frame(Frame::Binary(_), _) => {
-                    self.warnings
-                        .push(format!("ignored a stale binary reply while waiting for {name}"));
+                    self.fault(
+                        "stale reply",
+                        format!("ignored a stale binary reply while waiting for {name}"),
+                    );
                 }
-                Got::Dropped(e) => self.warnings.push(format!("while waiting for {name}: {e}")),
+                Got::Dropped(e) => {
+                    let kind = match e {
+                        DecodeError::BinaryHeaderCrc => "bad header CRC",
+                        DecodeError::BinaryCrc { .. } => "bad body CRC",
+                        DecodeError::TextCrc { .. } => "bad text CRC",
+                        DecodeError::Garbage { .. } => "garbage",
+                    };
+                    self.fault(kind, format!("while waiting for {name}: {e}"));
+                }
                 Got::Nothing => {}
             }
         }
@@ -480,37 +537,124 @@ impl NdiTracker {
         }
     }
 
-    /// Reconnect after silence or a lost port; Err when every attempt failed.
-    fn reconnect(&mut self, why: &str) -> Result<(), DeviceError> {
+    /// The link is lost (silence, unplugged, repeated faults): close it and
+    /// start reconnecting; the attempts happen in the next `read`s.
+    fn lose_link(&mut self, why: &str) {
         self.link = None;
-        let n = self.config.reconnect_attempts;
-        let mut last = String::new();
-        let keep: BTreeMap<Tool, Option<u32>> =
-            self.handles.values().map(|i| (i.tool, i.last_frame)).collect();
-        for attempt in 1..=n {
-            self.message = format!("reconnecting ({attempt}/{n})");
-            self.warnings.push(format!("{why}; reconnecting ({attempt}/{n})"));
-            std::thread::sleep(self.config.reconnect_delay);
-            match self.connect() {
-                Ok(()) => {
-                    // Keep frame bookkeeping per tool so repeats stay dropped.
-                    for info in self.handles.values_mut() {
-                        info.last_frame = keep.get(&info.tool).copied().flatten();
-                    }
-                    self.warnings.push(format!("reconnected after attempt {attempt}"));
-                    return Ok(());
+        self.poll_sent = None;
+        self.resyncing = false;
+        self.consecutive_faults = 0;
+        self.end_garbage_burst();
+        if self.lost.is_none() {
+            self.warnings
+                .push(format!("NDI device on {}: {why}; reconnecting", self.config.path));
+            self.lost = Some(Lost {
+                why: why.to_string(),
+                attempts: 0,
+                next_attempt: Instant::now() + self.config.reconnect_delay,
+                delay: self.config.reconnect_delay,
+                since: Instant::now(),
+                frames: self.handles.values().map(|i| (i.tool, i.last_frame)).collect(),
+            });
+        }
+        self.message = self.reconnect_message(0);
+    }
+
+    fn reconnect_message(&self, attempt: u32) -> String {
+        if self.config.reconnect_attempts == u32::MAX {
+            format!("reconnecting ({})", attempt.max(1))
+        } else {
+            format!(
+                "reconnecting ({}/{})",
+                attempt.max(1),
+                self.config.reconnect_attempts
+            )
+        }
+    }
+
+    /// One step of reconnecting: wait (at most ~100 ms) for the next
+    /// attempt or make it. Err when the attempts are used up.
+    fn reconnect_step(&mut self) -> Result<(), DeviceError> {
+        let Some(mut lost) = self.lost.take() else {
+            return Ok(());
+        };
+        let now = Instant::now();
+        if now < lost.next_attempt {
+            std::thread::sleep((lost.next_attempt - now).min(Duration::from_millis(100)));
+            self.lost = Some(lost);
+            return Ok(());
+        }
+        lost.attempts += 1;
+        let n = lost.attempts;
+        self.message = self.reconnect_message(n);
+        let keep = lost.frames.clone();
+        match self.connect() {
+            Ok(()) => {
+                // Keep frame bookkeeping per tool so repeats stay dropped.
+                for info in self.handles.values_mut() {
+                    info.last_frame = keep.get(&info.tool).copied().flatten();
                 }
-                Err(e) => {
-                    last = e.to_string();
-                    self.link = None;
+                self.warnings.push(format!(
+                    "reconnected after attempt {n} ({:.1} s after: {})",
+                    lost.since.elapsed().as_secs_f64(),
+                    lost.why
+                ));
+                Ok(())
+            }
+            Err(e) => {
+                self.link = None;
+                if n >= self.config.reconnect_attempts {
+                    self.message = "stopped".into();
+                    return Err(DeviceError::Closed(format!(
+                        "NDI device on {}: {}; {n} reconnect attempt(s) failed (last: {e})",
+                        self.config.path, lost.why
+                    )));
                 }
+                let path = self.config.path.clone();
+                self.faults.note(
+                    "reconnect attempt failed",
+                    || format!("{path}: attempt {n}: {e}"),
+                    &mut self.warnings,
+                );
+                lost.next_attempt = Instant::now() + lost.delay;
+                lost.delay = (lost.delay * 2).min(self.config.reconnect_delay_max);
+                self.lost = Some(lost);
+                Ok(())
             }
         }
-        self.message = "stopped".into();
-        Err(DeviceError::Closed(format!(
-            "NDI device on {}: {why}; {n} reconnect attempt(s) failed (last: {last})",
-            self.config.path
-        )))
+    }
+
+    /// Count one fault of `kind`; rate-limited line.
+    fn fault(&mut self, kind: &'static str, detail: String) {
+        self.faults.note(kind, || detail, &mut self.warnings);
+    }
+
+    /// The garbage burst being skipped is over: report it (once).
+    fn end_garbage_burst(&mut self) {
+        let n = std::mem::take(&mut self.garbage_burst);
+        if n > 0 {
+            self.fault(
+                "garbage",
+                format!("skipped a burst of {n} byte(s) that start no reply"),
+            );
+        }
+    }
+
+    /// A reply was lost to corruption: ask again, and re-initialise after
+    /// too many in a row.
+    fn corrupted_reply(&mut self) -> Result<(), DeviceError> {
+        self.poll_sent = None;
+        self.consecutive_faults += 1;
+        if self.consecutive_faults >= self.config.max_consecutive_faults {
+            let why = format!("{} corrupted replies in a row", self.consecutive_faults);
+            self.fault("repeated faults", format!("{why}; re-initialising the device"));
+            self.lose_link(&why);
+            // the first attempt at once: the port is there
+            if let Some(l) = self.lost.as_mut() {
+                l.next_attempt = Instant::now();
+            }
+        }
+        Ok(())
     }
 
     fn samples_from(&mut self, reply: &TrackingReply, t_host_s: f64) -> Vec<Sample> {
@@ -530,17 +674,24 @@ impl NdiTracker {
                 if f == last {
                     continue; // the same measurement again
                 }
+                let tool = info.tool.as_str();
                 if f < last {
-                    self.warnings.push(format!(
-                        "{}: frame counter went back from {last} to {f} (device restarted?)",
-                        info.tool.as_str()
-                    ));
+                    self.faults.note(
+                        "frame counter went back",
+                        || format!("{tool}: frame counter went back from {last} to {f} (device restarted?)"),
+                        &mut self.warnings,
+                    );
                 } else if f - last > self.config.max_frame_step {
-                    self.warnings.push(format!(
-                        "{}: {} frame(s) dropped between frames {last} and {f}",
-                        info.tool.as_str(),
-                        f - last - 1
-                    ));
+                    self.faults.note(
+                        "frames dropped",
+                        || {
+                            format!(
+                                "{tool}: {} frame(s) dropped between frames {last} and {f}",
+                                f - last - 1
+                            )
+                        },
+                        &mut self.warnings,
+                    );
                 }
             }
             if rec.frame.is_some() {
@@ -550,10 +701,12 @@ impl NdiTracker {
             if let HandleState::Valid(_) = rec.state
                 && pose.is_none()
             {
-                self.warnings.push(format!(
-                    "{}: the device sent an unusable transform (marked invalid)",
-                    info.tool.as_str()
-                ));
+                let tool = info.tool.as_str();
+                self.faults.note(
+                    "unusable transform",
+                    || format!("{tool}: the device sent an unusable transform (marked invalid)"),
+                    &mut self.warnings,
+                );
             }
             info.last_valid = valid;
             out.push(Sample {
@@ -582,8 +735,13 @@ impl NdiTracker {
     }
 
     fn read_inner(&mut self) -> Result<Vec<Sample>, DeviceError> {
+        if self.lost.is_some() {
+            self.reconnect_step()?;
+            return Ok(Vec::new());
+        }
         if self.link.is_none() {
-            self.reconnect("serial port lost")?;
+            self.lose_link("serial port lost");
+            return Ok(Vec::new());
         }
         if self.poll_sent.is_none() {
             let cmd = self.poll_command().encode();
@@ -592,7 +750,7 @@ impl NdiTracker {
                 Err(e) => Err(e),
             };
             if let Err(e) = sent {
-                self.reconnect(&format!("cannot write to the port ({e})"))?;
+                self.lose_link(&format!("cannot write to the port ({e})"));
                 return Ok(Vec::new());
             }
             self.poll_sent = Some(Instant::now());
@@ -608,32 +766,30 @@ impl NdiTracker {
                 Ok(g) => g,
                 Err(e) => {
                     // The port is gone: hand out what we have, reconnect next time.
-                    self.link = None;
-                    self.poll_sent = None;
-                    if samples.is_empty() {
-                        self.reconnect(&e.to_string())?;
-                        return Ok(samples);
-                    }
-                    self.warnings.push(e.to_string());
+                    self.lose_link(&e.to_string());
                     return Ok(samples);
                 }
             };
             match got {
                 Got::Frame(frame, t) => {
+                    self.end_garbage_burst();
                     let parsed = match (&frame, self.config.mode) {
                         (Frame::Binary(body), ReplyMode::Binary) => Some(codec::parse_bx(body)),
                         (Frame::Text(p), _) if codec::parse_error(p).is_some() => {
                             let code = codec::parse_error(p).unwrap_or(0);
-                            self.warnings.push(format!(
-                                "the device answered {} to {}",
-                                codec::describe_error(code),
-                                self.poll_command().name()
-                            ));
+                            let name = self.poll_command().name();
+                            self.fault(
+                                "error reply",
+                                format!("the device answered {} to {name}", codec::describe_error(code)),
+                            );
                             self.poll_sent = None;
+                            self.resyncing = false;
                             if code == 0x0C || code == 0x10 {
                                 // Not tracking / not initialised: the device restarted.
-                                self.link = None;
-                                self.reconnect("the device is no longer tracking")?;
+                                self.lose_link("the device is no longer tracking");
+                                if let Some(l) = self.lost.as_mut() {
+                                    l.next_attempt = Instant::now();
+                                }
                             }
                             return Ok(samples);
                         }
@@ -643,46 +799,75 @@ impl NdiTracker {
                     match parsed {
                         Some(Ok(reply)) => {
                             self.poll_sent = None;
+                            self.resyncing = false;
+                            self.consecutive_faults = 0;
                             self.note_reply();
                             samples.extend(self.samples_from(&reply, t));
                             return Ok(samples);
                         }
                         Some(Err(e)) => {
-                            self.warnings
-                                .push(format!("malformed tracking reply dropped: {e}"));
-                            self.poll_sent = None;
+                            self.fault(
+                                "malformed reply",
+                                format!("malformed tracking reply dropped: {e}"),
+                            );
+                            self.resyncing = false;
+                            self.corrupted_reply()?;
                             return Ok(samples);
                         }
-                        None => self.warnings.push("ignored a reply of the wrong kind".into()),
+                        None => self.fault(
+                            "reply of the wrong kind",
+                            "ignored a reply of the wrong kind".into(),
+                        ),
                     }
                 }
+                Got::Dropped(DecodeError::Garbage { skipped }) => {
+                    self.garbage_burst += skipped;
+                }
+                Got::Dropped(DecodeError::TextCrc { .. }) if self.resyncing => {
+                    // a CR inside the rest of the reply whose header was bad
+                    self.garbage_burst += 1;
+                }
                 Got::Dropped(e) => {
-                    self.warnings.push(e.to_string());
-                    if !matches!(e, DecodeError::Garbage { .. }) {
-                        // Our reply was corrupted: ask again.
-                        self.poll_sent = None;
-                        return Ok(samples);
-                    }
+                    self.end_garbage_burst();
+                    let kind = match e {
+                        DecodeError::BinaryHeaderCrc => "bad header CRC",
+                        DecodeError::BinaryCrc { .. } => "bad body CRC",
+                        DecodeError::TextCrc { .. } => "bad text CRC",
+                        DecodeError::Garbage { .. } => "garbage",
+                    };
+                    self.resyncing = matches!(e, DecodeError::BinaryHeaderCrc);
+                    self.fault(kind, format!("{e}; polling again"));
+                    // Our reply was corrupted: ask again at once.
+                    self.corrupted_reply()?;
+                    return Ok(samples);
                 }
                 Got::Nothing => {}
             }
         }
+        if self.link.as_ref().is_some_and(|l| l.decoder.buffered() == 0) {
+            self.end_garbage_burst();
+        }
         if let Some(sent) = self.poll_sent
             && sent.elapsed() > self.config.reply_timeout
         {
-            self.warnings.push(format!(
+            let detail = format!(
                 "no reply to {} within {:.1} s",
                 self.poll_command().name(),
                 self.config.reply_timeout.as_secs_f64()
-            ));
+            );
+            self.fault("reply timeout", detail);
             self.poll_sent = None;
+            self.resyncing = false;
         }
         if self.last_reply.elapsed() > self.config.silence_timeout {
             let why = format!(
                 "device silent for {:.1} s",
                 self.last_reply.elapsed().as_secs_f64()
             );
-            self.reconnect(&why)?;
+            self.lose_link(&why);
+            if let Some(l) = self.lost.as_mut() {
+                l.next_attempt = Instant::now();
+            }
         }
         Ok(samples)
     }
@@ -714,6 +899,7 @@ impl Tracker for NdiTracker {
     }
 
     fn take_warnings(&mut self) -> Vec<String> {
+        self.faults.flush(&mut self.warnings);
         std::mem::take(&mut self.warnings)
     }
 
@@ -723,6 +909,7 @@ impl Tracker for NdiTracker {
             rate_hz: self.reply_times.len() as f64,
             tools_visible: self.handles.values().map(|i| (i.tool, i.last_valid)).collect(),
             message: self.message.clone(),
+            faults: self.faults.counts(),
         }
     }
 
