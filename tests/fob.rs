@@ -728,6 +728,10 @@ fn point_mode_records_each_measurement_once() {
                 .any(|s| (s.tool_in_device.translation.vector - p.translation.vector).amax() <= step)
         })
         .count();
+    eprintln!(
+        "fob point mode: {repeats} of {} samples repeat a measurement; {recorded} of 60 recorded; {polls} polls",
+        got.len()
+    );
     assert!(
         recorded >= 57,
         "{recorded} of 60 measurements recorded ({polls} polls)"

@@ -1042,6 +1042,7 @@ fn one_bad_header_crc_in_40_replies_loses_at_most_3_percent_of_frames() {
         lost as f64 <= 0.03 * due as f64,
         "{lost} of {due} frames lost ({bad_headers} bad headers in {polls} polls)"
     );
+    eprintln!("bad header CRCs: {lost} of {due} frames lost, {bad_headers} bad headers in {polls} polls");
     let counted = fault_count(&tracker, "bad header CRC");
     assert!(
         counted + 1 >= bad_headers && counted <= bad_headers,

@@ -665,6 +665,12 @@ fn an_unplug_longer_than_2_s_is_waited_out_and_recording_goes_on_in_the_same_fil
     let err = seen.join("\n");
     assert!(status.success(), "{err}");
     assert!(err.contains("reconnected"), "{err}");
+    // the summary counts the faults by kind
+    let summary = seen
+        .iter()
+        .find(|l| l.contains("interrupted;"))
+        .expect("a summary line");
+    assert!(summary.contains("magnetic faults: link lost x1"), "{summary}");
     assert!(!err.contains("tracker failed"), "{err}");
     let second_log = second.stop();
     let rows = read_rows(&out);

@@ -546,6 +546,10 @@ fn ever_new_device_names_keep_record_small_and_its_log_short() {
         "the summary counts them: {:?}",
         lines.last()
     );
+    eprintln!(
+        "ever-new names: record VmHWM {hwm_kb} kB, {unmapped_lines} lines about unmapped names, {} stderr lines",
+        lines.len()
+    );
     // 1,000,000 names remembered would take tens of MB
     assert!(hwm_kb > 0 && hwm_kb < 40 * 1024, "record peaked at {hwm_kb} kB");
 }

@@ -661,7 +661,12 @@ impl FobTracker {
         if let DeviceError::Device(_) = e {
             return Err(e);
         }
-        self.warnings.push(format!("{}: {e}; reconnecting", self.path));
+        let path = &self.path;
+        self.faults.note(
+            "link lost",
+            || format!("{path}: {e}; reconnecting"),
+            &mut self.warnings,
+        );
         self.close_port();
         self.message = "disconnected".into();
         self.next_attempt = None;

@@ -262,8 +262,12 @@ impl IgtlTracker {
 
     fn disconnect(&mut self, why: String) {
         self.stream = None;
-        self.warnings
-            .push(format!("OpenIGTLink {}: {why}; reconnecting", self.addr));
+        let addr = &self.addr;
+        self.faults.note(
+            "connection lost",
+            || format!("OpenIGTLink {addr}: {why}; reconnecting"),
+            &mut self.warnings,
+        );
         self.message = format!("disconnected: {why}");
         self.next_attempt = Instant::now() + self.delay;
         // reset by the next message that decodes, so an upstream that keeps

@@ -546,8 +546,12 @@ impl NdiTracker {
         self.consecutive_faults = 0;
         self.end_garbage_burst();
         if self.lost.is_none() {
-            self.warnings
-                .push(format!("NDI device on {}: {why}; reconnecting", self.config.path));
+            let path = self.config.path.clone();
+            self.faults.note(
+                "link lost",
+                || format!("NDI device on {path}: {why}; reconnecting"),
+                &mut self.warnings,
+            );
             self.lost = Some(Lost {
                 why: why.to_string(),
                 attempts: 0,
