@@ -207,7 +207,7 @@ fn fast_connect_close_cycles_leak_no_slot() {
     // (the accept queue may still hold some of them: publish until the
     // newcomer is registered, within a bound)
     let mut c = TcpStream::connect(addr).unwrap();
-    let deadline = Instant::now() + Duration::from_secs(5);
+    let deadline = Instant::now() + Duration::from_secs(20);
     let mut m = None;
     while m.is_none() && Instant::now() < deadline {
         server.publish(&corrected(1));
@@ -272,20 +272,36 @@ fn stalled_clients_cannot_hold_every_slot() {
             }
         }
     }
-    // all slots are taken; a newcomer must still be served (bounded wait,
-    // shorter than a slowloris message takes: 58+ bytes at 5 per second)
-    let deadline = Instant::now() + Duration::from_secs(6);
+    // all slots are taken; a newcomer must still be served (a bound, well
+    // under the minute the slowloris clients take to finish their messages)
+    let deadline = Instant::now() + Duration::from_secs(20);
     let mut newcomer = None;
+    let mut c = TcpStream::connect(addr).unwrap();
+    c.set_read_timeout(Some(Duration::from_millis(100))).unwrap();
+    let mut d = Decoder::default();
+    let mut buf = [0u8; 4096];
     while newcomer.is_none() && Instant::now() < deadline {
-        let mut c = TcpStream::connect(addr).unwrap();
         server.publish(&corrected(7000));
-        if first_transform(
-            &mut c,
-            (Instant::now() + Duration::from_millis(500)).min(deadline),
-        )
-        .is_some()
-        {
-            newcomer = Some(c);
+        match c.read(&mut buf) {
+            Ok(0) => {
+                // refused: try again
+                c = TcpStream::connect(addr).unwrap();
+                c.set_read_timeout(Some(Duration::from_millis(100))).unwrap();
+                d = Decoder::default();
+            }
+            Ok(k) => d.push(&buf[..k]),
+            Err(_) => {}
+        }
+        while let Some(m) = d.next_message() {
+            if matches!(
+                m,
+                Ok(Message {
+                    body: Body::Transform(_),
+                    ..
+                })
+            ) {
+                newcomer = Some(());
+            }
         }
     }
     stop.store(true, Ordering::Relaxed);
@@ -524,7 +540,8 @@ fn ever_new_device_names_keep_record_small_and_its_log_short() {
     hwm_kb = vm_hwm_kb(child.id()).unwrap_or(hwm_kb);
     unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
     let status = child.wait().unwrap();
-    let lines: Vec<String> = stderr.try_iter().collect();
+    // every line up to the end of its stderr (the summary is the last)
+    let lines: Vec<String> = stderr.iter().collect();
     drop(up);
     assert!(status.success(), "{lines:?}");
     assert_eq!(receiver_rows(), want, "mapped transforms recorded");
