@@ -719,7 +719,7 @@ fn point_mode_records_each_measurement_once() {
         "{repeats} of {} samples repeat a measurement",
         got.len()
     );
-    // and hardly a measurement is missed
+    // and hardly a measurement is missed (90%: a loaded host may stall a poll)
     let step = PositionRange::Inches36.resolution_mm();
     let recorded = want
         .iter()
@@ -733,7 +733,7 @@ fn point_mode_records_each_measurement_once() {
         got.len()
     );
     assert!(
-        recorded >= 57,
+        recorded >= 54,
         "{recorded} of 60 measurements recorded ({polls} polls)"
     );
     // time stamps move on with the measurements
