@@ -13,5 +13,6 @@ mod plus;
 mod record;
 mod robust;
 mod sim;
+mod streams;
 mod temporal;
 mod wizard;
