@@ -262,7 +262,10 @@ fn bench_correct(c: &mut Criterion) {
                     .pairs
                 })
                 .collect();
-            let pts: Vec<[f64; 3]> = cal_pairs.iter().map(emcal::core::model::measured_position).collect();
+            let pts: Vec<[f64; 3]> = cal_pairs
+                .iter()
+                .map(emcal::core::model::measured_position)
+                .collect();
             let vals: Vec<[f64; 6]> = cal_pairs.iter().map(emcal::core::model::pair_targets).collect();
             let norm = emcal::core::basis::Normalisation::from_points(&pts).unwrap();
             let family = emcal::core::model::FieldFamily::Spline {
@@ -281,7 +284,8 @@ fn bench_correct(c: &mut Criterion) {
             let t = i as f64 * 0.0041;
             let mut p = measure(&path(i % 2 == 0, t));
             // the harder rig's volume is centred at (0, 0, 200) mm
-            p.translation.vector += nalgebra::Vector3::from(CENTRE) * -1.0 + nalgebra::Vector3::new(0.0, 0.0, 200.0);
+            p.translation.vector +=
+                nalgebra::Vector3::from(CENTRE) * -1.0 + nalgebra::Vector3::new(0.0, 0.0, 200.0);
             p
         })
         .collect();

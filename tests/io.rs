@@ -778,7 +778,11 @@ fn model_loading_rejects_other_formats_versions_and_malformed_content() {
     let mut v: serde_json::Value = serde_json::from_str(&good).unwrap();
     v["model"]["orientation"]["normalisation"]["half_extent_mm"][1] = 0.0.into();
     let t = serde_json::to_string_pretty(&v).unwrap();
-    check(&t, Some(line_of(&t, "\"orientation\"")), "half extents of at least 1 mm");
+    check(
+        &t,
+        Some(line_of(&t, "\"orientation\"")),
+        "half extents of at least 1 mm",
+    );
     // truncated file
     // truncated file: the error is at its end
     let t = &good[..good.len() / 2];

@@ -30,7 +30,11 @@ fn fit(rig: &Rig, v: &Recording, w: &Recording) -> Calibration {
 fn spike(rec: &mut Recording, seed: u64) -> usize {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut n = 0;
-    for s in rec.samples.iter_mut().filter(|s| s.tool == Tool::Stylus && s.valid) {
+    for s in rec
+        .samples
+        .iter_mut()
+        .filter(|s| s.tool == Tool::Stylus && s.valid)
+    {
         if rng.random_bool(0.01) {
             let dir = Vector3::new(
                 rng.random_range(-1.0..1.0),
@@ -54,7 +58,10 @@ fn optical_spikes_and_a_swapped_marker_cost_under_ten_percent() {
     let (v, w) = sweeps(&rig, Pattern::C);
     let clean = fit(&rig, &v, &w);
     let clean_mm = mean_grid_error_mm(&grid, |m| clean.model.correct(m).receiver_in_transmitter);
-    assert_eq!(clean.report.rejected.total(), clean.report.rejected.residual_outliers);
+    assert_eq!(
+        clean.report.rejected.total(),
+        clean.report.rejected.residual_outliers
+    );
 
     // 1% optical spikes of 30-80 mm in both sweeps
     let (mut vs, mut ws) = (v.clone(), w.clone());
@@ -65,8 +72,15 @@ fn optical_spikes_and_a_swapped_marker_cost_under_ten_percent() {
         "clean {clean_mm:.3} mm; {injected} spikes -> {spiked_mm:.3} mm, rejected {:?}",
         spiked.report.rejected
     );
-    assert!(spiked_mm <= 1.1 * clean_mm, "spikes: {spiked_mm} vs clean {clean_mm}");
-    assert!(spiked.report.rejected.total() >= injected, "{:?}", spiked.report.rejected);
+    assert!(
+        spiked_mm <= 1.1 * clean_mm,
+        "spikes: {spiked_mm} vs clean {clean_mm}"
+    );
+    assert!(
+        spiked.report.rejected.total() >= injected,
+        "{:?}",
+        spiked.report.rejected
+    );
     assert!(spiked.report.warnings.iter().any(|w| w.contains("rejected")));
 
     // one stylus row that is really the generator marker (a swapped marker)
@@ -88,8 +102,14 @@ fn optical_spikes_and_a_swapped_marker_cost_under_ten_percent() {
     vm.samples[i].tool_in_device = generator;
     let swapped = fit(&rig, &vm, &w);
     let swapped_mm = mean_grid_error_mm(&grid, |m| swapped.model.correct(m).receiver_in_transmitter);
-    eprintln!("swapped marker -> {swapped_mm:.3} mm, rejected {:?}", swapped.report.rejected);
-    assert!(swapped_mm <= 1.1 * clean_mm, "swap: {swapped_mm} vs clean {clean_mm}");
+    eprintln!(
+        "swapped marker -> {swapped_mm:.3} mm, rejected {:?}",
+        swapped.report.rejected
+    );
+    assert!(
+        swapped_mm <= 1.1 * clean_mm,
+        "swap: {swapped_mm} vs clean {clean_mm}"
+    );
     assert!(swapped.report.rejected.total() > 0);
 }
 
@@ -105,7 +125,8 @@ fn an_absurd_em_coordinate_is_rejected_not_fitted() {
         + 40;
     let mut t = v.samples[i].tool_in_device.translation.vector;
     t.x = 1.8e19;
-    v.samples[i].tool_in_device = Pose::from_parts(Translation3::from(t), v.samples[i].tool_in_device.rotation);
+    v.samples[i].tool_in_device =
+        Pose::from_parts(Translation3::from(t), v.samples[i].tool_in_device.rotation);
     let cal = fit(&rig, &v, &w);
     assert!(cal.report.rejected.non_physical >= 1, "{:?}", cal.report.rejected);
     let grid = rig.truth_grid(20.0);

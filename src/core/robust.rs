@@ -81,7 +81,7 @@ fn error_row(pair: &Pair) -> [f64; 6] {
 }
 
 /// Spikes of one sweep (pairs in time order): true where a pair departs
-/// from the running median of its neighbours (within [`MAX_GAP_S`]) by
+/// from the running median of its neighbours (within `MAX_GAP_S`) by
 /// more than [`SPIKE_FACTOR`] times the sweep's median departure, in
 /// position or in orientation.
 pub fn spikes(pairs: &[Pair]) -> Vec<bool> {
