@@ -7,9 +7,9 @@
 //! optical clock. Samples whose optical neighbours are missing or too far
 //! apart in time are dropped, never interpolated across.
 
+use crate::core::clock::ClockCorrection;
 use crate::core::pose::{Pose, interpolate};
 use crate::core::sample::{Recording, Stream, Tool};
-use crate::core::temporal::ClockCorrection;
 
 /// The two fixed transforms of the rig, calibrated beforehand.
 #[derive(Debug, Clone, Copy, PartialEq)]

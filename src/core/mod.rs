@@ -4,6 +4,7 @@
 
 pub mod basis;
 pub mod calibration;
+pub mod clock;
 pub mod coverage;
 pub mod hybrid;
 pub mod model;
