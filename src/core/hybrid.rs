@@ -8,7 +8,7 @@
 //! apart in time are dropped, never interpolated across.
 
 use crate::core::clock::ClockCorrection;
-use crate::core::pose::{Pose, interpolate};
+use crate::core::pose::Pose;
 use crate::core::sample::{Recording, Stream, Tool};
 
 /// The two fixed transforms of the rig, calibrated beforehand.
@@ -61,50 +61,6 @@ pub enum HybridError {
     NoPairs(f64),
 }
 
-/// A tool's readings sorted by time, ready for interpolation.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct TimedStream {
-    pub t_s: Vec<f64>,
-    pub valid: Vec<bool>,
-    pub poses: Vec<Pose>,
-}
-
-impl TimedStream {
-    /// Sort a recorded stream by time (stable, so equal stamps keep order).
-    pub fn from_stream(s: &Stream) -> Self {
-        let mut idx: Vec<usize> = (0..s.len()).collect();
-        idx.sort_by(|&a, &b| s.t_s[a].total_cmp(&s.t_s[b]));
-        Self {
-            t_s: idx.iter().map(|&i| s.t_s[i]).collect(),
-            valid: idx.iter().map(|&i| s.valid[i]).collect(),
-            poses: idx.iter().map(|&i| s.poses[i]).collect(),
-        }
-    }
-
-    /// The pose at time `t_s`, interpolated between the two readings that
-    /// bracket it; None when either is invalid, they are more than
-    /// `max_bracket_s` apart, or `t_s` lies outside the stream.
-    pub fn at(&self, t_s: f64, max_bracket_s: f64) -> Option<Pose> {
-        let j = self.t_s.partition_point(|&t| t <= t_s);
-        if j == 0 || j >= self.t_s.len() {
-            // exactly on the last reading is still usable
-            let last = self.t_s.len().checked_sub(1)?;
-            return (j == self.t_s.len() && self.t_s[last] == t_s && self.valid[last])
-                .then(|| self.poses[last]);
-        }
-        let (a, b) = (j - 1, j);
-        let dt = self.t_s[b] - self.t_s[a];
-        if !self.valid[a] || !self.valid[b] || dt > max_bracket_s || dt <= 0.0 {
-            return None;
-        }
-        Some(interpolate(
-            &self.poses[a],
-            &self.poses[b],
-            (t_s - self.t_s[a]) / dt,
-        ))
-    }
-}
-
 /// The optical truth of the receiver in the transmitter frame from the two
 /// marker poses (METHOD.md, transmitter-frame form of eqs. 3-5).
 pub fn receiver_in_transmitter_from_optical(
@@ -121,14 +77,14 @@ pub fn receiver_in_transmitter_from_optical(
 /// interpolation (e.g. while searching over latencies).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct OpticalStreams {
-    pub generator: TimedStream,
-    pub stylus: TimedStream,
+    pub generator: Stream,
+    pub stylus: Stream,
 }
 
 impl OpticalStreams {
     pub fn from_recording(recording: &Recording) -> Result<Self, HybridError> {
-        let generator = TimedStream::from_stream(&recording.stream(Tool::Generator));
-        let stylus = TimedStream::from_stream(&recording.stream(Tool::Stylus));
+        let generator = recording.stream(Tool::Generator);
+        let stylus = recording.stream(Tool::Stylus);
         if generator.t_s.is_empty() {
             return Err(HybridError::MissingTool("optical generator"));
         }
@@ -159,7 +115,7 @@ pub fn build_pairs(
     options: &HybridOptions,
 ) -> Result<HybridPairs, HybridError> {
     let optical = OpticalStreams::from_recording(recording)?;
-    let magnetic = TimedStream::from_stream(&recording.stream(Tool::Receiver));
+    let magnetic = recording.stream(Tool::Receiver);
     if magnetic.t_s.is_empty() {
         return Err(HybridError::MissingTool("magnetic receiver"));
     }

@@ -1,7 +1,7 @@
 //! Timestamped tracker samples and recordings: what every device produces
 //! and what every calibration step consumes.
 
-use crate::core::pose::Pose;
+use crate::core::pose::{Pose, interpolate};
 use serde::{Deserialize, Serialize};
 
 /// Which tracker a sample comes from.
@@ -68,7 +68,8 @@ pub struct Sample {
     pub frame: Option<u64>,
 }
 
-/// A time series of one tool: valid and invalid readings in time order.
+/// A time series of one tool: its valid and invalid readings, sorted by
+/// timestamp (as [`Recording::stream`] returns it), ready for interpolation.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Stream {
     pub t_s: Vec<f64>,
@@ -83,6 +84,29 @@ impl Stream {
     pub fn is_empty(&self) -> bool {
         self.t_s.is_empty()
     }
+
+    /// The pose at time `t_s`, interpolated between the two readings that
+    /// bracket it; None when either is invalid, they are more than
+    /// `max_bracket_s` apart, or `t_s` lies outside the stream.
+    pub fn at(&self, t_s: f64, max_bracket_s: f64) -> Option<Pose> {
+        let j = self.t_s.partition_point(|&t| t <= t_s);
+        if j == 0 || j >= self.t_s.len() {
+            // exactly on the last reading is still usable
+            let last = self.t_s.len().checked_sub(1)?;
+            return (j == self.t_s.len() && self.t_s[last] == t_s && self.valid[last])
+                .then(|| self.poses[last]);
+        }
+        let (a, b) = (j - 1, j);
+        let dt = self.t_s[b] - self.t_s[a];
+        if !self.valid[a] || !self.valid[b] || dt > max_bracket_s || dt <= 0.0 {
+            return None;
+        }
+        Some(interpolate(
+            &self.poses[a],
+            &self.poses[b],
+            (t_s - self.t_s[a]) / dt,
+        ))
+    }
 }
 
 /// Samples of all devices and tools of one acquisition, in arrival order
@@ -93,15 +117,19 @@ pub struct Recording {
 }
 
 impl Recording {
-    /// The readings of one tool, in the order they were recorded.
+    /// The readings of one tool, sorted by timestamp. The sort is stable,
+    /// so readings with equal timestamps keep their recorded order (and a
+    /// recording whose tool rows are already in time order, as the
+    /// recording format requires, comes back in that order); a NaN
+    /// timestamp sorts last.
     pub fn stream(&self, tool: Tool) -> Stream {
-        let mut s = Stream::default();
-        for x in self.samples.iter().filter(|x| x.tool == tool) {
-            s.t_s.push(x.t_host_s);
-            s.valid.push(x.valid);
-            s.poses.push(x.tool_in_device);
+        let mut readings: Vec<&Sample> = self.samples.iter().filter(|x| x.tool == tool).collect();
+        readings.sort_by(|a, b| a.t_host_s.total_cmp(&b.t_host_s));
+        Stream {
+            t_s: readings.iter().map(|x| x.t_host_s).collect(),
+            valid: readings.iter().map(|x| x.valid).collect(),
+            poses: readings.iter().map(|x| x.tool_in_device).collect(),
         }
-        s
     }
 
     /// Number of samples of `tool`, and how many of them are valid.
@@ -110,5 +138,66 @@ impl Recording {
             .iter()
             .filter(|x| x.tool == tool)
             .fold((0, 0), |(n, v), x| (n + 1, v + usize::from(x.valid)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::pose::pose_from_parts;
+
+    fn reading(t_host_s: f64, valid: bool, x_mm: f64) -> Sample {
+        Sample {
+            device: Device::Optical,
+            tool: Tool::Stylus,
+            t_host_s,
+            valid,
+            tool_in_device: pose_from_parts([x_mm, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]).unwrap(),
+            frame: None,
+        }
+    }
+
+    #[test]
+    fn a_stream_is_sorted_by_time_and_equal_stamps_keep_their_order() {
+        let mut samples = vec![
+            reading(0.2, true, 3.0),
+            reading(0.0, true, 1.0),
+            reading(0.1, true, 2.0),
+            reading(0.1, false, 4.0),
+        ];
+        samples.insert(
+            2,
+            Sample {
+                tool: Tool::Generator,
+                ..reading(0.05, true, 9.0)
+            },
+        );
+        let s = Recording { samples }.stream(Tool::Stylus);
+        assert_eq!(s.t_s, vec![0.0, 0.1, 0.1, 0.2]);
+        assert_eq!(s.valid, vec![true, true, false, true]);
+        let x: Vec<f64> = s.poses.iter().map(|p| p.translation.x).collect();
+        assert_eq!(x, vec![1.0, 2.0, 4.0, 3.0]);
+    }
+
+    #[test]
+    fn interpolation_stays_inside_valid_brackets() {
+        let s = Recording {
+            samples: vec![
+                reading(0.0, true, 0.0),
+                reading(0.1, true, 10.0),
+                reading(0.3, true, 30.0),
+                reading(0.35, false, 0.0),
+            ],
+        }
+        .stream(Tool::Stylus);
+        let x = |t: f64, max_bracket_s: f64| s.at(t, max_bracket_s).map(|p| p.translation.x);
+        assert!((x(0.025, 0.15).unwrap() - 2.5).abs() < 1e-12);
+        // 0.1-0.3 s is wider than the bracket allowed
+        assert_eq!(x(0.2, 0.15), None);
+        assert!((x(0.2, 0.25).unwrap() - 20.0).abs() < 1e-12);
+        // next to an invalid reading, and outside the stream
+        assert_eq!(x(0.32, 0.15), None);
+        assert_eq!(x(-0.01, 0.15), None);
+        assert_eq!(x(0.4, 0.15), None);
     }
 }

@@ -6,7 +6,7 @@
 use super::track::Track;
 use super::{MIN_POINTS, TemporalError};
 use crate::core::basis::{Normalisation, eval_into, n_terms};
-use crate::core::hybrid::{HybridError, Setup, TimedStream};
+use crate::core::hybrid::{HybridError, Setup};
 use crate::core::sample::{Recording, Tool};
 use nalgebra::Vector3;
 use std::collections::HashMap;
@@ -210,12 +210,12 @@ fn overlapping_samples(
     let mut samples = MagneticSamples::default();
     for (r, recording) in recordings.iter().enumerate() {
         let track = Track::new(recording, setup)?;
-        let magnetic = TimedStream::from_stream(&recording.stream(Tool::Receiver));
-        if magnetic.t_s.is_empty() {
+        let magnetic = recording.stream(Tool::Receiver);
+        if magnetic.is_empty() {
             return Err(HybridError::MissingTool("magnetic receiver").into());
         }
         let (t0, t1) = track.usable_span_s();
-        for i in 0..magnetic.t_s.len() {
+        for i in 0..magnetic.len() {
             let t_s = magnetic.t_s[i];
             let p = magnetic.poses[i].translation.vector;
             if !magnetic.valid[i] || !t_s.is_finite() || !p.iter().all(|v| v.is_finite()) {
