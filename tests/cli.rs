@@ -326,7 +326,29 @@ fn mean_position_error(a: &[emcal::io::pose_csv::PoseRow], b: &[emcal::io::pose_
 /// (the paper's set-up); checks every step and returns the grid's mean
 /// position error (mm) before and after correction, computed here from the
 /// files `correct` wrote and the simulator's truth.
-fn pattern_c_pipeline() -> (f64, f64) {
+/// What one run of the pattern C pipeline gave (the worked example of
+/// `docs/FORMATS.md` quotes these).
+struct Pipeline {
+    /// Mean grid position error before / after correction (mm).
+    before_mm: f64,
+    after_mm: f64,
+    /// EM samples of the two sweeps, and nodes of the truth grid.
+    sweep_samples: [usize; 2],
+    grid_nodes: usize,
+    /// `emcal latency` on the metal-free recording: (ms, sigma ms).
+    metal_free_ms: (f64, f64),
+    /// `report.json` of `emcal fit`, and what `emcal evaluate` printed.
+    report: serde_json::Value,
+    evaluation: serde_json::Value,
+}
+
+/// The pipeline runs once for all the tests that look at it.
+fn pattern_c_pipeline() -> &'static Pipeline {
+    static PIPELINE: std::sync::OnceLock<Pipeline> = std::sync::OnceLock::new();
+    PIPELINE.get_or_init(run_pattern_c_pipeline)
+}
+
+fn run_pattern_c_pipeline() -> Pipeline {
     let dir = tempfile::tempdir().unwrap();
     let s = dir.path().join("session");
     let o = emcal(&[
@@ -373,6 +395,7 @@ fn pattern_c_pipeline() -> (f64, f64) {
     let lat: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let ms = lat["latency_ms"].as_f64().unwrap();
     assert!((ms - 28.0).abs() < 0.5, "latency {ms} ms");
+    let metal_free_ms = (ms, lat["sigma_ms"].as_f64().unwrap());
 
     let model = dir.path().join("model.json");
     let report = dir.path().join("report.json");
@@ -433,12 +456,26 @@ fn pattern_c_pipeline() -> (f64, f64) {
         "{e}"
     );
     assert!(e["inside_fraction"].as_f64().unwrap() > 0.0);
-    (before, after)
+    let w = emcal::io::recording::read_recording(&s.join("W.csv")).unwrap();
+    let receiver = emcal::core::sample::Tool::Receiver;
+    Pipeline {
+        before_mm: before,
+        after_mm: after,
+        sweep_samples: [v.count(receiver).0, w.count(receiver).0],
+        grid_nodes: measured.len(),
+        metal_free_ms,
+        report: serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap(),
+        evaluation: e,
+    }
 }
 
 #[test]
 fn simulate_fit_correct_evaluate_pipeline_on_pattern_c() {
-    let (before, after) = pattern_c_pipeline();
+    let &Pipeline {
+        before_mm: before,
+        after_mm: after,
+        ..
+    } = pattern_c_pipeline();
     // the simulated distortion is in the paper's range, and the model helps
     assert!((15.0..=30.0).contains(&before), "uncorrected {before} mm");
     assert!(
@@ -447,15 +484,79 @@ fn simulate_fit_correct_evaluate_pipeline_on_pattern_c() {
     );
 }
 
-/// Issue 2's acceptance numbers. At the time of writing the engine reaches
-/// 3.0 mm (7.6x) on this set-up, so this is run on demand
-/// (`cargo test -- --ignored`) until the fit/simulator accuracy work lands.
+/// Issue 2's acceptance numbers: at most 1.2 mm mean error on the truth
+/// grid after correction, and at least 15 times better than uncorrected.
 #[test]
-
 fn pattern_c_meets_the_issue_accuracy_target() {
-    let (before, after) = pattern_c_pipeline();
+    let &Pipeline {
+        before_mm: before,
+        after_mm: after,
+        ..
+    } = pattern_c_pipeline();
     assert!(after <= 1.2, "corrected mean error {after} mm");
     assert!(before / after >= 15.0, "only {:.1}x better", before / after);
+}
+
+/// The results paragraph of the worked example in `docs/FORMATS.md`, as
+/// this run of the pipeline words it (numbers to the precision quoted).
+fn worked_example_lines(run: &Pipeline) -> Vec<String> {
+    let (r, e) = (&run.report, &run.evaluation);
+    let num = |v: &serde_json::Value| v.as_f64().unwrap();
+    vec![
+        format!(
+            "- `simulate` wrote two sweeps of {} and {} EM samples and a {}-node truth grid;",
+            run.sweep_samples[0], run.sweep_samples[1], run.grid_nodes
+        ),
+        format!(
+            "- `latency` on the metal-free recording found {:.2} +/- {:.2} ms (true 28);",
+            run.metal_free_ms.0, run.metal_free_ms.1
+        ),
+        format!(
+            "- `fit` took {:.2} +/- {:.2} ms from the in-place recording, chose degree {} for \
+             position and {} for orientation, estimated the accuracy at {:.2} mm and {:.2} deg, \
+             and found {:.0}% of the target volume covered;",
+            num(&r["latency_ms"]),
+            num(&r["latency_sigma_ms"]),
+            r["chosen_position_degree"],
+            r["chosen_orientation_degree"],
+            num(&r["estimated_accuracy_mm"]),
+            num(&r["estimated_accuracy_deg"]),
+            100.0 * num(&r["coverage_fraction"]),
+        ),
+        format!(
+            "- `evaluate` reported the grid's mean position error going from {:.2} mm to {:.2} mm \
+             ({:.1}x; {:.2} mm over the {:.0}% of nodes inside the sampled region).",
+            num(&e["position_mm"]["before"]["mean"]),
+            num(&e["position_mm"]["after"]["mean"]),
+            num(&e["improvement_factor"]),
+            num(&e["position_mm"]["after_inside"]["mean"]),
+            100.0 * num(&e["inside_fraction"]),
+        ),
+    ]
+}
+
+/// The worked example in `docs/FORMATS.md` quotes what the engine gives
+/// today: its results block must equal what this run produces, so the
+/// document cannot drift from the code. On a deliberate change of the
+/// engine, paste the block this test prints.
+#[test]
+fn formats_worked_example_quotes_what_the_pipeline_gives() {
+    let doc_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/FORMATS.md");
+    let doc = std::fs::read_to_string(&doc_path).unwrap();
+    let quoted: Vec<&str> = doc
+        .lines()
+        .skip_while(|l| !l.contains("worked-example-results: begin"))
+        .skip(1)
+        .take_while(|l| !l.contains("worked-example-results: end"))
+        .collect();
+    let produced = worked_example_lines(pattern_c_pipeline());
+    assert_eq!(
+        quoted,
+        produced,
+        "the worked example in {} no longer matches the engine; its results block should read:\n{}",
+        doc_path.display(),
+        produced.join("\n")
+    );
 }
 
 #[test]

@@ -1,6 +1,8 @@
 //! Pure numerics and data types of the calibration: poses, samples, the
-//! hybrid pairs, latency estimation, polynomial distortion models, cross
-//! validation and coverage. No I/O, no threads, no GUI.
+//! hybrid pairs, the clock mapping and latency estimation, polynomial
+//! distortion models, cross validation and coverage. No I/O, no GUI, and
+//! no thread outlives a call: the only threads are the latency search's
+//! two scoped ones (`temporal::search`), joined before it returns.
 
 pub mod basis;
 pub mod calibration;
