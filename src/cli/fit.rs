@@ -6,7 +6,7 @@ use crate::cli::progress;
 use crate::core::calibration::{CalibrationOptions, FitReport, LatencySource, calibrate};
 use crate::core::coverage::TargetVolume;
 use crate::core::model::FieldFamily;
-use crate::core::sample::{Recording, Tool};
+use crate::core::sample::{Recording, Tool, receiver_centroid_mm};
 use crate::io::model::{save_model, write_report};
 use crate::io::recording::read_recording;
 use crate::io::setup::read_setup;
@@ -76,22 +76,6 @@ fn parse_size(s: &str) -> Result<[f64; 3], String> {
         return Err("sizes must be positive".into());
     }
     Ok(v)
-}
-
-/// Mean valid receiver position over the sweeps (mm), if any.
-fn receiver_centroid(sweeps: &[Recording]) -> Option<[f64; 3]> {
-    let mut sum = [0.0; 3];
-    let mut n = 0usize;
-    for s in sweeps.iter().flat_map(|r| &r.samples) {
-        if s.tool == Tool::Receiver && s.valid {
-            let t = s.tool_in_device.translation.vector;
-            for a in 0..3 {
-                sum[a] += t[a];
-            }
-            n += 1;
-        }
-    }
-    (n > 0).then(|| sum.map(|v| v / n as f64))
 }
 
 /// Fail, naming the file, when a recording lacks valid samples of a tool
@@ -215,7 +199,7 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
         (centre, size) => {
             let centre_mm = match centre {
                 Some(c) => c,
-                None => receiver_centroid(&sweeps)
+                None => receiver_centroid_mm(&sweeps)
                     .context("no valid receiver sample to centre the target volume on")?,
             };
             Some(TargetVolume {

@@ -141,6 +141,24 @@ impl Recording {
     }
 }
 
+/// Mean position of the valid, finite receiver readings of `recordings`
+/// (transmitter frame, mm); None when there is none.
+pub fn receiver_centroid_mm<'a>(recordings: impl IntoIterator<Item = &'a Recording>) -> Option<[f64; 3]> {
+    let mut sum_mm = [0.0; 3];
+    let mut n = 0usize;
+    let readings = recordings.into_iter().flat_map(|r| &r.samples);
+    for s in readings.filter(|s| s.tool == Tool::Receiver && s.valid) {
+        let t = s.tool_in_device.translation.vector;
+        if t.iter().all(|x| x.is_finite()) {
+            for (a, sum) in sum_mm.iter_mut().enumerate() {
+                *sum += t[a];
+            }
+            n += 1;
+        }
+    }
+    (n > 0).then(|| sum_mm.map(|s| s / n as f64))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -177,6 +195,31 @@ mod tests {
         assert_eq!(s.valid, vec![true, true, false, true]);
         let x: Vec<f64> = s.poses.iter().map(|p| p.translation.x).collect();
         assert_eq!(x, vec![1.0, 2.0, 4.0, 3.0]);
+    }
+
+    #[test]
+    fn the_receiver_centroid_averages_valid_finite_readings_over_recordings() {
+        let receiver = |x_mm: f64, valid: bool| Sample {
+            device: Device::Magnetic,
+            tool: Tool::Receiver,
+            ..reading(0.0, valid, x_mm)
+        };
+        let mut nan = receiver(0.0, true);
+        nan.tool_in_device.translation.x = f64::NAN;
+        let a = Recording {
+            samples: vec![
+                receiver(1.0, true),
+                receiver(100.0, false),
+                reading(0.0, true, 50.0),
+                nan,
+            ],
+        };
+        let b = Recording {
+            samples: vec![receiver(2.0, true), receiver(6.0, true)],
+        };
+        assert_eq!(receiver_centroid_mm([&a, &b]), Some([3.0, 0.0, 0.0]));
+        assert_eq!(receiver_centroid_mm([&a]), Some([1.0, 0.0, 0.0]));
+        assert_eq!(receiver_centroid_mm(std::iter::empty()), None);
     }
 
     #[test]
