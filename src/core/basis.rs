@@ -1,4 +1,4 @@
-//! Trivariate monomial bases of total degree r (METHOD.md eq. 12-14) on
+//! Trivariate monomial bases of total degree r (`docs/METHOD.md` section 3, paper eqs. 12-14) on
 //! centred and scaled coordinates, so the least-squares problems stay well
 //! conditioned whatever the volume's size and position.
 //!

@@ -1,6 +1,6 @@
-//! Calibration pairs in the transmitter frame (METHOD.md "Frames and the
-//! hybrid"): for every valid magnetic sample, the optical truth of the same
-//! receiver at the same instant,
+//! Calibration pairs in the transmitter frame (`docs/METHOD.md` section 1,
+//! "Frames and calibration pairs"): for every valid magnetic sample, the
+//! optical truth of the same receiver at the same instant,
 //! `receiver_in_transmitter_true = (generator_marker_in_camera * transmitter_in_generator_marker)^-1
 //!     * stylus_marker_in_camera * receiver_in_stylus_marker`,
 //! with the optical poses interpolated at the magnetic time mapped onto the
@@ -62,7 +62,7 @@ pub enum HybridError {
 }
 
 /// The optical truth of the receiver in the transmitter frame from the two
-/// marker poses (METHOD.md, transmitter-frame form of eqs. 3-5).
+/// marker poses (`docs/METHOD.md` section 1: the transmitter-frame form of paper eqs. 3-5).
 pub fn receiver_in_transmitter_from_optical(
     setup: &Setup,
     generator_marker_in_camera: &Pose,

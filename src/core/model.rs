@@ -3,7 +3,7 @@
 //! another to the orientation error vector `q_e` (vector part of the unit
 //! quaternion of `R_true * R_meas^T`, scalar part >= 0). Fitting (stable
 //! least squares on a normalised basis), prediction and correction
-//! (METHOD.md eqs. 12-17). The family enum leaves room for RBFs.
+//! (`docs/METHOD.md` sections 3 and 6, paper eqs. 12-17). The family enum leaves room for RBFs.
 //!
 //! Fitting goes through [`LeastSquares`]: a Householder QR of the normalised
 //! design matrix at the highest candidate degree, reduced to its triangular

@@ -3,7 +3,7 @@
 //!
 //! Naming convention: `a_in_b` is the pose of frame `a` expressed in frame
 //! `b`, i.e. it maps `a` coordinates to `b` coordinates (`T_b_a` in
-//! METHOD.md).
+//! `docs/METHOD.md`).
 
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 

@@ -1,4 +1,4 @@
-//! Model selection by cross-validation (METHOD.md section 2.5): the paper's
+//! Model selection by cross-validation (`docs/METHOD.md` section 4; the paper's section 2.5): the paper's
 //! 2-fold scheme for two sweeps, K-fold on spatially contiguous blocks for
 //! one, and the estimated accuracy of eq. 18.
 //!

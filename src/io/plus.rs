@@ -1,6 +1,6 @@
 //! PLUS / IGSIO sequence files (`.igs.mha`, `.seq.mha`, `.igs.nrrd`): import tracking data as a recording, export recordings and corrected streams.
 //!
-//! Format notes: `shared/specs/plus-sequence-file.md`. Tracking only: the
+//! Format notes: `docs/protocols/plus-sequence-file.md`. Tracking only: the
 //! header's per-frame fields `Seq_Frame<i>_<Name>Transform` (16 numbers, a
 //! 4x4 row-major matrix, translation in mm), `<Name>TransformStatus`
 //! (anything but `OK` means "do not use the matrix") and `Timestamp`

@@ -1,5 +1,5 @@
 //! Temporal calibration: the latency (and clock drift) between the magnetic
-//! and optical streams (`docs/METHOD.md`, "Temporal calibration"), from a
+//! and optical streams (`docs/METHOD.md` section 2), from a
 //! dedicated recording (metal-free or in-place strokes) or from the
 //! calibration sweeps. One report out, whichever way in.
 //!

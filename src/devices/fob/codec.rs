@@ -1,7 +1,7 @@
 //! Flock of Birds codec: commands and phasing-bit framed data records
 //! (POSITION/QUATERNION), 14-bit unpacking and scaling. Bytes in, records out; no I/O.
 //!
-//! Byte-level facts are from `shared/specs/ascension-fob.md`:
+//! Byte-level facts are from `docs/protocols/ascension-fob.md`:
 //! - every command is one byte, optionally followed by data bytes; parameter
 //!   words are plain 16-bit little-endian;
 //! - a data record is a sequence of 16-bit words, each sent as two bytes
@@ -14,7 +14,7 @@
 //!   72 in with POSITION SCALING = 1, 144 in with an extended range transmitter);
 //!   quaternion components = word / 32768.
 //!
-//! Frame conventions (to be verified on hardware, spec section 3.5): the
+//! Frame conventions (to be verified on hardware, protocol notes "Conventions"): the
 //! position is that of the receiver in the transmitter frame. The Bird's
 //! rotation outputs appear to describe the transmitter -> sensor
 //! direction-cosine rotation, i.e. the *inverse* of receiver-in-transmitter;
@@ -27,7 +27,7 @@ use crate::core::pose::{Pose, PoseError, pose_from_parts, pose_to_parts};
 /// Full scale of a 14-bit word: `w / 32768` spans [-1, 1).
 pub const WORD_SCALE: f64 = 32768.0;
 
-/// Command bytes (spec section 2).
+/// Command bytes (protocol notes, "Commands").
 pub mod cmd {
     pub const POINT: u8 = b'B';
     pub const STREAM: u8 = b'@';
@@ -41,7 +41,7 @@ pub mod cmd {
     pub const TO_FBB_BASE: u8 = 0xF0;
 }
 
-/// EXAMINE / CHANGE VALUE parameter numbers used by emcal (spec section 4).
+/// EXAMINE / CHANGE VALUE parameter numbers used by emcal (protocol notes, "Commands").
 pub mod param {
     pub const BIRD_STATUS: u8 = 0;
     pub const SOFTWARE_REVISION: u8 = 1;
@@ -137,7 +137,7 @@ impl RecordLayout {
     }
 }
 
-/// Position full scale (spec section 3.3).
+/// Position full scale (protocol notes, "Data records").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum PositionRange {
     /// Standard range, POSITION SCALING = 0: +-36 in.
@@ -172,7 +172,7 @@ impl PositionRange {
     }
 }
 
-/// Hemisphere of operation (`L` command, spec section 6).
+/// Hemisphere of operation (`L` command, protocol notes, "Commands").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Hemisphere {
     /// +X
@@ -232,7 +232,7 @@ impl Hemisphere {
 pub enum RotationConvention {
     /// The quaternion is the transmitter -> sensor rotation (the inverse of
     /// receiver-in-transmitter), as PLUS and IGSTK treat the Bird's rotation
-    /// outputs. Default; verify on hardware (spec section 3.5).
+    /// outputs. Default; verify on hardware (protocol notes, "Conventions").
     #[default]
     TransmitterToSensor,
     /// The quaternion already is receiver-in-transmitter.
@@ -685,7 +685,7 @@ impl<T: Copy> RecordDecoder<T> {
     }
 }
 
-/// Text of an ERROR CODE value (spec section 4, after VRPN's transcription
+/// Text of an ERROR CODE value (protocol notes, "Commands"; after VRPN's transcription
 /// of the manual's table).
 pub fn error_message(code: u8) -> &'static str {
     match code {

@@ -2,7 +2,7 @@
 //! serial port: transport on top of the I/O-free [`codec`].
 //!
 //! One standalone bird (GROUP MODE off) in POSITION/QUATERNION format. The
-//! bring-up follows the spec's minimal host flow: RTS reset, `B` to leave
+//! bring-up follows `docs/protocols/ascension-fob.md`: RTS reset, `B` to leave
 //! stream mode, `O 1` to confirm the link, format `]`, hemisphere `L`,
 //! POSITION SCALING for the range, GROUP MODE 0, `F` (run), a check of the
 //! ERROR CODE, then `@` (stream) or one `B` per read (point mode).

@@ -1,7 +1,7 @@
 //! OpenIGTLink codec: 58-byte header (v1/v2/v3), CRC-64, TRANSFORM, STATUS,
 //! TDATA bodies and v3 metadata. Bytes in, messages out; no I/O.
 //!
-//! Layout facts are from `shared/specs/openigtlink.md`: all numbers are
+//! Layout facts are from `docs/protocols/openigtlink.md`: all numbers are
 //! big-endian; the header is `V (u16) | TYPE (12) | DEVICE_NAME (20) |
 //! TIME_STAMP (u64, 32.32 fixed point) | BODY_SIZE (u64) | CRC (u64)`; the CRC
 //! is CRC-64/ECMA-182 (poly 0x42F0E1EBA9EA3693, init 0, no reflection, no
@@ -349,7 +349,7 @@ impl Transform {
 /// A STATUS body.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Status {
-    /// 1 = OK; see the spec for the others.
+    /// 1 = OK; the others are listed in `docs/protocols/openigtlink.md`.
     pub code: u16,
     pub subcode: i64,
     /// Free text, at most 20 bytes.

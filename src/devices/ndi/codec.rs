@@ -1,7 +1,7 @@
 //! NDI Combined API codec: command framing and reply parsing (CRC-16,
 //! ERROR replies, TX and BX tracking replies). Bytes in, messages out; no I/O.
 //!
-//! Everything here follows `shared/specs/ndi-combined-api.md`: commands are
+//! Everything here follows `docs/protocols/ndi-combined-api.md`: commands are
 //! `NAME:params` + CRC-16/ARC as four upper-case hex digits + CR; ASCII
 //! replies are `payload` + CRC + CR; binary replies (BX) start with the bytes
 //! `C4 A5`, carry a little-endian body length, a header CRC and a body CRC.
@@ -407,7 +407,7 @@ pub fn pvwr_chunks(rom: &[u8]) -> Result<Vec<(u16, [u8; PVWR_CHUNK_BYTES])>, Rep
         .collect())
 }
 
-/// The meaning of a device `ERRORxx` code (spec section 5).
+/// The meaning of a device `ERRORxx` code (protocol notes, "Error codes").
 pub fn error_message(code: u8) -> &'static str {
     match code {
         0x01 => "invalid command",

@@ -233,7 +233,7 @@ impl NdiTracker {
     }
 
     /// Send one command and wait for its ASCII reply; ERROR replies become
-    /// `DeviceError::Device` with the spec's message.
+    /// `DeviceError::Device` with the code's meaning (`codec::error_message`).
     fn command(&mut self, cmd: &Command, timeout: Duration) -> Result<String, DeviceError> {
         let name = cmd.name();
         let link = self.link()?;

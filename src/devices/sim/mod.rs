@@ -5,7 +5,7 @@
 //! the fixed transforms, a free-hand hand model and the sweep patterns A-E.
 //! Seeded and reproducible. Writes the same recordings as real devices.
 //!
-//! Frames (METHOD.md): the camera sees the generator marker (fixed) and the
+//! Frames (`docs/METHOD.md` section 1): the camera sees the generator marker (fixed) and the
 //! stylus marker; the EM tracker reports `receiver_in_transmitter`. The true
 //! fixed transforms differ slightly from [`Rig::nominal_setup`] (what the
 //! user calibrated), and
