@@ -299,7 +299,8 @@ impl Problem {
         sc: &mut Scratch,
     ) -> Option<([f64; 2], Option<Fit>)> {
         let columns = Columns { unknowns };
-        let raw = self.accumulate_equations(&self.clock(latency_s, drift_ppm), columns, sc);
+        let clock = self.clock(latency_s, drift_ppm);
+        let raw = self.accumulate_equations(&clock, columns, sc);
         let projected = self.project_out_distortion(raw, columns, sc);
         // k basis functions per block for each of the three coordinates
         let dof = (3 * projected.points) as f64 - (3 * self.terms * projected.blocks_used + unknowns) as f64;
@@ -312,7 +313,7 @@ impl Problem {
         if !stats {
             return Some((step.into(), None));
         }
-        let fit = self.statistics(latency_s, drift_ppm, columns, &e, &inverse, dof, sc);
+        let fit = self.statistics(&clock, columns, &e, &inverse, dof, sc);
         Some((step.into(), Some(fit)))
     }
 
@@ -462,12 +463,10 @@ impl Problem {
     /// The fit's statistics at the converged point: residual variance,
     /// the lag's (and drift's) variance from the curvature and from the
     /// cluster sums of the projected scores (sandwich), the median speed
-    /// and the fitted distortion offsets.
-    #[allow(clippy::too_many_arguments)]
+    /// and the fitted distortion offsets, at the lag and drift of `clock`.
     fn statistics(
         &self,
-        latency_s: f64,
-        drift_ppm: f64,
+        clock: &ClockCorrection,
         columns: Columns,
         e: &Equations,
         inverse: &Matrix2<f64>,
@@ -530,8 +529,8 @@ impl Problem {
             std::array::from_fn(|u| if u < p { v[(u, u)] * factor } else { 0.0 })
         };
         Fit {
-            latency_s,
-            drift_ppm,
+            latency_s: clock.latency_s,
+            drift_ppm: clock.drift_ppm,
             var_naive: sandwich(&e.instrument_gram, sigma2_mm2),
             var_sandwich: sandwich(&meat, small_sample),
             sigma2_mm2,
