@@ -338,7 +338,7 @@ struct Pipeline {
     /// `emcal latency` on the metal-free recording: (ms, sigma ms).
     metal_free_ms: (f64, f64),
     /// `report.json` of `emcal fit`, and what `emcal evaluate` printed.
-    report: serde_json::Value,
+    report: emcal::io::model::ReportFile,
     evaluation: serde_json::Value,
 }
 
@@ -464,7 +464,7 @@ fn run_pattern_c_pipeline() -> Pipeline {
         sweep_samples: [v.count(receiver).0, w.count(receiver).0],
         grid_nodes: measured.len(),
         metal_free_ms,
-        report: serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap(),
+        report: r,
         evaluation: e,
     }
 }
@@ -512,16 +512,16 @@ fn worked_example_lines(run: &Pipeline) -> Vec<String> {
             run.metal_free_ms.0, run.metal_free_ms.1
         ),
         format!(
-            "- `fit` took {:.2} +/- {:.2} ms from the in-place recording, chose degree {} for \
-             position and {} for orientation, estimated the accuracy at {:.2} mm and {:.2} deg, \
-             and found {:.0}% of the target volume covered;",
-            num(&r["latency_ms"]),
-            num(&r["latency_sigma_ms"]),
-            r["chosen_position_degree"],
-            r["chosen_orientation_degree"],
-            num(&r["estimated_accuracy_mm"]),
-            num(&r["estimated_accuracy_deg"]),
-            100.0 * num(&r["coverage_fraction"]),
+            "- `fit` took {:.2} +/- {:.2} ms from the in-place recording, chose {} for position \
+             and {} for orientation, estimated the accuracy at {:.2} mm and {:.2} deg, and found \
+             {:.0}% of the target volume covered;",
+            r.latency_ms,
+            r.latency_sigma_ms,
+            r.chosen_position.label(),
+            r.chosen_orientation.label(),
+            r.estimated_accuracy_mm,
+            r.estimated_accuracy_deg,
+            100.0 * r.coverage_fraction,
         ),
         format!(
             "- `evaluate` reported the grid's mean position error going from {:.2} mm to {:.2} mm \
