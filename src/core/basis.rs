@@ -13,7 +13,7 @@
 //! share one QR factorisation between all candidate degrees, and the model
 //! file stores coefficients in this order.
 
-use crate::core::coverage::TargetVolume;
+use crate::core::coverage::{TargetVolume, bounding_box};
 use serde::{Deserialize, Serialize};
 
 /// Highest total degree supported (286 terms). Evaluation uses fixed-size
@@ -44,7 +44,7 @@ impl Normalisation {
     /// points ignored). Half extents are at least [`MIN_HALF_EXTENT_MM`].
     /// Returns `None` if no point is finite.
     pub fn from_points(points_mm: &[[f64; 3]]) -> Option<Self> {
-        let (lo, hi) = bounding_box_mm(points_mm)?;
+        let (lo, hi) = bounding_box(points_mm)?;
         Some(Self {
             centre_mm: std::array::from_fn(|a| 0.5 * (lo[a] + hi[a])),
             half_extent_mm: std::array::from_fn(|a| (0.5 * (hi[a] - lo[a])).max(MIN_HALF_EXTENT_MM)),
@@ -79,22 +79,6 @@ impl Normalisation {
                 .iter()
                 .all(|v| v.is_finite() && *v >= MIN_HALF_EXTENT_MM && *v < 1e9)
     }
-}
-
-/// Lower and upper corners of the axis-aligned bounding box of the finite
-/// points of `points_mm` (non-finite ones ignored); None if none is finite.
-pub fn bounding_box_mm(points_mm: &[[f64; 3]]) -> Option<([f64; 3], [f64; 3])> {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    let mut any = false;
-    for p in points_mm.iter().filter(|p| p.iter().all(|v| v.is_finite())) {
-        any = true;
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
-    any.then_some((lo, hi))
 }
 
 /// Number of monomials of total degree <= r in three variables:
@@ -235,11 +219,6 @@ mod tests {
         assert_eq!(n.half_extent_mm, [10.0, 20.0, MIN_HALF_EXTENT_MM]);
         assert_eq!(n.apply([30.0, -20.0, 6.0]), [1.0, -1.0, 1.0]);
         assert!(Normalisation::from_points(&[]).is_none());
-        assert_eq!(
-            bounding_box_mm(&[[1.0, 5.0, -2.0], [f64::INFINITY, 0.0, 0.0], [3.0, -1.0, 4.0]]),
-            Some(([1.0, -1.0, -2.0], [3.0, 5.0, 4.0]))
-        );
-        assert_eq!(bounding_box_mm(&[[f64::NAN, 0.0, 0.0]]), None);
         let v = Normalisation::from_volume(&TargetVolume {
             centre_mm: [1.0, 2.0, 3.0],
             size_mm: [200.0, 200.0, 20.0],
