@@ -1,4 +1,4 @@
-//! Trivariate monomial bases of total degree r (METHOD.md eq. 12-14) on
+//! Trivariate monomial bases of total degree r (`docs/METHOD.md` section 3, paper eqs. 12-14) on
 //! centred and scaled coordinates, so the least-squares problems stay well
 //! conditioned whatever the volume's size and position.
 //!
@@ -13,7 +13,7 @@
 //! share one QR factorisation between all candidate degrees, and the model
 //! file stores coefficients in this order.
 
-use crate::core::coverage::TargetVolume;
+use crate::core::coverage::{TargetVolume, bounding_box};
 use serde::{Deserialize, Serialize};
 
 /// Highest total degree supported (286 terms). Evaluation uses fixed-size
@@ -44,17 +44,8 @@ impl Normalisation {
     /// points ignored). Half extents are at least [`MIN_HALF_EXTENT_MM`].
     /// Returns `None` if no point is finite.
     pub fn from_points(points_mm: &[[f64; 3]]) -> Option<Self> {
-        let mut lo = [f64::INFINITY; 3];
-        let mut hi = [f64::NEG_INFINITY; 3];
-        let mut any = false;
-        for p in points_mm.iter().filter(|p| p.iter().all(|v| v.is_finite())) {
-            any = true;
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
-        }
-        any.then(|| Self {
+        let (lo, hi) = bounding_box(points_mm)?;
+        Some(Self {
             centre_mm: std::array::from_fn(|a| 0.5 * (lo[a] + hi[a])),
             half_extent_mm: std::array::from_fn(|a| (0.5 * (hi[a] - lo[a])).max(MIN_HALF_EXTENT_MM)),
         })
