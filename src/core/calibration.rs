@@ -204,17 +204,10 @@ pub fn default_volume(points_mm: &[[f64; 3]]) -> TargetVolume {
     }
 }
 
+/// Largest side of the finite points' bounding box (mm), 0 with none.
 fn spread_mm(points: &[[f64; 3]]) -> f64 {
-    (0..3)
-        .map(|a| {
-            let (lo, hi) = points
-                .iter()
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| {
-                    (l.min(p[a]), h.max(p[a]))
-                });
-            hi - lo
-        })
-        .fold(0.0, f64::max)
+    crate::core::coverage::bounding_box(points)
+        .map_or(0.0, |(lo, hi)| (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max))
 }
 
 /// Refuse data no model can be built on, in plain words.

@@ -266,7 +266,7 @@ pub fn spatial_folds(points_mm: &[[f64; 3]], k: usize) -> (Vec<usize>, usize) {
     if n == 0 {
         return (vec![], k);
     }
-    let (lo, hi) = bbox(points_mm);
+    let (lo, hi) = crate::core::coverage::bounding_box(points_mm).unwrap_or(([0.0; 3], [0.0; 3]));
     let ext: [f64; 3] = std::array::from_fn(|a| (hi[a] - lo[a]).max(1.0));
     let block = (ext[0] * ext[1] * ext[2] / (4 * k) as f64)
         .cbrt()
@@ -301,21 +301,6 @@ pub fn spatial_folds(points_mm: &[[f64; 3]], k: usize) -> (Vec<usize>, usize) {
         folds[i] = rank * k / n;
     }
     (folds, k)
-}
-
-fn bbox(points: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in points.iter().filter(|p| p.iter().all(|v| v.is_finite())) {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
-    if lo[0] > hi[0] {
-        return ([0.0; 3], [0.0; 3]);
-    }
-    (lo, hi)
 }
 
 /// Held-out error sums of one fold for one candidate.
