@@ -28,6 +28,9 @@ pub enum LatencySource<'a> {
     FixedMs(f64),
     /// Estimated from the calibration sweeps themselves (the default).
     FromSweeps,
+    /// Already estimated (e.g. by the wizard's latency step): used as is,
+    /// not estimated again.
+    Report(&'a LatencyReport),
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -247,6 +250,7 @@ pub fn calibrate(
     let latency_report = match latency {
         LatencySource::Dedicated(rec) => temporal::estimate_dedicated(rec, setup, &options.latency)?,
         LatencySource::FromSweeps => temporal::estimate_from_sweeps(sweeps, setup, &options.latency)?,
+        LatencySource::Report(report) => report.clone(),
         LatencySource::FixedMs(ms) => {
             if !ms.is_finite() {
                 return Err(CalibrationError::Invalid(format!(
