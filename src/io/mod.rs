@@ -2,6 +2,7 @@
 //! PLUS sequence files; and the atomic write every user file goes through.
 
 pub mod model;
+pub mod numtext;
 pub mod plus;
 pub mod pose_csv;
 pub mod recording;
@@ -30,13 +31,85 @@ impl FormatError {
     }
 }
 
-/// Write a file atomically: write a temporary file next to `path`, flush
-/// and sync it, then rename it over `path`. Readers see the old or the new
-/// content, never a half-written file.
-pub fn write_atomic(
-    path: &Path,
-    write: impl FnOnce(&mut dyn Write) -> std::io::Result<()>,
-) -> std::io::Result<()> {
+/// Reads lines out of a large reused buffer (no allocation per line): the
+/// fast path of the CSV readers. A line handed out is complete; rows
+/// already in the buffer are handed out before the input is read again (so
+/// a pipe's rows flow as they come).
+pub struct LineReader<R> {
+    input: R,
+    buf: Vec<u8>,
+    start: usize,
+    end: usize,
+    eof: bool,
+}
+
+/// Longest line a CSV reader accepts (a file without line breaks is not a
+/// CSV, and must not grow the buffer without bound).
+pub const MAX_LINE_BYTES: usize = 1 << 20;
+
+impl<R: std::io::Read> LineReader<R> {
+    /// A reader with a buffer of `capacity` bytes (grown up to
+    /// [`MAX_LINE_BYTES`] for a longer line).
+    pub fn new(input: R, capacity: usize) -> Self {
+        Self {
+            input,
+            buf: vec![0; capacity.max(64)],
+            start: 0,
+            end: 0,
+            eof: false,
+        }
+    }
+
+    /// The next line without its line break, or `None` at the end.
+    pub fn next_line(&mut self) -> std::io::Result<Option<&[u8]>> {
+        loop {
+            if let Some(k) = memchr::memchr(b'\n', &self.buf[self.start..self.end]) {
+                let line = self.start..self.start + k;
+                self.start += k + 1;
+                return Ok(Some(&self.buf[line]));
+            }
+            if self.eof {
+                if self.start < self.end {
+                    let line = self.start..self.end;
+                    self.start = self.end;
+                    return Ok(Some(&self.buf[line]));
+                }
+                return Ok(None);
+            }
+            if self.start > 0 {
+                self.buf.copy_within(self.start..self.end, 0);
+                self.end -= self.start;
+                self.start = 0;
+            }
+            if self.end == self.buf.len() {
+                if self.buf.len() >= MAX_LINE_BYTES {
+                    return Err(std::io::Error::new(
+                        std::io::ErrorKind::InvalidData,
+                        format!("line longer than {MAX_LINE_BYTES} bytes"),
+                    ));
+                }
+                let n = (self.buf.len() * 2).min(MAX_LINE_BYTES);
+                self.buf.resize(n, 0);
+            }
+            let n = loop {
+                match self.input.read(&mut self.buf[self.end..]) {
+                    Ok(n) => break n,
+                    Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                    Err(e) => return Err(e),
+                }
+            };
+            if n == 0 {
+                self.eof = true;
+            } else {
+                self.end += n;
+            }
+        }
+    }
+}
+
+/// Hidden temporary name next to `path` (same directory, so the final
+/// rename never crosses file systems): `.NAME.<tag>-<pid>`.
+fn sibling(path: &Path, tag: &str) -> std::io::Result<PathBuf> {
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),
@@ -44,19 +117,238 @@ pub fn write_atomic(
     let name = path
         .file_name()
         .ok_or_else(|| std::io::Error::new(std::io::ErrorKind::InvalidInput, "path has no file name"))?;
-    let tmp = dir.join(format!(".{}.tmp-{}", name.to_string_lossy(), std::process::id()));
-    let result = (|| {
-        let file = std::fs::File::create(&tmp)?;
-        let mut w = std::io::BufWriter::new(file);
-        write(&mut w)?;
-        let file = w.into_inner().map_err(|e| e.into_error())?;
-        file.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
+    Ok(dir.join(format!(
+        ".{}.{tag}-{}",
+        name.to_string_lossy(),
+        std::process::id()
+    )))
+}
+
+/// Create `tmp`, let `write` fill it through a large buffer, flush and sync.
+fn write_temp(tmp: &Path, write: impl FnOnce(&mut dyn Write) -> std::io::Result<()>) -> std::io::Result<()> {
+    let file = std::fs::File::create(tmp)?;
+    let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
+    write(&mut w)?;
+    let file = w.into_inner().map_err(|e| e.into_error())?;
+    file.sync_all()
+}
+
+/// Write a file atomically: write a temporary file next to `path`, flush
+/// and sync it, then rename it over `path`. Readers see the old or the new
+/// content, never a half-written file. The temporary file is removed on any
+/// error, and also when the process is stopped by SIGINT or SIGTERM while
+/// writing (see [`TempFile`]); only SIGKILL or a power cut can leave one
+/// (a hidden `.NAME.tmp-PID`, never in place of `path`).
+pub fn write_atomic(
+    path: &Path,
+    write: impl FnOnce(&mut dyn Write) -> std::io::Result<()>,
+) -> std::io::Result<()> {
+    let tmp = TempFile::new(sibling(path, "tmp")?);
+    write_temp(tmp.path(), write)?;
+    std::fs::rename(tmp.path(), path)?;
+    tmp.keep();
+    Ok(())
+}
+
+/// Write several files so that either all of them get their new content or
+/// none changes (e.g. a model and its report): every content goes to its
+/// own synced temporary file first; only then are they renamed into place,
+/// and if one rename fails, the files already renamed get their old content
+/// back (or are removed, if they did not exist before).
+pub fn write_all_or_nothing(files: &[(&Path, &[u8])]) -> std::io::Result<()> {
+    let mut temps = Vec::with_capacity(files.len());
+    for (path, bytes) in files {
+        let tmp = TempFile::new(sibling(path, "tmp")?);
+        write_temp(tmp.path(), |w| w.write_all(bytes))?;
+        temps.push(tmp);
     }
-    result
+    // Keep the old contents under a second name until every rename is done.
+    let mut backups: Vec<Option<TempFile>> = Vec::with_capacity(files.len());
+    for (path, _) in files {
+        if path.exists() {
+            let b = TempFile::new(sibling(path, "old")?);
+            let _ = std::fs::remove_file(b.path());
+            if std::fs::hard_link(path, b.path()).is_err() {
+                std::fs::copy(path, b.path())?;
+            }
+            backups.push(Some(b));
+        } else {
+            backups.push(None);
+        }
+    }
+    for (k, ((path, _), tmp)) in files.iter().zip(&temps).enumerate() {
+        if let Err(e) = std::fs::rename(tmp.path(), path) {
+            // Undo the renames done so far.
+            for ((done, _), backup) in files.iter().zip(&backups).take(k) {
+                let _ = match backup {
+                    Some(b) => std::fs::rename(b.path(), done),
+                    None => std::fs::remove_file(done),
+                };
+            }
+            return Err(e);
+        }
+    }
+    for t in temps {
+        t.keep();
+    }
+    Ok(())
+}
+
+/// A temporary file (or empty directory) removed when dropped, unless
+/// [`TempFile::keep`] was called; while it exists, SIGINT, SIGTERM and
+/// SIGHUP remove it before the process
+/// dies (on Unix; a handler is installed on first use where the signal still
+/// has its default action, so programs with their own handler keep it).
+pub struct TempFile {
+    path: PathBuf,
+    slot: Option<usize>,
+}
+
+impl TempFile {
+    /// Register `path` (the file need not exist yet).
+    pub fn new(path: PathBuf) -> Self {
+        let slot = signal_cleanup::register(&path);
+        Self { path, slot }
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The file was renamed away or is wanted: do not remove it.
+    pub fn keep(mut self) {
+        if let Some(s) = self.slot.take() {
+            signal_cleanup::unregister(s);
+        }
+        self.path = PathBuf::new();
+    }
+}
+
+impl Drop for TempFile {
+    fn drop(&mut self) {
+        if let Some(s) = self.slot.take() {
+            signal_cleanup::unregister(s);
+        }
+        if !self.path.as_os_str().is_empty() && std::fs::remove_file(&self.path).is_err() {
+            let _ = std::fs::remove_dir(&self.path);
+        }
+    }
+}
+
+/// The signal side of [`TempFile`]: a fixed table of C strings the handler
+/// unlinks (both `unlink` and re-raising are async-signal-safe; the handler
+/// takes no lock and allocates nothing).
+#[cfg(unix)]
+mod signal_cleanup {
+    use std::ffi::CString;
+    use std::os::unix::ffi::OsStrExt;
+    use std::path::Path;
+    use std::sync::Once;
+    use std::sync::atomic::{AtomicBool, AtomicPtr, Ordering};
+
+    const SLOTS: usize = 64;
+    static PATHS: [AtomicPtr<libc::c_char>; SLOTS] = [const { AtomicPtr::new(std::ptr::null_mut()) }; SLOTS];
+    /// Set by the handler before it reads the table: a slot emptied after
+    /// that is not freed (the handler may still be using its string).
+    static HANDLING: AtomicBool = AtomicBool::new(false);
+    static INSTALL: Once = Once::new();
+
+    extern "C" fn on_signal(sig: libc::c_int) {
+        HANDLING.store(true, Ordering::SeqCst);
+        // files first, then (empty by then) directories
+        for remove in [libc::unlink, libc::rmdir] {
+            for slot in &PATHS {
+                let p = slot.load(Ordering::SeqCst);
+                if !p.is_null() {
+                    // SAFETY: `p` came from `CString::into_raw` and is not freed while HANDLING is set.
+                    unsafe {
+                        remove(p);
+                    }
+                }
+            }
+        }
+        // SAFETY: restoring the default action and re-raising are async-signal-safe;
+        // the process then ends as it would have without this handler.
+        unsafe {
+            libc::signal(sig, libc::SIG_DFL);
+            libc::raise(sig);
+        }
+    }
+
+    fn install() {
+        for sig in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
+            // SAFETY: plain sigaction calls on a zeroed struct; the handler is async-signal-safe.
+            unsafe {
+                let mut old: libc::sigaction = std::mem::zeroed();
+                if libc::sigaction(sig, std::ptr::null(), &mut old) != 0 || old.sa_sigaction != libc::SIG_DFL
+                {
+                    continue;
+                }
+                let mut new: libc::sigaction = std::mem::zeroed();
+                new.sa_sigaction = on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
+                libc::sigemptyset(&mut new.sa_mask);
+                libc::sigaction(sig, &new, std::ptr::null_mut());
+            }
+        }
+    }
+
+    pub fn register(path: &Path) -> Option<usize> {
+        INSTALL.call_once(install);
+        let c = CString::new(path.as_os_str().as_bytes()).ok()?;
+        let raw = c.into_raw();
+        for (i, slot) in PATHS.iter().enumerate() {
+            if slot
+                .compare_exchange(std::ptr::null_mut(), raw, Ordering::SeqCst, Ordering::SeqCst)
+                .is_ok()
+            {
+                return Some(i);
+            }
+        }
+        // table full: not registered (still removed on errors and drop)
+        // SAFETY: `raw` came from `into_raw` above and was not shared.
+        drop(unsafe { CString::from_raw(raw) });
+        None
+    }
+
+    pub fn unregister(i: usize) {
+        let p = PATHS[i].swap(std::ptr::null_mut(), Ordering::SeqCst);
+        if !p.is_null() && !HANDLING.load(Ordering::SeqCst) {
+            // SAFETY: `p` came from `into_raw` in `register`; the slot no longer holds it
+            // and no handler has started reading the table.
+            drop(unsafe { CString::from_raw(p) });
+        }
+    }
+}
+
+#[cfg(not(unix))]
+mod signal_cleanup {
+    pub fn register(_: &std::path::Path) -> Option<usize> {
+        None
+    }
+    pub fn unregister(_: usize) {}
+}
+
+/// Refuse to replace an existing file unless `force`: recordings and other
+/// outputs are never overwritten by accident.
+pub fn refuse_existing(path: &Path, force: bool, what: &str) -> std::io::Result<()> {
+    if !force && std::fs::symlink_metadata(path).is_ok() {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::AlreadyExists,
+            format!(
+                "{} already exists; emcal does not overwrite {what} (choose another name, or pass --force to replace it)",
+                path.display()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Whether two paths name the same existing file (after following links).
+pub fn same_file(a: &Path, b: &Path) -> bool {
+    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    }
 }
 
 #[cfg(test)]
@@ -75,5 +367,34 @@ mod tests {
         assert!(err.is_err());
         assert_eq!(std::fs::read_to_string(&p).unwrap(), "new");
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn all_or_nothing_restores_the_first_file_when_the_second_rename_fails() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = dir.path().join("model.json");
+        let b = dir.path().join("report.json");
+        std::fs::write(&a, "old model").unwrap();
+        // a directory in the way: its temp file is written, the rename fails
+        std::fs::create_dir(&b).unwrap();
+        std::fs::write(b.join("inside"), "x").unwrap();
+        let err = write_all_or_nothing(&[(&a, b"new model"), (&b, b"new report")]);
+        assert!(err.is_err());
+        assert_eq!(std::fs::read_to_string(&a).unwrap(), "old model");
+        // a file that did not exist before is removed again
+        let c = dir.path().join("fresh.json");
+        assert!(write_all_or_nothing(&[(&c, b"1"), (&b, b"2")]).is_err());
+        assert!(!c.exists());
+        let names: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names.len(), 2, "{names:?}");
+        // and both succeed together
+        std::fs::remove_dir_all(&b).unwrap();
+        write_all_or_nothing(&[(&a, b"m2"), (&b, b"r2")]).unwrap();
+        assert_eq!(std::fs::read_to_string(&a).unwrap(), "m2");
+        assert_eq!(std::fs::read_to_string(&b).unwrap(), "r2");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2);
     }
 }

@@ -5,11 +5,11 @@
 //! Comment (`#`) and blank lines are skipped; a valid row must be finite
 //! with a near-unit quaternion, an invalid row may carry NaN/zeros.
 
-use crate::core::pose::Pose;
-use crate::io::FormatError;
-use crate::io::recording::{parse_f64, parse_pose, parse_valid, push_pose};
-use std::fmt::Write as _;
-use std::io::{BufRead, Write};
+use crate::core::pose::{Pose, pose_to_parts};
+use crate::io::numtext::push_f64;
+use crate::io::recording::{parse_f64, parse_pose, parse_valid};
+use crate::io::{FormatError, LineReader};
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
 /// Header of an input pose CSV.
@@ -29,61 +29,88 @@ pub struct PoseRow {
     pub inside: Option<bool>,
 }
 
+/// Read-buffer size of the streaming reader (large reads, few system calls).
+const READ_BUFFER_BYTES: usize = 1 << 20;
+
 /// Streaming reader: an iterator of rows. The header is checked by
-/// [`PoseCsvReader::new`]; after the first error the iterator ends.
-pub struct PoseCsvReader<R: BufRead> {
-    input: R,
+/// [`PoseCsvReader::new`]; after the first error the iterator ends. Lines
+/// are parsed in place in one reused buffer (no allocation per row).
+pub struct PoseCsvReader<R: Read> {
+    lines: LineReader<R>,
     path: PathBuf,
     line_no: usize,
     with_inside: bool,
-    buf: String,
     done: bool,
 }
 
-impl PoseCsvReader<std::io::BufReader<std::fs::File>> {
+impl PoseCsvReader<std::fs::File> {
     /// Open a file and read its header.
     pub fn open(path: &Path) -> Result<Self, FormatError> {
         let f = std::fs::File::open(path)
             .map_err(|e| FormatError::new(path, None, format!("cannot open: {e}")))?;
-        Self::new(std::io::BufReader::with_capacity(256 * 1024, f), path)
+        Self::new(f, path)
     }
 }
 
-impl<R: BufRead> PoseCsvReader<R> {
-    /// Read the header from `input`; `path` is used in error messages.
+/// What a line of a pose CSV is.
+enum Line<'a> {
+    Skip,
+    Text(&'a str),
+}
+
+fn classify<'a>(raw: &'a [u8]) -> Result<Line<'a>, String> {
+    let l = std::str::from_utf8(raw).map_err(|_| "not valid UTF-8 text".to_string())?;
+    let l = l.trim();
+    Ok(if l.is_empty() || l.starts_with('#') {
+        Line::Skip
+    } else {
+        Line::Text(l)
+    })
+}
+
+impl<R: Read> PoseCsvReader<R> {
+    /// Read the header from `input` (any reader: it is read in large
+    /// chunks); `path` is used in error messages.
     pub fn new(input: R, path: &Path) -> Result<Self, FormatError> {
         let mut r = Self {
-            input,
+            lines: LineReader::new(input, READ_BUFFER_BYTES),
             path: path.to_path_buf(),
             line_no: 0,
             with_inside: false,
-            buf: String::new(),
             done: false,
         };
         loop {
-            if !r.next_line()? {
-                return Err(FormatError::new(
-                    path,
-                    None,
-                    format!("empty file: no header `{HEADER}`"),
-                ));
-            }
-            let l = r.buf.trim().trim_start_matches('\u{feff}');
-            if l.is_empty() || l.starts_with('#') {
-                continue;
-            }
+            let line_no = r.line_no + 1;
+            let raw = match r.lines.next_line() {
+                Ok(Some(raw)) => raw,
+                Ok(None) => {
+                    return Err(FormatError::new(
+                        path,
+                        None,
+                        format!("empty file: no header `{HEADER}`"),
+                    ));
+                }
+                Err(e) => return Err(FormatError::new(path, Some(line_no), format!("cannot read: {e}"))),
+            };
+            r.line_no = line_no;
+            let raw = raw.strip_prefix("\u{feff}".as_bytes()).unwrap_or(raw);
+            let l = match classify(raw).map_err(|m| FormatError::new(path, Some(line_no), m))? {
+                Line::Skip => continue,
+                Line::Text(l) => l,
+            };
             let compact: String = l.split(',').map(str::trim).collect::<Vec<_>>().join(",");
-            r.with_inside = match compact.as_str() {
+            let with_inside = match compact.as_str() {
                 HEADER => false,
                 HEADER_WITH_INSIDE => true,
                 _ => {
                     return Err(FormatError::new(
                         path,
-                        Some(r.line_no),
+                        Some(line_no),
                         format!("expected the header `{HEADER}` (optionally `,inside`), found `{l}`"),
                     ));
                 }
             };
+            r.with_inside = with_inside;
             return Ok(r);
         }
     }
@@ -93,83 +120,78 @@ impl<R: BufRead> PoseCsvReader<R> {
         self.with_inside
     }
 
-    fn next_line(&mut self) -> Result<bool, FormatError> {
-        self.buf.clear();
-        let n = self
-            .input
-            .read_line(&mut self.buf)
-            .map_err(|e| FormatError::new(&self.path, Some(self.line_no + 1), format!("cannot read: {e}")))?;
-        if n == 0 {
-            return Ok(false);
+    /// The next row, or `None` at the end of the file.
+    fn next_row(&mut self) -> Result<Option<PoseRow>, FormatError> {
+        loop {
+            let line_no = self.line_no + 1;
+            let raw = match self.lines.next_line() {
+                Ok(Some(raw)) => raw,
+                Ok(None) => return Ok(None),
+                Err(e) => {
+                    return Err(FormatError::new(
+                        &self.path,
+                        Some(line_no),
+                        format!("cannot read: {e}"),
+                    ));
+                }
+            };
+            self.line_no = line_no;
+            let parsed = match classify(raw) {
+                Ok(Line::Skip) => continue,
+                Ok(Line::Text(l)) => parse_row(l, self.with_inside),
+                Err(m) => Err(m),
+            };
+            return parsed
+                .map(Some)
+                .map_err(|m| FormatError::new(&self.path, Some(line_no), m));
         }
-        self.line_no += 1;
-        Ok(true)
-    }
-
-    fn parse_row(&self) -> Result<PoseRow, String> {
-        let l = self.buf.trim();
-        let n_fields = if self.with_inside { 10 } else { 9 };
-        let mut f = [""; 10];
-        let mut count = 0;
-        for field in l.split(',') {
-            if count < 10 {
-                f[count] = field.trim();
-            }
-            count += 1;
-        }
-        if count != n_fields {
-            return Err(format!("expected {n_fields} fields, found {count}"));
-        }
-        let t_s = parse_f64(f[0]).map_err(|m| format!("column t: {m}"))?;
-        let valid = parse_valid(f[1])?;
-        let receiver_in_transmitter = parse_pose(&f[2..9], valid)?;
-        let inside = if self.with_inside {
-            Some(match f[9] {
-                "1" => true,
-                "0" => false,
-                other => return Err(format!("column inside: `{other}` is not 1 or 0")),
-            })
-        } else {
-            None
-        };
-        Ok(PoseRow {
-            t_s,
-            valid,
-            receiver_in_transmitter,
-            inside,
-        })
     }
 }
 
-impl<R: BufRead> Iterator for PoseCsvReader<R> {
+/// Parse one data line (trimmed, not a comment).
+fn parse_row(l: &str, with_inside: bool) -> Result<PoseRow, String> {
+    let n_fields = if with_inside { 10 } else { 9 };
+    let mut f = [""; 10];
+    let mut count = 0;
+    for field in l.split(',') {
+        if count < 10 {
+            f[count] = field.trim();
+        }
+        count += 1;
+    }
+    if count != n_fields {
+        return Err(format!("expected {n_fields} fields, found {count}"));
+    }
+    let t_s = parse_f64(f[0]).map_err(|m| format!("column t: {m}"))?;
+    let valid = parse_valid(f[1])?;
+    let receiver_in_transmitter = parse_pose(&f[2..9], valid)?;
+    let inside = if with_inside {
+        Some(match f[9] {
+            "1" => true,
+            "0" => false,
+            other => return Err(format!("column inside: `{other}` is not 1 or 0")),
+        })
+    } else {
+        None
+    };
+    Ok(PoseRow {
+        t_s,
+        valid,
+        receiver_in_transmitter,
+        inside,
+    })
+}
+
+impl<R: Read> Iterator for PoseCsvReader<R> {
     type Item = Result<PoseRow, FormatError>;
 
     fn next(&mut self) -> Option<Self::Item> {
         if self.done {
             return None;
         }
-        loop {
-            match self.next_line() {
-                Ok(true) => {}
-                Ok(false) => {
-                    self.done = true;
-                    return None;
-                }
-                Err(e) => {
-                    self.done = true;
-                    return Some(Err(e));
-                }
-            }
-            let l = self.buf.trim();
-            if l.is_empty() || l.starts_with('#') {
-                continue;
-            }
-            let r = self
-                .parse_row()
-                .map_err(|m| FormatError::new(&self.path, Some(self.line_no), m));
-            self.done = r.is_err();
-            return Some(r);
-        }
+        let r = self.next_row().transpose();
+        self.done = !matches!(r, Some(Ok(_)));
+        r
     }
 }
 
@@ -178,43 +200,71 @@ pub fn read_poses(path: &Path) -> Result<Vec<PoseRow>, FormatError> {
     PoseCsvReader::open(path)?.collect()
 }
 
-/// Streaming writer of a pose CSV; writes the header on creation.
+/// Bytes gathered before they are handed to the underlying writer.
+const WRITE_BUFFER_BYTES: usize = 256 * 1024;
+
+/// Streaming writer of a pose CSV; writes the header on creation. Rows are
+/// formatted into one reused buffer (shortest round-trip digits, the bytes
+/// of Rust's `{}`), handed on in large blocks; call [`PoseCsvWriter::finish`].
 pub struct PoseCsvWriter<W: Write> {
     out: W,
     with_inside: bool,
-    buf: String,
+    buf: Vec<u8>,
 }
 
 impl<W: Write> PoseCsvWriter<W> {
     /// Start a file; `with_inside` adds the `inside` column (corrected output).
-    pub fn new(mut out: W, with_inside: bool) -> std::io::Result<Self> {
+    pub fn new(out: W, with_inside: bool) -> std::io::Result<Self> {
         let header = if with_inside { HEADER_WITH_INSIDE } else { HEADER };
-        out.write_all(header.as_bytes())?;
-        out.write_all(b"\n")?;
+        let mut buf = Vec::with_capacity(WRITE_BUFFER_BYTES + 1024);
+        buf.extend_from_slice(header.as_bytes());
+        buf.push(b'\n');
         Ok(Self {
             out,
             with_inside,
-            buf: String::with_capacity(128),
+            buf,
         })
     }
 
     /// Write one row; `inside` is used only when the file has that column
     /// (a missing value is written as 0).
     pub fn write(&mut self, row: &PoseRow) -> std::io::Result<()> {
-        self.buf.clear();
-        let _ = write!(self.buf, "{},{}", row.t_s, u8::from(row.valid));
-        push_pose(&mut self.buf, &row.receiver_in_transmitter);
-        if self.with_inside {
-            let _ = write!(self.buf, ",{}", u8::from(row.inside.unwrap_or(false)));
+        push_row(&mut self.buf, row, self.with_inside);
+        if self.buf.len() >= WRITE_BUFFER_BYTES {
+            self.out.write_all(&self.buf)?;
+            self.buf.clear();
         }
-        self.buf.push('\n');
-        self.out.write_all(self.buf.as_bytes())
+        Ok(())
     }
 
-    /// Flush and give the writer back.
+    /// Write what is buffered, flush and give the writer back.
     pub fn finish(mut self) -> std::io::Result<W> {
+        self.out.write_all(&self.buf)?;
+        self.buf.clear();
         self.out.flush()?;
         Ok(self.out)
+    }
+}
+
+/// Append one row and its line break. The columns, in header order; a new
+/// output column is one more `if` block here (and its name in the header).
+fn push_row(out: &mut Vec<u8>, row: &PoseRow, with_inside: bool) {
+    push_f64(out, row.t_s);
+    out.push(b',');
+    out.push(if row.valid { b'1' } else { b'0' });
+    push_pose(out, &row.receiver_in_transmitter);
+    if with_inside {
+        out.extend_from_slice(if row.inside.unwrap_or(false) { b",1" } else { b",0" });
+    }
+    out.push(b'\n');
+}
+
+/// Append `,x,y,z,qw,qx,qy,qz` of a pose (shortest round-trip digits).
+pub(crate) fn push_pose(out: &mut Vec<u8>, pose: &Pose) {
+    let (t, q) = pose_to_parts(pose);
+    for v in t.iter().chain(q.iter()) {
+        out.push(b',');
+        push_f64(out, *v);
     }
 }
 

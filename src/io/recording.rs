@@ -18,11 +18,12 @@
 //! Numbers are written with Rust's shortest round-trip formatting, so a
 //! written file reads back to the very same `f64`s.
 
-use crate::core::pose::{Pose, PoseError, pose_to_parts};
+use crate::core::pose::{Pose, PoseError};
 use crate::core::sample::{Device, Recording, Sample, Tool};
 use crate::io::FormatError;
+use crate::io::numtext::{push_f64, push_u64};
+use crate::io::pose_csv::push_pose;
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
-use std::fmt::Write as _;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -42,10 +43,158 @@ pub fn read_recording(path: &Path) -> Result<Recording, FormatError> {
 }
 
 /// Parse recording CSV text; `path` is only used in error messages.
+///
+/// Large texts are parsed on two threads (each half of the rows, split at a
+/// line break), then the timestamps are checked in file order; if anything
+/// is wrong, the text is parsed again in order, so the error reported is
+/// always the first one in the file, with its line.
 pub fn parse_recording(text: &str, path: &Path) -> Result<Recording, FormatError> {
-    let err = |line: usize, msg: String| FormatError::new(path, Some(line), msg);
     // a byte-order mark (spreadsheet exports) is not part of the header
     let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    let (with_frame, body) = match split_header(text) {
+        Some(Ok(h)) => h,
+        // header errors: the sequential parser words them
+        _ => return parse_sequential(text, path),
+    };
+    if body.len() < PARALLEL_MIN_BYTES {
+        return parse_sequential(text, path);
+    }
+    let mid = body.len() / 2;
+    let cut = body.as_bytes()[mid..]
+        .iter()
+        .position(|&b| b == b'\n')
+        .map_or(body.len(), |k| mid + k + 1);
+    let (a, b) = body.split_at(cut);
+    let (ra, rb) = std::thread::scope(|s| {
+        let hb = s.spawn(|| parse_rows_unchecked(b, with_frame));
+        let ra = parse_rows_unchecked(a, with_frame);
+        (ra, hb.join().unwrap_or(None))
+    });
+    match (ra, rb) {
+        (Some(mut sa), Some(sb)) => {
+            sa.extend_from_slice(&sb);
+            if timestamps_monotonic(&sa) {
+                return Ok(Recording { samples: sa });
+            }
+            parse_sequential(text, path)
+        }
+        _ => parse_sequential(text, path),
+    }
+}
+
+/// Bodies smaller than this are parsed on one thread.
+const PARALLEL_MIN_BYTES: usize = 4 << 20;
+
+/// The header (`with_frame`) and the text after its line; `None` for an
+/// empty file, `Some(Err)` for a bad header.
+fn split_header(text: &str) -> Option<Result<(bool, &str), ()>> {
+    let mut rest = text;
+    while !rest.is_empty() {
+        let (line, after) = match rest.find('\n') {
+            Some(k) => (&rest[..k], &rest[k + 1..]),
+            None => (rest, ""),
+        };
+        rest = after;
+        let l = line.trim();
+        if l.is_empty() || l.starts_with('#') {
+            continue;
+        }
+        let compact: String = l.split(',').map(str::trim).collect::<Vec<_>>().join(",");
+        return Some(match compact.as_str() {
+            HEADER => Ok((false, rest)),
+            HEADER_WITH_FRAME => Ok((true, rest)),
+            _ => Err(()),
+        });
+    }
+    None
+}
+
+/// Parse data rows without line numbers (the fast path); `None` on any
+/// error (the caller then finds it with [`parse_sequential`]).
+fn parse_rows_unchecked(body: &str, with_frame: bool) -> Option<Vec<Sample>> {
+    let mut samples = Vec::with_capacity(body.len() / 70);
+    for line in body.lines() {
+        let l = line.trim();
+        if l.is_empty() || l.starts_with('#') {
+            continue;
+        }
+        samples.push(parse_row(l, with_frame).ok()?);
+    }
+    Some(samples)
+}
+
+/// Timestamps never go backwards within one tool's stream.
+fn timestamps_monotonic(samples: &[Sample]) -> bool {
+    let mut last_t = [f64::NEG_INFINITY; 3];
+    samples.iter().all(|s| {
+        let slot = &mut last_t[s.tool as usize];
+        let ok = s.t_host_s >= *slot;
+        *slot = s.t_host_s;
+        ok
+    })
+}
+
+/// Parse one data row (trimmed, not a comment).
+fn parse_row(l: &str, with_frame: bool) -> Result<Sample, String> {
+    let n_fields = if with_frame { 12 } else { 11 };
+    let mut f = [""; 12];
+    let mut count = 0;
+    for field in l.split(',') {
+        if count < 12 {
+            f[count] = field.trim();
+        }
+        count += 1;
+    }
+    if count != n_fields {
+        return Err(format!("expected {n_fields} fields, found {count}"));
+    }
+    let device = match f[0] {
+        "magnetic" => Device::Magnetic,
+        "optical" => Device::Optical,
+        other => return Err(format!("unknown device `{other}` (magnetic or optical)")),
+    };
+    let tool = match f[1] {
+        "receiver" => Tool::Receiver,
+        "generator" => Tool::Generator,
+        "stylus" => Tool::Stylus,
+        other => return Err(format!("unknown tool `{other}` (receiver, generator or stylus)")),
+    };
+    if tool.device() != device {
+        return Err(format!(
+            "tool `{}` belongs to device `{}`, not `{}`",
+            tool.as_str(),
+            tool.device().as_str(),
+            device.as_str()
+        ));
+    }
+    let t = parse_f64(f[2]).map_err(|m| format!("column t: {m}"))?;
+    if !t.is_finite() {
+        return Err(format!("column t: timestamp `{}` is not finite", f[2]));
+    }
+    let valid = parse_valid(f[3])?;
+    let tool_in_device = parse_pose(&f[4..11], valid)?;
+    let frame = if with_frame && !f[11].is_empty() {
+        Some(
+            f[11]
+                .parse::<u64>()
+                .map_err(|_| format!("column frame: `{}` is not a frame counter", f[11]))?,
+        )
+    } else {
+        None
+    };
+    Ok(Sample {
+        device,
+        tool,
+        t_host_s: t,
+        valid,
+        tool_in_device,
+        frame,
+    })
+}
+
+/// The reference parser: in file order, the first error with its line.
+fn parse_sequential(text: &str, path: &Path) -> Result<Recording, FormatError> {
+    let err = |line: usize, msg: String| FormatError::new(path, Some(line), msg);
     let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l));
     let mut with_frame = None;
     for (n, line) in lines.by_ref() {
@@ -73,7 +222,6 @@ pub fn parse_recording(text: &str, path: &Path) -> Result<Recording, FormatError
             format!("empty file: no header `{HEADER}`"),
         ));
     };
-    let n_fields = if with_frame { 12 } else { 11 };
     // (upper bound on rows: one per line)
     let mut samples = Vec::with_capacity(text.len() / 80);
     let mut last_t = [f64::NEG_INFINITY; 3];
@@ -82,79 +230,21 @@ pub fn parse_recording(text: &str, path: &Path) -> Result<Recording, FormatError
         if l.is_empty() || l.starts_with('#') {
             continue;
         }
-        let mut f = [""; 12];
-        let mut count = 0;
-        for field in l.split(',') {
-            if count < 12 {
-                f[count] = field.trim();
-            }
-            count += 1;
-        }
-        if count != n_fields {
-            return Err(err(n, format!("expected {n_fields} fields, found {count}")));
-        }
-        let device = match f[0] {
-            "magnetic" => Device::Magnetic,
-            "optical" => Device::Optical,
-            other => return Err(err(n, format!("unknown device `{other}` (magnetic or optical)"))),
-        };
-        let tool = match f[1] {
-            "receiver" => Tool::Receiver,
-            "generator" => Tool::Generator,
-            "stylus" => Tool::Stylus,
-            other => {
-                return Err(err(
-                    n,
-                    format!("unknown tool `{other}` (receiver, generator or stylus)"),
-                ));
-            }
-        };
-        if tool.device() != device {
+        let s = parse_row(l, with_frame).map_err(|m| err(n, m))?;
+        let slot = s.tool as usize;
+        if s.t_host_s < last_t[slot] {
             return Err(err(
                 n,
                 format!(
-                    "tool `{}` belongs to device `{}`, not `{}`",
-                    tool.as_str(),
-                    tool.device().as_str(),
-                    device.as_str()
-                ),
-            ));
-        }
-        let t = parse_f64(f[2]).map_err(|m| err(n, format!("column t: {m}")))?;
-        if !t.is_finite() {
-            return Err(err(n, format!("column t: timestamp `{}` is not finite", f[2])));
-        }
-        let valid = parse_valid(f[3]).map_err(|m| err(n, m))?;
-        let tool_in_device = parse_pose(&f[4..11], valid).map_err(|m| err(n, m))?;
-        let slot = tool as usize;
-        if t < last_t[slot] {
-            return Err(err(
-                n,
-                format!(
-                    "timestamp {t} s goes backwards in the {} stream (previous {} s)",
-                    tool.as_str(),
+                    "timestamp {} s goes backwards in the {} stream (previous {} s)",
+                    s.t_host_s,
+                    s.tool.as_str(),
                     last_t[slot]
                 ),
             ));
         }
-        last_t[slot] = t;
-        let frame = if with_frame && !f[11].is_empty() {
-            Some(
-                f[11]
-                    .parse::<u64>()
-                    .map_err(|_| err(n, format!("column frame: `{}` is not a frame counter", f[11])))?,
-            )
-        } else {
-            None
-        };
-        samples.push(Sample {
-            device,
-            tool,
-            t_host_s: t,
-            valid,
-            tool_in_device,
-            frame,
-        });
+        last_t[slot] = s.t_host_s;
+        samples.push(s);
     }
     Ok(Recording { samples })
 }
@@ -223,45 +313,73 @@ pub(crate) fn pose_from_values(v: &[f64; 7]) -> Result<Pose, PoseError> {
     ))
 }
 
-/// Append `x,y,z,qw,qx,qy,qz` of a pose (shortest round-trip digits).
-pub(crate) fn push_pose(out: &mut String, pose: &Pose) {
-    let (t, q) = pose_to_parts(pose);
-    for v in t.iter().chain(q.iter()) {
-        let _ = write!(out, ",{v}");
-    }
-}
-
-/// Append one recording row (no newline).
-fn push_row(out: &mut String, s: &Sample, with_frame: bool) {
-    out.push_str(s.device.as_str());
-    out.push(',');
-    out.push_str(s.tool.as_str());
-    let _ = write!(out, ",{},{}", s.t_host_s, u8::from(s.valid));
+/// Append one recording row (and its line break).
+fn push_row(out: &mut Vec<u8>, s: &Sample, with_frame: bool) {
+    out.extend_from_slice(s.device.as_str().as_bytes());
+    out.push(b',');
+    out.extend_from_slice(s.tool.as_str().as_bytes());
+    out.push(b',');
+    push_f64(out, s.t_host_s);
+    out.extend_from_slice(if s.valid { b",1" } else { b",0" });
     push_pose(out, &s.tool_in_device);
     if with_frame {
-        out.push(',');
+        out.push(b',');
         if let Some(f) = s.frame {
-            let _ = write!(out, "{f}");
+            push_u64(out, f);
         }
     }
-    out.push('\n');
+    out.push(b'\n');
 }
 
 /// Write a recording to any writer; the `frame` column is written when any
 /// sample has a frame counter.
 pub fn write_recording_to(w: &mut dyn Write, recording: &Recording) -> std::io::Result<()> {
     let with_frame = recording.samples.iter().any(|s| s.frame.is_some());
-    let mut buf = String::with_capacity(64 * 1024);
-    buf.push_str(if with_frame { HEADER_WITH_FRAME } else { HEADER });
-    buf.push('\n');
+    let mut buf = Vec::with_capacity(256 * 1024 + 1024);
+    buf.extend_from_slice(if with_frame { HEADER_WITH_FRAME } else { HEADER }.as_bytes());
+    buf.push(b'\n');
     for s in &recording.samples {
         push_row(&mut buf, s, with_frame);
-        if buf.len() > 60 * 1024 {
-            w.write_all(buf.as_bytes())?;
+        if buf.len() >= 256 * 1024 {
+            w.write_all(&buf)?;
             buf.clear();
         }
     }
-    w.write_all(buf.as_bytes())
+    w.write_all(&buf)
+}
+
+/// Streaming writer of a recording CSV to any writer (e.g. inside
+/// [`crate::io::write_atomic`]): rows are formatted into one reused buffer
+/// and handed on in large blocks. The `frame` column is always present
+/// (empty where a sample has none), since the rows are not known ahead.
+pub struct RecordingCsvWriter<W: Write> {
+    out: W,
+    buf: Vec<u8>,
+}
+
+impl<W: Write> RecordingCsvWriter<W> {
+    /// Start the file (writes the header).
+    pub fn new(out: W) -> std::io::Result<Self> {
+        let mut buf = Vec::with_capacity(256 * 1024 + 1024);
+        buf.extend_from_slice(HEADER_WITH_FRAME.as_bytes());
+        buf.push(b'\n');
+        Ok(Self { out, buf })
+    }
+
+    pub fn write(&mut self, s: &Sample) -> std::io::Result<()> {
+        push_row(&mut self.buf, s, true);
+        if self.buf.len() >= 256 * 1024 {
+            self.out.write_all(&self.buf)?;
+            self.buf.clear();
+        }
+        Ok(())
+    }
+
+    /// Write what is buffered and flush.
+    pub fn finish(mut self) -> std::io::Result<()> {
+        self.out.write_all(&self.buf)?;
+        self.out.flush()
+    }
 }
 
 /// Write a whole recording atomically.
@@ -277,20 +395,33 @@ pub fn write_recording(path: &Path, recording: &Recording) -> std::io::Result<()
 pub struct RecordingWriter {
     file: std::fs::File,
     path: PathBuf,
-    buf: String,
+    buf: Vec<u8>,
     rows: usize,
 }
 
 impl RecordingWriter {
     /// Create (truncate) `path` and write the header.
     pub fn create(path: &Path) -> std::io::Result<Self> {
-        let mut file = std::fs::File::create(path)?;
+        Self::with_file(path, std::fs::File::create(path)?)
+    }
+
+    /// Create `path`, which must not exist yet (an existing recording is
+    /// never replaced by accident: `AlreadyExists`).
+    pub fn create_new(path: &Path) -> std::io::Result<Self> {
+        let file = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(path)?;
+        Self::with_file(path, file)
+    }
+
+    fn with_file(path: &Path, mut file: std::fs::File) -> std::io::Result<Self> {
         file.write_all(format!("{HEADER_WITH_FRAME}\n").as_bytes())?;
         file.flush()?;
         Ok(Self {
             file,
             path: path.to_path_buf(),
-            buf: String::with_capacity(4096),
+            buf: Vec::with_capacity(4096),
             rows: 0,
         })
     }
@@ -305,7 +436,7 @@ impl RecordingWriter {
         for s in samples {
             push_row(&mut self.buf, s, true);
         }
-        self.file.write_all(self.buf.as_bytes())?;
+        self.file.write_all(&self.buf)?;
         self.file.flush()?;
         self.rows += samples.len();
         Ok(())
