@@ -320,9 +320,14 @@ fn malformed_files_give_errors_with_lines() {
     assert!(m.contains("no Timestamp"), "{m}");
     let (l, m) = parse_err(&GOOD.replace("12.395", "soon"));
     assert_eq!(l, Some(9), "{m}");
-    let (l, m) = parse_err(&GOOD.replace("Seq_Frame0000_StylusToTrackerTransformStatus = OK\n", ""));
-    assert_eq!(l, Some(4), "{m}");
-    assert!(m.contains("no StylusToTrackerTransformStatus"), "{m}");
+    // no status: the transform is invalid (as PLUS reads it), not an error
+    let seq = parse_sequence(
+        GOOD.replace("Seq_Frame0000_StylusToTrackerTransformStatus = OK\n", "")
+            .as_bytes(),
+        Path::new("x"),
+    )
+    .unwrap();
+    assert!(!seq.frames[0].transforms[0].is_ok());
     let (l, m) = parse_err(&GOOD.replace("ElementDataFile = LOCAL\n", ""));
     assert!(m.contains("ElementDataFile"), "{m}");
     assert!(l.is_some());

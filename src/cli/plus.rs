@@ -11,6 +11,7 @@
 
 use crate::core::sample::Tool;
 use crate::io::plus;
+use crate::io::recording::RecordingCsvWriter;
 use anyhow::Context;
 use std::path::PathBuf;
 
@@ -76,36 +77,71 @@ pub fn run(c: PlusCommand) -> anyhow::Result<()> {
     }
 }
 
+/// Stream the file's frames straight into the output CSV (constant memory,
+/// whatever the file's size; the output is renamed into place only when the
+/// whole file converted).
 fn import(a: ImportArgs) -> anyhow::Result<()> {
-    let seq = plus::read_sequence(&a.input)?;
-    let map = if a.map.is_empty() {
-        let names = seq.transform_names();
+    let (map, all_required) = if a.map.is_empty() {
         let m: Vec<(String, Tool)> = [Tool::Stylus, Tool::Generator, Tool::Receiver]
             .into_iter()
             .map(|t| (plus::default_transform_name(t).to_string(), t))
-            .filter(|(n, _)| names.iter().any(|x| x.eq_ignore_ascii_case(n)))
             .collect();
-        if m.is_empty() {
-            anyhow::bail!(
-                "{}: no --map given and none of the default transform names found; the file has: {}",
-                a.input.display(),
-                names.join(", ")
-            );
-        }
-        m
+        (m, false)
     } else {
-        a.map
+        (a.map, true)
     };
-    let rec = plus::sequence_to_recording(&seq, &map, &a.input)?;
-    crate::io::recording::write_recording(&a.out, &rec)
-        .with_context(|| format!("writing {}", a.out.display()))?;
+    let frames = plus::SequenceReader::open(&a.input)?;
+    let mut conv = plus::FrameConverter::new(&map, all_required, &a.input);
+    let mut format_error = None;
+    let mut n_frames = 0usize;
+    let written = crate::io::write_atomic(&a.out, |w| {
+        let mut out = RecordingCsvWriter::new(w)?;
+        let run = || -> Result<(), ImportError> {
+            for (i, f) in frames.enumerate() {
+                let f = f?;
+                n_frames += 1;
+                conv.convert(i, &f, |s| out.write(&s).map_err(ImportError::Io))?;
+            }
+            conv.finish()?;
+            Ok(())
+        };
+        match run() {
+            Ok(()) => out.finish(),
+            Err(ImportError::Io(e)) => Err(e),
+            Err(ImportError::Format(e)) => {
+                let msg = e.to_string();
+                format_error = Some(e);
+                Err(std::io::Error::other(msg))
+            }
+        }
+    });
+    if let Some(e) = format_error {
+        if all_required {
+            return Err(e.into());
+        }
+        return Err(
+            anyhow::Error::from(e).context("no --map given, so the default transform names were looked for")
+        );
+    }
+    written.with_context(|| format!("writing {}", a.out.display()))?;
     eprintln!(
-        "imported {} frames, {} samples into {}",
-        seq.frames.len(),
-        rec.samples.len(),
+        "imported {n_frames} frames, {} samples into {}",
+        conv.samples,
         a.out.display()
     );
     Ok(())
+}
+
+/// Why a streamed import stopped.
+enum ImportError {
+    Io(std::io::Error),
+    Format(crate::io::FormatError),
+}
+
+impl From<crate::io::FormatError> for ImportError {
+    fn from(e: crate::io::FormatError) -> Self {
+        ImportError::Format(e)
+    }
 }
 
 fn export(a: ExportArgs) -> anyhow::Result<()> {

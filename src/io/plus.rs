@@ -13,11 +13,12 @@
 
 use crate::core::pose::Pose;
 use crate::core::sample::{Recording, Sample, Tool};
-use crate::io::FormatError;
+use crate::io::{FormatError, LineReader};
 use nalgebra::{Matrix3, Rotation3, Translation3, UnitQuaternion};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::path::Path;
+use std::io::Read;
+use std::path::{Path, PathBuf};
 
 /// Largest deviation of a rotation's singular values from 1 accepted before
 /// orthonormalising (PLUS prints 6-16 significant digits).
@@ -88,6 +89,7 @@ pub fn default_transform_name(tool: Tool) -> &'static str {
 
 #[derive(Default)]
 struct RawFrame {
+    index: usize,
     line: usize,
     timestamp: Option<(String, usize)>,
     frame_number: Option<(String, usize)>,
@@ -98,163 +100,228 @@ struct RawFrame {
 
 /// Read a `.mha` / `.mhd` (header only) or `.nrrd` sequence file.
 pub fn read_sequence(path: &Path) -> Result<Sequence, FormatError> {
-    let bytes = std::fs::read(path).map_err(|e| FormatError::new(path, None, format!("cannot read: {e}")))?;
-    parse_sequence(&bytes, path)
+    let frames = SequenceReader::open(path)?.collect::<Result<Vec<_>, _>>()?;
+    Ok(Sequence { frames })
 }
 
 /// Parse the bytes of a sequence file (`path` is for messages).
 pub fn parse_sequence(bytes: &[u8], path: &Path) -> Result<Sequence, FormatError> {
-    let err = |line: Option<usize>, m: String| FormatError::new(path, line, m);
-    let nrrd = bytes.starts_with(b"NRRD");
-    let mut frames: BTreeMap<usize, RawFrame> = BTreeMap::new();
-    let mut dim_frames: Option<(usize, usize)> = None;
-    let mut ended = false;
-    let mut first_field = true;
-    let mut pos = 0usize;
-    let mut line_no = 0usize;
-    while pos < bytes.len() {
-        let end = bytes[pos..]
-            .iter()
-            .position(|&b| b == b'\n')
-            .map_or(bytes.len(), |k| pos + k);
-        let raw = &bytes[pos..end];
-        pos = end + 1;
-        line_no += 1;
-        let text = String::from_utf8_lossy(raw);
-        let text = text.trim_end_matches('\r');
-        let (key, value) = if nrrd {
-            if line_no == 1 {
-                continue; // NRRD000x magic
-            }
-            if text.trim().is_empty() {
-                ended = true;
-                break;
-            }
-            if text.starts_with('#') {
-                continue;
-            }
-            if let Some(k) = text.find(":=") {
-                (text[..k].trim(), text[k + 2..].trim())
-            } else if let Some(k) = text.find(':') {
-                (text[..k].trim(), text[k + 1..].trim())
-            } else {
-                return Err(err(
-                    Some(line_no),
-                    format!("NRRD header line without ':' ({text:?})"),
-                ));
-            }
-        } else {
-            let Some(k) = text.find('=') else {
+    let frames = SequenceReader::new(bytes, path).collect::<Result<Vec<_>, _>>()?;
+    Ok(Sequence { frames })
+}
+
+/// Streaming reader of a sequence file's header: the frames one by one, in
+/// constant memory (one frame's fields at a time; the image data after the
+/// header is never read). Frames must come in index order with each
+/// frame's fields together, as PLUS writes them. After the first error the
+/// iterator ends; checks that need the whole header (the declared frame
+/// count, its end) come as the last item.
+pub struct SequenceReader<R: Read> {
+    lines: LineReader<R>,
+    path: PathBuf,
+    nrrd: Option<bool>,
+    line_no: usize,
+    first_field: bool,
+    current: Option<RawFrame>,
+    /// Index the next new frame must have.
+    next_index: usize,
+    dim_frames: Option<(usize, usize)>,
+    header_ended: bool,
+    done: bool,
+}
+
+impl SequenceReader<std::fs::File> {
+    /// Open a sequence file.
+    pub fn open(path: &Path) -> Result<Self, FormatError> {
+        let f = std::fs::File::open(path)
+            .map_err(|e| FormatError::new(path, None, format!("cannot read: {e}")))?;
+        Ok(Self::new(f, path))
+    }
+}
+
+impl<R: Read> SequenceReader<R> {
+    /// Read from `input`; `path` is for messages.
+    pub fn new(input: R, path: &Path) -> Self {
+        Self {
+            lines: LineReader::new(input, 256 * 1024),
+            path: path.to_path_buf(),
+            nrrd: None,
+            line_no: 0,
+            first_field: true,
+            current: None,
+            next_index: 0,
+            dim_frames: None,
+            header_ended: false,
+            done: false,
+        }
+    }
+
+    fn err(&self, line: Option<usize>, m: String) -> FormatError {
+        FormatError::new(&self.path, line, m)
+    }
+
+    /// Read header lines until a frame is complete (`Some`), or the header
+    /// ends (`None`).
+    fn next_frame(&mut self) -> Result<Option<SequenceFrame>, FormatError> {
+        loop {
+            let line_no = self.line_no + 1;
+            let raw = match self.lines.next_line() {
+                Ok(Some(raw)) => raw,
+                Ok(None) => {
+                    let nrrd = self.nrrd == Some(true);
+                    return Err(FormatError::new(
+                        &self.path,
+                        Some(self.line_no),
+                        if nrrd {
+                            "NRRD header does not end with an empty line (file truncated?)"
+                        } else {
+                            "no ElementDataFile line at the end of the header (file truncated?)"
+                        },
+                    ));
+                }
+                Err(e) => {
+                    return Err(FormatError::new(
+                        &self.path,
+                        Some(line_no),
+                        format!("cannot read: {e}"),
+                    ));
+                }
+            };
+            self.line_no = line_no;
+            let nrrd = *self.nrrd.get_or_insert_with(|| raw.starts_with(b"NRRD"));
+            let text = String::from_utf8_lossy(raw);
+            let text = text.trim_end_matches('\r');
+            let (key, value) = if nrrd {
+                if line_no == 1 {
+                    continue; // NRRD000x magic
+                }
                 if text.trim().is_empty() {
+                    return Ok(None);
+                }
+                if text.starts_with('#') {
                     continue;
                 }
-                return Err(err(Some(line_no), format!("header line without '=' ({text:?})")));
+                if let Some(k) = text.find(":=") {
+                    (text[..k].trim(), text[k + 2..].trim())
+                } else if let Some(k) = text.find(':') {
+                    (text[..k].trim(), text[k + 1..].trim())
+                } else {
+                    return Err(FormatError::new(
+                        &self.path,
+                        Some(line_no),
+                        format!("NRRD header line without ':' ({text:?})"),
+                    ));
+                }
+            } else {
+                let Some(k) = text.find('=') else {
+                    if text.trim().is_empty() {
+                        continue;
+                    }
+                    return Err(FormatError::new(
+                        &self.path,
+                        Some(line_no),
+                        format!("header line without '=' ({text:?})"),
+                    ));
+                };
+                (text[..k].trim(), text[k + 1..].trim())
             };
-            (text[..k].trim(), text[k + 1..].trim())
-        };
-        if !nrrd && first_field {
-            first_field = false;
-            if !key.eq_ignore_ascii_case("ObjectType") {
-                return Err(err(
-                    Some(line_no),
-                    "not a MetaImage sequence file: the first field must be ObjectType".into(),
-                ));
+            if !nrrd && self.first_field {
+                self.first_field = false;
+                if !key.eq_ignore_ascii_case("ObjectType") {
+                    return Err(FormatError::new(
+                        &self.path,
+                        Some(line_no),
+                        "not a MetaImage sequence file: the first field must be ObjectType",
+                    ));
+                }
             }
-        }
-        let lower = key.to_ascii_lowercase();
-        if !nrrd && lower == "elementdatafile" {
-            ended = true;
-            break;
-        }
-        if lower == "dimsize" || lower == "sizes" {
-            let last = value.split_whitespace().last().unwrap_or("");
-            let n = last.parse::<usize>().map_err(|_| {
-                err(
+            let lower = key.to_ascii_lowercase();
+            if !nrrd && lower == "elementdatafile" {
+                return Ok(None);
+            }
+            if lower == "dimsize" || lower == "sizes" {
+                let last = value.split_whitespace().last().unwrap_or("");
+                let n = last.parse::<usize>().map_err(|_| {
+                    FormatError::new(
+                        &self.path,
+                        Some(line_no),
+                        format!("{key}: frame count {last:?} is not a number"),
+                    )
+                })?;
+                self.dim_frames = Some((n, line_no));
+                continue;
+            }
+            let Some(rest) = lower.strip_prefix("seq_frame").map(|_| &key[9..]) else {
+                continue;
+            };
+            let Some(us) = rest.find('_') else {
+                return Err(FormatError::new(
+                    &self.path,
                     Some(line_no),
-                    format!("{key}: frame count {last:?} is not a number"),
+                    format!("frame field {key:?} has no '_' after the index"),
+                ));
+            };
+            let index: usize = rest[..us].parse().map_err(|_| {
+                FormatError::new(
+                    &self.path,
+                    Some(line_no),
+                    format!("frame index {:?} is not a number", &rest[..us]),
                 )
             })?;
-            dim_frames = Some((n, line_no));
-            continue;
-        }
-        let Some(rest) = lower.strip_prefix("seq_frame").map(|_| &key[9..]) else {
-            continue;
-        };
-        let Some(us) = rest.find('_') else {
-            return Err(err(
-                Some(line_no),
-                format!("frame field {key:?} has no '_' after the index"),
-            ));
-        };
-        let index: usize = rest[..us].parse().map_err(|_| {
-            err(
-                Some(line_no),
-                format!("frame index {:?} is not a number", &rest[..us]),
-            )
-        })?;
-        let field = &rest[us + 1..];
-        let fl = field.to_ascii_lowercase();
-        let f = frames.entry(index).or_insert_with(|| RawFrame {
-            line: line_no,
-            ..Default::default()
-        });
-        if fl == "timestamp" {
-            f.timestamp = Some((value.to_string(), line_no));
-        } else if fl == "framenumber" {
-            f.frame_number = Some((value.to_string(), line_no));
-        } else if let Some(name) = fl
-            .strip_suffix("transformstatus")
-            .map(|_| &field[..field.len() - 15])
-        {
-            f.statuses
-                .insert(name.to_ascii_lowercase(), (value.to_string(), line_no));
-        } else if let Some(name) = fl.strip_suffix("transform").map(|_| &field[..field.len() - 9]) {
-            f.transforms.insert(
-                name.to_ascii_lowercase(),
-                (name.to_string(), value.to_string(), line_no),
-            );
-        } else if fl != "imagestatus" && fl != "status" {
-            // Kept for export (e.g. UnfilteredTimestamp); image status is rewritten.
-            f.extra.push((field.to_string(), value.to_string()));
+            let field = &rest[us + 1..];
+            let (field, value) = (field.to_string(), value.to_string());
+            let mut finished = None;
+            let same = self.current.as_ref().is_some_and(|f| f.index == index);
+            if !same {
+                if index != self.next_index {
+                    return Err(if index < self.next_index {
+                        FormatError::new(
+                            &self.path,
+                            Some(line_no),
+                            format!(
+                                "a field of frame {index} after frame {} began; frames must be written \
+                                 in order, each frame's fields together",
+                                self.next_index - 1
+                            ),
+                        )
+                    } else {
+                        FormatError::new(
+                            &self.path,
+                            Some(line_no),
+                            format!("frame {} is missing (next is {index})", self.next_index),
+                        )
+                    });
+                }
+                self.next_index = index + 1;
+                finished = self.current.replace(RawFrame {
+                    index,
+                    line: line_no,
+                    ..Default::default()
+                });
+            }
+            if let Some(f) = self.current.as_mut() {
+                add_field(f, &field, value, line_no);
+            }
+            if let Some(f) = finished {
+                return self.finish_frame(f).map(Some);
+            }
         }
     }
-    if !ended {
-        return Err(err(
-            Some(line_no),
-            if nrrd {
-                "NRRD header does not end with an empty line (file truncated?)".into()
-            } else {
-                "no ElementDataFile line at the end of the header (file truncated?)".into()
-            },
-        ));
-    }
-    let n = frames.len();
-    if let Some((declared, line)) = dim_frames
-        && declared != n
-    {
-        return Err(err(
-            Some(line),
-            format!("the header declares {declared} frames but {n} have fields"),
-        ));
-    }
-    let mut out = Sequence::default();
-    for (expected, (index, f)) in frames.into_iter().enumerate() {
-        if index != expected {
-            return Err(err(
-                Some(f.line),
-                format!("frame {expected} is missing (next is {index})"),
-            ));
-        }
+
+    /// Check and convert one frame's fields.
+    fn finish_frame(&self, f: RawFrame) -> Result<SequenceFrame, FormatError> {
+        let err = |line: usize, m: String| self.err(Some(line), m);
+        let index = f.index;
         let (ts, ts_line) = f
             .timestamp
-            .ok_or_else(|| err(Some(f.line), format!("frame {index} has no Timestamp")))?;
+            .ok_or_else(|| err(f.line, format!("frame {index} has no Timestamp")))?;
         let timestamp_s =
-            parse_f64(&ts).ok_or_else(|| err(Some(ts_line), format!("timestamp {ts:?} is not a number")))?;
+            parse_f64(&ts).ok_or_else(|| err(ts_line, format!("timestamp {ts:?} is not a number")))?;
         let frame_number = match f.frame_number {
             None => None,
             Some((v, l)) => Some(
                 v.parse::<u64>()
-                    .map_err(|_| err(Some(l), format!("FrameNumber {v:?} is not a whole number")))?,
+                    .map_err(|_| err(l, format!("FrameNumber {v:?} is not a whole number")))?,
             ),
         };
         let mut transforms = Vec::new();
@@ -263,24 +330,20 @@ pub fn parse_sequence(bytes: &[u8], path: &Path) -> Result<Sequence, FormatError
             let mut k = 0;
             for tok in value.split_whitespace() {
                 let v = parse_f64(tok)
-                    .ok_or_else(|| err(Some(line), format!("{name}Transform: {tok:?} is not a number")))?;
+                    .ok_or_else(|| err(line, format!("{name}Transform: {tok:?} is not a number")))?;
                 if k < 16 {
                     matrix[k] = v;
                 }
                 k += 1;
             }
             if k != 16 {
-                return Err(err(
-                    Some(line),
-                    format!("{name}Transform has {k} numbers, expected 16"),
-                ));
+                return Err(err(line, format!("{name}Transform has {k} numbers, expected 16")));
             }
-            let (status, _) = f.statuses.get(&key).cloned().ok_or_else(|| {
-                err(
-                    Some(line),
-                    format!("frame {index}: {name}Transform has no {name}TransformStatus"),
-                )
-            })?;
+            // No status field: invalid, as PLUS reads it (the matrix is not to be used).
+            let status = f
+                .statuses
+                .get(&key)
+                .map_or_else(|| MISSING_STATUS.to_string(), |(s, _)| s.clone());
             transforms.push(SequenceTransform {
                 name,
                 matrix,
@@ -294,19 +357,91 @@ pub fn parse_sequence(bytes: &[u8], path: &Path) -> Result<Sequence, FormatError
             .find(|(k, _)| !transforms.iter().any(|t| &t.name.to_ascii_lowercase() == *k))
         {
             return Err(err(
-                Some(*line),
+                *line,
                 format!("frame {index}: status for {name} but no matrix"),
             ));
         }
-        out.frames.push(SequenceFrame {
+        Ok(SequenceFrame {
             timestamp_s,
             frame_number,
             transforms,
             extra: f.extra,
             line: f.line,
-        });
+        })
     }
-    Ok(out)
+
+    /// After the header's end: the last frame, then the frame-count check.
+    fn finish(&mut self) -> Result<Option<SequenceFrame>, FormatError> {
+        if let Some(f) = self.current.take() {
+            return self.finish_frame(f).map(Some);
+        }
+        let n = self.next_index;
+        if let Some((declared, line)) = self.dim_frames
+            && declared != n
+        {
+            return Err(self.err(
+                Some(line),
+                format!("the header declares {declared} frames but {n} have fields"),
+            ));
+        }
+        Ok(None)
+    }
+}
+
+/// Status given to a transform whose file has no `...TransformStatus`.
+pub const MISSING_STATUS: &str = "INVALID";
+
+fn add_field(f: &mut RawFrame, field: &str, value: String, line_no: usize) {
+    let fl = field.to_ascii_lowercase();
+    if fl == "timestamp" {
+        f.timestamp = Some((value, line_no));
+    } else if fl == "framenumber" {
+        f.frame_number = Some((value, line_no));
+    } else if let Some(name) = fl
+        .strip_suffix("transformstatus")
+        .map(|_| &field[..field.len() - 15])
+    {
+        f.statuses.insert(name.to_ascii_lowercase(), (value, line_no));
+    } else if let Some(name) = fl.strip_suffix("transform").map(|_| &field[..field.len() - 9]) {
+        f.transforms
+            .insert(name.to_ascii_lowercase(), (name.to_string(), value, line_no));
+    } else if fl != "imagestatus" && fl != "status" {
+        // Kept for export (e.g. UnfilteredTimestamp); image status is rewritten.
+        f.extra.push((field.to_string(), value));
+    }
+}
+
+impl<R: Read> Iterator for SequenceReader<R> {
+    type Item = Result<SequenceFrame, FormatError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.done {
+            return None;
+        }
+        let r = if self.header_ended {
+            self.finish()
+        } else {
+            match self.next_frame() {
+                Ok(Some(f)) => Ok(Some(f)),
+                Ok(None) => {
+                    self.header_ended = true;
+                    self.finish()
+                }
+                Err(e) => Err(e),
+            }
+        };
+        match r {
+            Ok(Some(f)) => Some(Ok(f)),
+            Ok(None) => {
+                self.done = true;
+                None
+            }
+            Err(e) => {
+                self.done = true;
+                Some(Err(e))
+            }
+        }
+    }
 }
 
 fn parse_f64(s: &str) -> Option<f64> {
@@ -377,32 +512,96 @@ pub fn pose_to_matrix(p: &Pose) -> [f64; 16] {
 
 /// Build a recording from a sequence: one sample per frame and mapped
 /// transform present in it, stamped with the frame's timestamp; status other
-/// than `OK` gives an invalid sample; `frame` is the frame's `FrameNumber`.
-/// Every mapped name must occur in the file.
+/// than `OK` (or none) gives an invalid sample; `frame` is the frame's
+/// `FrameNumber`. Every mapped name must occur in the file, and a mapped
+/// transform's timestamps must not go backwards (a recording is in time
+/// order; the error names the frame).
 pub fn sequence_to_recording(
     seq: &Sequence,
     map: &[(String, Tool)],
     path: &Path,
 ) -> Result<Recording, FormatError> {
-    let names = seq.transform_names();
-    for (name, _) in map {
-        if !names.iter().any(|n| n.eq_ignore_ascii_case(name)) {
-            return Err(FormatError::new(
-                path,
-                None,
-                format!("no transform {name:?} in the file (it has: {})", names.join(", ")),
-            ));
+    let mut conv = FrameConverter::new(map, true, path);
+    let mut rec = Recording::default();
+    for (i, f) in seq.frames.iter().enumerate() {
+        conv.convert(i, f, |s| {
+            rec.samples.push(s);
+            Ok(())
+        })?;
+    }
+    conv.finish()?;
+    Ok(rec)
+}
+
+/// Turns frames into samples one frame at a time (the import's streaming
+/// core): `map` says which transform is which tool; with `all_required`
+/// every mapped name must occur in the file, otherwise at least one.
+pub struct FrameConverter<'a> {
+    map: &'a [(String, Tool)],
+    all_required: bool,
+    path: &'a Path,
+    found: Vec<bool>,
+    /// Last timestamp and frame index per tool.
+    last: [Option<(f64, usize)>; 3],
+    /// Transform names seen (for messages; at most a few hundred kept).
+    names: Vec<String>,
+    /// Samples produced.
+    pub samples: usize,
+}
+
+impl<'a> FrameConverter<'a> {
+    pub fn new(map: &'a [(String, Tool)], all_required: bool, path: &'a Path) -> Self {
+        Self {
+            map,
+            all_required,
+            path,
+            found: vec![false; map.len()],
+            last: [None; 3],
+            names: Vec::new(),
+            samples: 0,
         }
     }
-    let mut rec = Recording::default();
-    for f in &seq.frames {
-        for (name, tool) in map {
+
+    /// The samples of frame `index`, handed to `emit` in map order.
+    pub fn convert<E>(
+        &mut self,
+        index: usize,
+        f: &SequenceFrame,
+        mut emit: impl FnMut(Sample) -> Result<(), E>,
+    ) -> Result<(), E>
+    where
+        E: From<FormatError>,
+    {
+        for t in &f.transforms {
+            if self.names.len() < 256 && !self.names.iter().any(|n| n.eq_ignore_ascii_case(&t.name)) {
+                self.names.push(t.name.clone());
+            }
+        }
+        for (k, (name, tool)) in self.map.iter().enumerate() {
             let Some(t) = f.transforms.iter().find(|t| t.name.eq_ignore_ascii_case(name)) else {
                 continue;
             };
+            self.found[k] = true;
+            let slot = &mut self.last[*tool as usize];
+            if let Some((prev_t, prev_i)) = *slot
+                && f.timestamp_s < prev_t
+            {
+                return Err(FormatError::new(
+                    self.path,
+                    Some(f.line),
+                    format!(
+                        "frame {index}: timestamp {} s goes backwards ({}Transform was at {prev_t} s in frame {prev_i}); \
+                         emcal recordings are in time order: sort the file's frames by timestamp or split it",
+                        f.timestamp_s, t.name
+                    ),
+                )
+                .into());
+            }
+            *slot = Some((f.timestamp_s, index));
             let (valid, pose) = if t.is_ok() {
-                let p = matrix_to_pose(&t.matrix)
-                    .map_err(|m| FormatError::new(path, Some(t.line), format!("{}Transform: {m}", t.name)))?;
+                let p = matrix_to_pose(&t.matrix).map_err(|m| {
+                    FormatError::new(self.path, Some(t.line), format!("{}Transform: {m}", t.name))
+                })?;
                 (true, p)
             } else {
                 (
@@ -410,17 +609,53 @@ pub fn sequence_to_recording(
                     matrix_to_pose(&t.matrix).unwrap_or_else(|_| Pose::identity()),
                 )
             };
-            rec.samples.push(Sample {
+            self.samples += 1;
+            emit(Sample {
                 device: tool.device(),
                 tool: *tool,
                 t_host_s: f.timestamp_s,
                 valid,
                 tool_in_device: pose,
                 frame: f.frame_number,
-            });
+            })?;
         }
+        Ok(())
     }
-    Ok(rec)
+
+    /// After the last frame: were the mapped names there?
+    pub fn finish(&self) -> Result<(), FormatError> {
+        let missing: Vec<&str> = self
+            .map
+            .iter()
+            .zip(&self.found)
+            .filter(|(_, f)| !**f)
+            .map(|((n, _), _)| n.as_str())
+            .collect();
+        let none_found = !self.map.is_empty() && !self.found.iter().any(|f| *f);
+        if (self.all_required && !missing.is_empty()) || none_found {
+            let what = if self.all_required {
+                format!(
+                    "no transform {:?} in the file",
+                    missing.first().copied().unwrap_or("")
+                )
+            } else {
+                format!(
+                    "none of the transforms {} in the file",
+                    missing
+                        .iter()
+                        .map(|n| format!("{n:?}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            };
+            return Err(FormatError::new(
+                self.path,
+                None,
+                format!("{what} (it has: {})", self.names.join(", ")),
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// Build a sequence from a recording: consecutive samples with the same
