@@ -5,8 +5,9 @@
 use crate::cli::progress;
 use crate::core::calibration::{CalibrationOptions, FitReport, LatencySource, calibrate};
 use crate::core::coverage::TargetVolume;
+use crate::core::model::DistortionModel;
 use crate::core::sample::{Recording, Tool};
-use crate::io::model::{save_model, write_report};
+use crate::io::model::{ModelFile, model_to_json, report_to_json};
 use crate::io::recording::read_recording;
 use crate::io::setup::read_setup;
 use anyhow::Context;
@@ -24,8 +25,8 @@ pub struct FitArgs {
     /// Dedicated latency recording (metal-free or in-place strokes).
     #[arg(long, value_name = "CSV", conflicts_with = "latency_ms")]
     pub latency_recording: Option<PathBuf>,
-    /// Use this latency (ms) instead of estimating it.
-    #[arg(long, value_name = "MS")]
+    /// Use this latency (ms) instead of estimating it (may be negative: `--latency-ms -28`).
+    #[arg(long, value_name = "MS", allow_negative_numbers = true)]
     pub latency_ms: Option<f64>,
     /// Highest polynomial degree tried (0..=N).
     #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(0..=8))]
@@ -168,6 +169,48 @@ pub fn summary(report: &FitReport) -> String {
     s
 }
 
+/// `--out` or `--report` naming an input file (or each other) would
+/// destroy data: refused before anything is read.
+fn refuse_output_over_input(args: &FitArgs) -> anyhow::Result<()> {
+    let mut inputs: Vec<&std::path::Path> = vec![&args.setup];
+    inputs.extend(args.recordings.iter().map(PathBuf::as_path));
+    inputs.extend(args.latency_recording.as_deref());
+    let outputs = std::iter::once(("--out", &args.out)).chain(args.report.iter().map(|r| ("--report", r)));
+    for (flag, out) in outputs {
+        if let Some(i) = inputs.iter().find(|i| crate::io::same_file(out, i)) {
+            anyhow::bail!(
+                "{flag} {} is the input {}; fit never overwrites its inputs, choose another output file",
+                out.display(),
+                i.display()
+            );
+        }
+    }
+    if let Some(r) = &args.report
+        && (r == &args.out || crate::io::same_file(r, &args.out))
+    {
+        anyhow::bail!("--report and --out are the same file {}", r.display());
+    }
+    Ok(())
+}
+
+/// Write the model and the report both or neither (the texts are made
+/// first, so a value JSON cannot hold fails before any file is touched).
+fn write_outputs(args: &FitArgs, model: &DistortionModel, report: &FitReport) -> anyhow::Result<()> {
+    let model_text = model_to_json(&ModelFile::new(model, report))
+        .with_context(|| format!("cannot write {}", args.out.display()))?;
+    let mut files: Vec<(&std::path::Path, &[u8])> = vec![(&args.out, model_text.as_bytes())];
+    let report_text;
+    if let Some(rp) = &args.report {
+        report_text = report_to_json(report).with_context(|| format!("cannot write {}", rp.display()))?;
+        files.push((rp, report_text.as_bytes()));
+    }
+    crate::io::write_all_or_nothing(&files).with_context(|| {
+        let names: Vec<String> = files.iter().map(|(p, _)| p.display().to_string()).collect();
+        format!("cannot write {} (no file was changed)", names.join(" and "))
+    })?;
+    Ok(())
+}
+
 pub fn run(args: FitArgs) -> anyhow::Result<()> {
     if args.recordings.len() > 2 {
         anyhow::bail!(
@@ -180,6 +223,7 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
     {
         anyhow::bail!("--latency-ms must be a finite number");
     }
+    refuse_output_over_input(&args)?;
     let setup = read_setup(&args.setup)?;
     let sweeps = args
         .recordings
@@ -227,11 +271,7 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
     let result = calibrate(&refs, &setup, latency, &options);
     pb.finish_and_clear();
     let cal = result.map_err(|e| anyhow::anyhow!("{e}"))?;
-    save_model(&args.out, &cal.model, &cal.report)
-        .with_context(|| format!("cannot write {}", args.out.display()))?;
-    if let Some(rp) = &args.report {
-        write_report(rp, &cal.report).with_context(|| format!("cannot write {}", rp.display()))?;
-    }
+    write_outputs(&args, &cal.model, &cal.report)?;
     eprint!("{}", summary(&cal.report));
     eprintln!("model written to {}", args.out.display());
     Ok(())

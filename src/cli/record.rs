@@ -32,9 +32,12 @@ pub struct RecordArgs {
     /// without a tool name the first is the stylus, the second the generator.
     #[arg(long = "rom", value_name = "FILE")]
     pub roms: Vec<String>,
-    /// Recording CSV to write.
+    /// Recording CSV to write (refused if it exists, unless --force).
     #[arg(long)]
     pub out: PathBuf,
+    /// Replace an existing --out file.
+    #[arg(long)]
+    pub force: bool,
     /// Stop after this many seconds (default: until Ctrl-C or every device stops).
     #[arg(long, value_name = "S")]
     pub duration: Option<f64>,
@@ -75,6 +78,8 @@ pub fn run(args: RecordArgs) -> anyhow::Result<()> {
     {
         bail!("--duration must be a positive number of seconds");
     }
+    // before any device is opened; `open_output` checks again, atomically
+    crate::io::refuse_existing(&args.out, args.force, "a recording")?;
     let roms = load_roms(&args.roms).map_err(|e| anyhow::anyhow!("--rom {e}"))?;
     if !roms.is_empty() && args.optical.is_none() {
         bail!("--rom is for the optical tracker, but no --optical device was given");
@@ -104,8 +109,7 @@ pub fn run(args: RecordArgs) -> anyhow::Result<()> {
             failure: None,
         });
     }
-    let mut writer = RecordingWriter::create(&args.out)
-        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let mut writer = open_output(&args.out, args.force)?;
     install_stop_signals();
     let started = Instant::now();
     let mut counts: BTreeMap<(Device, Tool), (usize, usize)> = BTreeMap::new();
@@ -170,6 +174,25 @@ pub fn run(args: RecordArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// The output file: a new file, or with `force` the existing one replaced.
+fn open_output(out: &Path, force: bool) -> anyhow::Result<RecordingWriter> {
+    let created = if force {
+        RecordingWriter::create(out)
+    } else {
+        RecordingWriter::create_new(out)
+    };
+    created.map_err(|e| {
+        if e.kind() == std::io::ErrorKind::AlreadyExists {
+            anyhow::anyhow!(
+                "{} already exists; emcal record never overwrites a recording (choose another --out, or pass --force to replace it)",
+                out.display()
+            )
+        } else {
+            anyhow::anyhow!("cannot create {}: {e}", out.display())
+        }
+    })
 }
 
 /// Write every queued sample of one device; note warnings and failure.

@@ -1,9 +1,12 @@
 //! `emcal run`: the whole guided calibration through the wizard, headless
-//! (`--headless`) or in the GUI.
+//! (`--headless`) or in the GUI. A headless run never replaces the files of
+//! an earlier run in its output directory unless `--force`, and an
+//! interrupted one leaves that directory as it was.
 
 use crate::devices::sim::Pattern;
-use anyhow::bail;
-use std::path::PathBuf;
+use crate::io::TempFile;
+use anyhow::{Context, bail};
+use std::path::{Path, PathBuf};
 
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
@@ -28,9 +31,63 @@ pub struct RunArgs {
     /// Highest polynomial degree tried.
     #[arg(long, default_value_t = 4)]
     pub max_degree: u32,
-    /// Output directory: model.json, report.json and the raw recordings.
+    /// Output directory: model.json, report.json and the raw recordings
+    /// (refused if it holds any of them already, unless --force).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Replace model, report and recordings of an earlier run in --out.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// Files a headless run writes into its output directory.
+const RUN_OUTPUTS: [&str; 5] = ["model.json", "report.json", "latency.csv", "V.csv", "W.csv"];
+
+/// A headless run into `out` that never leaves a partial or mixed set of
+/// files there: existing outputs are refused unless `force`; the run writes
+/// into a hidden staging directory inside `out` (removed on error, Ctrl-C or
+/// SIGTERM), and only a finished run's files are renamed into `out`.
+fn run_staged(
+    out: &Path,
+    force: bool,
+    opts: &mut crate::app::headless::HeadlessOptions,
+) -> anyhow::Result<crate::app::headless::HeadlessOutcome> {
+    let existing: Vec<&str> = RUN_OUTPUTS
+        .into_iter()
+        .filter(|n| std::fs::symlink_metadata(out.join(n)).is_ok())
+        .collect();
+    if !existing.is_empty() && !force {
+        bail!(
+            "{} already holds {} of an earlier run; emcal never overwrites recordings or models              (choose another --out directory, or pass --force to replace them)",
+            out.display(),
+            existing.join(", ")
+        );
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let stage_path = out.join(format!(".emcal-run-{}", std::process::id()));
+    // registered before it exists: a signal from here on removes it
+    let stage = TempFile::new(stage_path.clone());
+    let staged: Vec<TempFile> = RUN_OUTPUTS
+        .into_iter()
+        .map(|n| TempFile::new(stage_path.join(n)))
+        .collect();
+    std::fs::create_dir(&stage_path).with_context(|| format!("cannot create {}", stage_path.display()))?;
+    opts.out_dir = stage_path.clone();
+    let mut o = crate::app::headless::run_simulated(opts)?;
+    let moved = |p: &Path| out.join(p.file_name().unwrap_or_default());
+    for f in &staged {
+        if f.path().exists() {
+            let to = moved(f.path());
+            std::fs::rename(f.path(), &to)
+                .with_context(|| format!("cannot move the result to {}", to.display()))?;
+        }
+    }
+    o.model = moved(&o.model);
+    o.report = moved(&o.report);
+    o.recordings = o.recordings.iter().map(|r| moved(r)).collect();
+    drop(staged);
+    drop(stage);
+    Ok(o)
 }
 
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
@@ -52,7 +109,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     opts.speed_mm_s = args.speed;
     opts.skip_latency = args.skip_latency;
     opts.max_degree = args.max_degree;
-    let o = crate::app::headless::run_simulated(&opts)?;
+    let o = run_staged(&out, args.force, &mut opts)?;
     eprintln!(
         "latency {:.1} +- {:.1} ms; chosen degree {}; estimated accuracy {:.2} mm; {} points",
         o.latency_ms, o.latency_sigma_ms, o.chosen_position_degree, o.estimated_accuracy_mm, o.points

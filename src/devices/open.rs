@@ -40,9 +40,12 @@ pub enum DeviceSpec {
     },
 }
 
+/// Port of `igtl:HOST` when none is given (the OpenIGTLink default).
+pub const IGTL_DEFAULT_PORT: u16 = 18944;
+
 /// Why a spec string is not understood.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("device spec {spec:?}: {message} (expected ndi:PORT, fob:PORT or igtl:HOST:PORT)")]
+#[error("device spec {spec:?}: {message} (expected ndi:PORT, fob:PORT or igtl:HOST[:PORT])")]
 pub struct SpecError {
     pub spec: String,
     pub message: String,
@@ -109,14 +112,17 @@ pub fn parse_spec(spec: &str) -> Result<DeviceSpec, SpecError> {
             })
         }
         "igtl" => {
-            let (host, port) = address
-                .rsplit_once(':')
-                .ok_or_else(|| fail("OpenIGTLink needs HOST:PORT"))?;
-            let port = port
-                .parse::<u16>()
-                .map_err(|_| fail(&format!("port {port:?} is not a number")))?;
+            // HOST alone (or [v6] alone) means the OpenIGTLink default port.
+            let (host, port) = match address.rsplit_once(':') {
+                Some((h, p)) if !address.ends_with(']') => (
+                    h,
+                    p.parse::<u16>()
+                        .map_err(|_| fail(&format!("port {p:?} is not a number")))?,
+                ),
+                _ => (address, IGTL_DEFAULT_PORT),
+            };
             if host.is_empty() {
-                return Err(fail("OpenIGTLink needs HOST:PORT"));
+                return Err(fail("OpenIGTLink needs HOST[:PORT]"));
             }
             let mut map = None;
             let mut device_clock = false;
@@ -382,7 +388,22 @@ mod tests {
                 .contains("unknown device kind")
         );
         assert!(parse_spec("/dev/ttyUSB0").is_err());
-        assert!(parse_spec("igtl:localhost").is_err());
+        // no port: the OpenIGTLink default, as the README says
+        assert_eq!(
+            parse_spec("igtl:trackerpc?clock=device").unwrap(),
+            DeviceSpec::Igtl {
+                host: "trackerpc".into(),
+                port: 18944,
+                map: None,
+                device_clock: true
+            }
+        );
+        assert!(matches!(
+            parse_spec("igtl:[::1]").unwrap(),
+            DeviceSpec::Igtl { ref host, port: 18944, .. } if host == "[::1]"
+        ));
+        assert!(parse_spec("igtl:").is_err());
+        assert!(parse_spec("igtl::18944").is_err());
         assert!(parse_spec("ndi:").is_err());
     }
 }
