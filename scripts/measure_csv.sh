@@ -3,12 +3,15 @@
 # (issue 13): release build, a degree-4 model fitted on a simulated session,
 # RUNS runs timed with /usr/bin/time (wall time, peak RSS); prints each run
 # and min / median. Usage: scripts/measure_csv.sh [ROWS] [RUNS]
+# (EMCAL_BIN=path measures that binary instead of building one.)
 set -euo pipefail
 rows=${1:-1000000}
 runs=${2:-5}
 cd "$(dirname "$0")/.."
-cargo build --release --quiet
-bin=${CARGO_TARGET_DIR:-target}/release/emcal
+if [ -z "${EMCAL_BIN:-}" ]; then
+  cargo build --release --quiet --no-default-features --bin emcal
+fi
+bin=${EMCAL_BIN:-${CARGO_TARGET_DIR:-target}/release/emcal}
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 "$bin" simulate --pattern C --seed 1 --out "$work/s" >/dev/null 2>&1

@@ -23,6 +23,34 @@ pub fn push_f64(out: &mut Vec<u8>, v: f64) {
     }
     let mut buf = zmij::Buffer::new();
     let s = buf.format_finite(v).as_bytes();
+    // Fast path, the common case: `-?d+.d+` without exponent, where only a
+    // `.0` is to be dropped, and no tie is possible.
+    // (a plain loop: the strings are too short for `memchr` to pay)
+    let mut dot = None;
+    let mut exponent = false;
+    for (i, &b) in s.iter().enumerate() {
+        exponent |= b == b'e';
+        if b == b'.' {
+            dot = Some(i);
+        }
+    }
+    if v != 0.0
+        && !exponent
+        && let Some(dot) = dot
+    {
+        let frac = &s[dot + 1..];
+        let (body, k) = if frac == b"0" {
+            let int = &s[..dot];
+            let zeros = int.iter().rev().take_while(|&&b| b == b'0').count();
+            (int, zeros as i64)
+        } else {
+            (s, -(frac.len() as i64))
+        };
+        if !tie_possible(v, k) {
+            out.extend_from_slice(body);
+            return;
+        }
+    }
     // zmij writes `-?d+.d+` (`.0` for whole numbers) or `-?d.d*e[+-]x`;
     // decode it into significant digits and the position of the point.
     let (negative, s) = match s.strip_prefix(b"-") {
@@ -98,6 +126,20 @@ fn parse_exponent(s: &[u8]) -> i64 {
     if neg { -e } else { e }
 }
 
+/// Whether `|v| = m 2^e` could lie halfway between two decimals whose last
+/// digit is at 10^k: a necessary condition of [`is_tie`] (equal powers of two).
+#[inline]
+fn tie_possible(v: f64, k: i64) -> bool {
+    let bits = v.abs().to_bits();
+    let (exp_bits, frac) = ((bits >> 52) as i64, bits & ((1u64 << 52) - 1));
+    let (m, e) = if exp_bits == 0 {
+        (frac, -1074)
+    } else {
+        (frac | (1u64 << 52), exp_bits - 1075)
+    };
+    m != 0 && e + 1 + i64::from(m.trailing_zeros()) == k
+}
+
 /// The one place the two algorithms may differ: when `|v|` lies exactly
 /// halfway between two shortest candidates, each breaks the tie its own way
 /// (then the caller asks `core::fmt`). Exact test, in integers: with the
@@ -133,6 +175,30 @@ fn is_tie(digits: &[u8], point: i64, v: f64) -> bool {
             -k <= 26 && odd_m * 5u128.pow((-k) as u32) == odd
         }
     })
+}
+
+/// Split a CSV line at commas into `out` (each field trimmed); returns the
+/// number of fields, which may exceed `out.len()` (the extra are not kept).
+/// A byte loop: faster than `str::split` for short fields.
+#[inline]
+pub fn split_fields<'a>(line: &'a str, out: &mut [&'a str]) -> usize {
+    let bytes = line.as_bytes();
+    let mut count = 0;
+    let mut start = 0;
+    for (i, &b) in bytes.iter().enumerate() {
+        if b == b',' {
+            if count < out.len() {
+                // commas are ASCII, so these are char boundaries
+                out[count] = line[start..i].trim();
+            }
+            count += 1;
+            start = i + 1;
+        }
+    }
+    if count < out.len() {
+        out[count] = line[start..].trim();
+    }
+    count + 1
 }
 
 /// Append an unsigned integer in decimal.

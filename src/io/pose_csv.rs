@@ -6,7 +6,7 @@
 //! with a near-unit quaternion, an invalid row may carry NaN/zeros.
 
 use crate::core::pose::{Pose, pose_to_parts};
-use crate::io::numtext::push_f64;
+use crate::io::numtext::{push_f64, split_fields};
 use crate::io::recording::{parse_f64, parse_pose, parse_valid};
 use crate::io::{FormatError, LineReader};
 use std::io::{Read, Write};
@@ -152,13 +152,7 @@ impl<R: Read> PoseCsvReader<R> {
 fn parse_row(l: &str, with_inside: bool) -> Result<PoseRow, String> {
     let n_fields = if with_inside { 10 } else { 9 };
     let mut f = [""; 10];
-    let mut count = 0;
-    for field in l.split(',') {
-        if count < 10 {
-            f[count] = field.trim();
-        }
-        count += 1;
-    }
+    let count = split_fields(l, &mut f);
     if count != n_fields {
         return Err(format!("expected {n_fields} fields, found {count}"));
     }

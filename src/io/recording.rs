@@ -21,7 +21,7 @@
 use crate::core::pose::{Pose, PoseError};
 use crate::core::sample::{Device, Recording, Sample, Tool};
 use crate::io::FormatError;
-use crate::io::numtext::{push_f64, push_u64};
+use crate::io::numtext::{push_f64, push_u64, split_fields};
 use crate::io::pose_csv::push_pose;
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use std::io::Write;
@@ -138,13 +138,7 @@ fn timestamps_monotonic(samples: &[Sample]) -> bool {
 fn parse_row(l: &str, with_frame: bool) -> Result<Sample, String> {
     let n_fields = if with_frame { 12 } else { 11 };
     let mut f = [""; 12];
-    let mut count = 0;
-    for field in l.split(',') {
-        if count < 12 {
-            f[count] = field.trim();
-        }
-        count += 1;
-    }
+    let count = split_fields(l, &mut f);
     if count != n_fields {
         return Err(format!("expected {n_fields} fields, found {count}"));
     }
