@@ -23,6 +23,7 @@ fn row(i: usize) -> PoseRow {
         )
         .unwrap(),
         inside: Some(!i.is_multiple_of(3)),
+        expected_error_mm: Some(0.5 + (a * 7.0).sin().abs()),
     }
 }
 

@@ -191,6 +191,7 @@ pub fn write_pose_csv(path: &Path, n: usize) {
             valid: true,
             receiver_in_transmitter: pose,
             inside: None,
+            expected_error_mm: None,
         })
         .unwrap();
     }

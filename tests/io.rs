@@ -277,6 +277,7 @@ proptest! {
                 valid,
                 receiver_in_transmitter: pose,
                 inside: with_inside.then_some(inside),
+                expected_error_mm: with_inside.then_some(if valid { 0.125 } else { 2.5 }),
             })
             .collect();
         let mut bytes = Vec::new();

@@ -60,20 +60,21 @@ pub fn peak_rss_kib(cmd: &mut Command) -> (bool, String, i64) {
 /// The bytes `correct` must write, made here with `format!("{}")` (what the
 /// implementation before the fast path wrote) from rows read by the library.
 fn reference_output(input: &Path, model: &emcal::core::model::DistortionModel) -> String {
-    let mut s = String::from("t,valid,x,y,z,qw,qx,qy,qz,inside\n");
+    let mut s = String::from("t,valid,x,y,z,qw,qx,qy,qz,inside,expected_error_mm\n");
     for row in emcal::io::pose_csv::read_poses(input).unwrap() {
-        let (pose, inside) = if row.valid {
+        let (pose, inside, expected) = if row.valid {
             let c = model.correct(&row.receiver_in_transmitter);
-            (c.receiver_in_transmitter, c.inside)
+            (c.receiver_in_transmitter, c.inside, c.expected_error_mm)
         } else {
-            (row.receiver_in_transmitter, false)
+            (row.receiver_in_transmitter, false, f64::NAN)
         };
         let (t, q) = pose_to_parts(&pose);
         let _ = write!(s, "{},{}", row.t_s, u8::from(row.valid));
         for v in t.iter().chain(q.iter()) {
             let _ = write!(s, ",{v}");
         }
-        let _ = writeln!(s, ",{}", u8::from(inside));
+        let expected = (expected * 1000.0).round() / 1000.0;
+        let _ = writeln!(s, ",{},{expected}", u8::from(inside));
     }
     s
 }

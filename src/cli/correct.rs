@@ -58,11 +58,13 @@ fn correct_row(model: &DistortionModel, row: PoseRow, stats: &mut CorrectStats) 
             valid: true,
             receiver_in_transmitter: c.receiver_in_transmitter,
             inside: Some(c.inside),
+            expected_error_mm: Some(c.expected_error_mm),
         }
     } else {
         stats.invalid += 1;
         PoseRow {
             inside: Some(false),
+            expected_error_mm: Some(f64::NAN),
             ..row
         }
     }

@@ -78,6 +78,7 @@ fn grid_rows(poses: &[Pose]) -> Vec<PoseRow> {
             valid: true,
             receiver_in_transmitter: *p,
             inside: None,
+            expected_error_mm: None,
         })
         .collect()
 }

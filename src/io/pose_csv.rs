@@ -1,7 +1,8 @@
 //! Pose CSV (`t,valid,x,y,z,qw,qx,qy,qz`, receiver in transmitter frame)
 //! read and written as a stream, for `emcal correct` (constant memory on
-//! huge files). Output files add a column `inside` (1 if the pose lies in
-//! the region the model was fitted on). The reader accepts both forms.
+//! huge files). Output files add the columns `inside` (1 if the model
+//! interpolates at the pose) and `expected_error_mm` (the model's expected
+//! error there, NaN if unknown). The reader accepts all three forms.
 //! Comment (`#`) and blank lines are skipped; a valid row must be finite
 //! with a near-unit quaternion, an invalid row may carry NaN/zeros.
 
@@ -14,8 +15,16 @@ use std::path::{Path, PathBuf};
 
 /// Header of an input pose CSV.
 pub const HEADER: &str = "t,valid,x,y,z,qw,qx,qy,qz";
-/// Header of a corrected pose CSV.
+/// Header of a pose CSV with the guard's flag alone (older corrected files).
 pub const HEADER_WITH_INSIDE: &str = "t,valid,x,y,z,qw,qx,qy,qz,inside";
+/// Header of a corrected pose CSV: the flag and the expected error (mm).
+pub const HEADER_CORRECTED: &str = "t,valid,x,y,z,qw,qx,qy,qz,inside,expected_error_mm";
+
+/// An expected error as written: rounded to a micrometre, which says all
+/// there is to say about an estimate (NaN, "unknown", stays NaN).
+pub fn rounded_expected_error(v: f64) -> f64 {
+    (v * 1000.0).round() / 1000.0
+}
 
 /// One row of a pose CSV.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -27,6 +36,8 @@ pub struct PoseRow {
     pub receiver_in_transmitter: Pose,
     /// The `inside` column, when the file has one.
     pub inside: Option<bool>,
+    /// The `expected_error_mm` column (NaN = unknown), when the file has one.
+    pub expected_error_mm: Option<f64>,
 }
 
 /// Read-buffer size of the streaming reader (large reads, few system calls).
@@ -40,6 +51,7 @@ pub struct PoseCsvReader<R: Read> {
     path: PathBuf,
     line_no: usize,
     with_inside: bool,
+    with_expected: bool,
     done: bool,
 }
 
@@ -77,6 +89,7 @@ impl<R: Read> PoseCsvReader<R> {
             path: path.to_path_buf(),
             line_no: 0,
             with_inside: false,
+            with_expected: false,
             done: false,
         };
         loop {
@@ -99,18 +112,23 @@ impl<R: Read> PoseCsvReader<R> {
                 Line::Text(l) => l,
             };
             let compact: String = l.split(',').map(str::trim).collect::<Vec<_>>().join(",");
-            let with_inside = match compact.as_str() {
-                HEADER => false,
-                HEADER_WITH_INSIDE => true,
+            let (with_inside, with_expected) = match compact.as_str() {
+                HEADER => (false, false),
+                HEADER_WITH_INSIDE => (true, false),
+                HEADER_CORRECTED => (true, true),
                 _ => {
                     return Err(FormatError::new(
                         path,
                         Some(line_no),
-                        format!("expected the header `{HEADER}` (optionally `,inside`), found `{l}`"),
+                        format!(
+                            "expected the header `{HEADER}` (optionally `,inside` or \
+                             `,inside,expected_error_mm`), found `{l}`"
+                        ),
                     ));
                 }
             };
             r.with_inside = with_inside;
+            r.with_expected = with_expected;
             return Ok(r);
         }
     }
@@ -138,7 +156,7 @@ impl<R: Read> PoseCsvReader<R> {
             self.line_no = line_no;
             let parsed = match classify(raw) {
                 Ok(Line::Skip) => continue,
-                Ok(Line::Text(l)) => parse_row(l, self.with_inside),
+                Ok(Line::Text(l)) => parse_row(l, self.with_inside, self.with_expected),
                 Err(m) => Err(m),
             };
             return parsed
@@ -149,9 +167,9 @@ impl<R: Read> PoseCsvReader<R> {
 }
 
 /// Parse one data line (trimmed, not a comment).
-fn parse_row(l: &str, with_inside: bool) -> Result<PoseRow, String> {
-    let n_fields = if with_inside { 10 } else { 9 };
-    let mut f = [""; 10];
+fn parse_row(l: &str, with_inside: bool, with_expected: bool) -> Result<PoseRow, String> {
+    let n_fields = 9 + usize::from(with_inside) + usize::from(with_expected);
+    let mut f = [""; 11];
     let count = split_fields(l, &mut f);
     if count != n_fields {
         return Err(format!("expected {n_fields} fields, found {count}"));
@@ -168,11 +186,21 @@ fn parse_row(l: &str, with_inside: bool) -> Result<PoseRow, String> {
     } else {
         None
     };
+    let expected_error_mm = if with_expected {
+        let v = parse_f64(f[10]).map_err(|m| format!("column expected_error_mm: {m}"))?;
+        if !(v.is_nan() || (v.is_finite() && v >= 0.0)) {
+            return Err(format!("column expected_error_mm: {v} is not a distance"));
+        }
+        Some(v)
+    } else {
+        None
+    };
     Ok(PoseRow {
         t_s,
         valid,
         receiver_in_transmitter,
         inside,
+        expected_error_mm,
     })
 }
 
@@ -207,9 +235,10 @@ pub struct PoseCsvWriter<W: Write> {
 }
 
 impl<W: Write> PoseCsvWriter<W> {
-    /// Start a file; `with_inside` adds the `inside` column (corrected output).
+    /// Start a file; `with_inside` adds the columns of corrected output,
+    /// `inside` and `expected_error_mm`.
     pub fn new(out: W, with_inside: bool) -> std::io::Result<Self> {
-        let header = if with_inside { HEADER_WITH_INSIDE } else { HEADER };
+        let header = if with_inside { HEADER_CORRECTED } else { HEADER };
         let mut buf = Vec::with_capacity(WRITE_BUFFER_BYTES + 1024);
         buf.extend_from_slice(header.as_bytes());
         buf.push(b'\n');
@@ -249,6 +278,11 @@ fn push_row(out: &mut Vec<u8>, row: &PoseRow, with_inside: bool) {
     push_pose(out, &row.receiver_in_transmitter);
     if with_inside {
         out.extend_from_slice(if row.inside.unwrap_or(false) { b",1" } else { b",0" });
+        out.push(b',');
+        push_f64(
+            out,
+            rounded_expected_error(row.expected_error_mm.unwrap_or(f64::NAN)),
+        );
     }
     out.push(b'\n');
 }

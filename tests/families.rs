@@ -1,0 +1,171 @@
+//! Issue 9's checks of the guard, the spline family and the expected error
+//! on the simulator's sweep styles and fields (seed 1; the README gives the
+//! spread over seeds 1-3 from `examples/accuracy_table.rs`). The truth is
+//! the simulator's static 10 mm grid over the whole volume, and the
+//! reference is the best freely fitted polynomial of degree 0-4 on that
+//! grid (an oracle: `ReferencePolynomial`, not the engine's code).
+
+use emcal::core::calibration::{Calibration, CalibrationOptions, LatencySource, calibrate};
+use emcal::devices::sim::{FieldKind, Pattern, ReferencePolynomial, Rig, SimOptions, SweepStyle, TruthGrid};
+
+struct Case {
+    cal: Calibration,
+    grid: TruthGrid,
+    /// emcal, guard on and off (mm).
+    guarded_mm: f64,
+    unguarded_mm: f64,
+    inside_share: f64,
+    best_poly_mm: f64,
+}
+
+fn case(field: FieldKind, style: SweepStyle, pattern: Pattern) -> Case {
+    let options = SimOptions {
+        seed: 1,
+        sweep_style: style,
+        metal: field.metal(),
+        ..SimOptions::default()
+    };
+    let rig = Rig::new(&options);
+    let grid = rig.truth_grid(10.0);
+    let [v, w] = rig.sweep_pair(pattern, 40.0, 1);
+    let pairs: Vec<_> = rig
+        .true_clock_pairs(&v)
+        .into_iter()
+        .chain(rig.true_clock_pairs(&w))
+        .collect();
+    let half = options.volume.size_mm.map(|s| 0.5 * s);
+    let best_poly_mm = (0..=4)
+        .filter_map(|d| ReferencePolynomial::fit(&pairs, d, options.volume.centre_mm, half))
+        .map(|m| grid.mean_error_mm(|p| m.correct(p)))
+        .fold(f64::INFINITY, f64::min);
+    let cal = calibrate(
+        &[&v.recording, &w.recording],
+        &rig.nominal_setup(),
+        LatencySource::FromSweeps,
+        &CalibrationOptions::default(),
+    )
+    .unwrap();
+    let guarded_mm = grid.mean_error_mm(|m| cal.model.correct(m).receiver_in_transmitter);
+    let unguarded_mm = grid.mean_error_mm(|m| cal.model.correct_unlimited(m).receiver_in_transmitter);
+    let inside = grid
+        .measured
+        .iter()
+        .filter(|m| cal.model.correct(m).inside)
+        .count();
+    let inside_share = inside as f64 / grid.measured.len() as f64;
+    eprintln!(
+        "{field:?} {style:?} {pattern:?}: {guarded_mm:.3} mm (guard off {unguarded_mm:.3}), inside {:.0}%, \
+         best polynomial {best_poly_mm:.3}, chosen {}, estimate {:.3}",
+        100.0 * inside_share,
+        cal.report.cv.chosen_position.label(),
+        cal.report.cv.estimated_accuracy_mm
+    );
+    Case {
+        cal,
+        grid,
+        guarded_mm,
+        unguarded_mm,
+        inside_share,
+        best_poly_mm,
+    }
+}
+
+#[test]
+fn straight_passes_100_mm_apart_are_interpolated_not_extrapolated() {
+    // a careful operator's pattern C: three straight passes per sweep; the
+    // old guard flagged more than half of the volume between them
+    let c = case(FieldKind::Default, SweepStyle::Straight, Pattern::C);
+    assert!(c.inside_share >= 0.85, "inside {}", c.inside_share);
+    assert!(
+        c.guarded_mm <= 1.03 * c.unguarded_mm,
+        "{} vs {}",
+        c.guarded_mm,
+        c.unguarded_mm
+    );
+    assert!(
+        c.guarded_mm <= 1.05 * c.best_poly_mm,
+        "{} vs oracle {}",
+        c.guarded_mm,
+        c.best_poly_mm
+    );
+    // and no node it calls inside is made worse than uncorrected
+    for (m, t) in c.grid.measured.iter().zip(&c.grid.truth) {
+        let corr = c.cal.model.correct(m);
+        if corr.inside {
+            let after = (corr.receiver_in_transmitter.translation.vector - t.translation.vector).norm();
+            let before = (m.translation.vector - t.translation.vector).norm();
+            assert!(after < before, "node {m:?}: {after} mm after, {before} before");
+        }
+    }
+}
+
+#[test]
+fn splines_beat_the_best_polynomial_near_metal_and_say_where_they_err() {
+    let e = case(FieldKind::Harder, SweepStyle::Swaying, Pattern::E);
+    assert!(e.cal.report.cv.chosen_position.family_name() == "spline");
+    assert!(
+        e.guarded_mm <= 0.75 * e.best_poly_mm,
+        "{} vs oracle {}",
+        e.guarded_mm,
+        e.best_poly_mm
+    );
+    // the expected error per pose ranks the true per-node error
+    let (truth, expected): (Vec<f64>, Vec<f64>) = e
+        .grid
+        .measured
+        .iter()
+        .zip(&e.grid.truth)
+        .map(|(m, t)| {
+            let c = e.cal.model.correct(m);
+            (
+                (c.receiver_in_transmitter.translation.vector - t.translation.vector).norm(),
+                c.expected_error_mm,
+            )
+        })
+        .unzip();
+    let rho = spearman(&truth, &expected);
+    let mut ratio: Vec<f64> = truth.iter().zip(&expected).map(|(t, x)| t / x).collect();
+    ratio.sort_by(f64::total_cmp);
+    let p90 = ratio[ratio.len() * 9 / 10];
+    eprintln!("expected error: rank correlation {rho:.2}, 90th percentile of true/expected {p90:.2}");
+    assert!(rho >= 0.4, "rank correlation {rho}");
+    assert!(p90 <= 1.6, "p90 {p90}");
+    // straight passes near metal: the spline still beats the oracle polynomial
+    let c = case(FieldKind::Harder, SweepStyle::Straight, Pattern::C);
+    assert!(
+        c.guarded_mm <= 0.85 * c.best_poly_mm,
+        "{} vs oracle {}",
+        c.guarded_mm,
+        c.best_poly_mm
+    );
+}
+
+#[test]
+fn on_the_default_field_the_candidates_cost_nothing_against_the_polynomials() {
+    for style in [SweepStyle::Swaying, SweepStyle::Straight] {
+        let e = case(FieldKind::Default, style, Pattern::E);
+        assert!(
+            e.guarded_mm <= 1.03 * e.best_poly_mm,
+            "{style:?}: {} vs {}",
+            e.guarded_mm,
+            e.best_poly_mm
+        );
+    }
+}
+
+fn spearman(a: &[f64], b: &[f64]) -> f64 {
+    let rank = |v: &[f64]| {
+        let mut idx: Vec<usize> = (0..v.len()).collect();
+        idx.sort_by(|&i, &j| v[i].total_cmp(&v[j]));
+        let mut r = vec![0.0; v.len()];
+        for (k, &i) in idx.iter().enumerate() {
+            r[i] = k as f64;
+        }
+        r
+    };
+    let (ra, rb) = (rank(a), rank(b));
+    let m = (ra.len() as f64 - 1.0) / 2.0;
+    let cov: f64 = ra.iter().zip(&rb).map(|(x, y)| (x - m) * (y - m)).sum();
+    let var: f64 = ra.iter().map(|x| (x - m).powi(2)).sum();
+    cov / var
+}
