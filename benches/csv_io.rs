@@ -3,6 +3,7 @@
 //! and reading a recording CSV (what `fit`, `latency` and replay do). The
 //! whole-process numbers of `emcal correct` are measured with
 //! `scripts/measure_csv.sh`.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use emcal::core::pose::pose_from_parts;
 use emcal::core::sample::{Recording, Sample, Tool};

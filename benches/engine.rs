@@ -5,6 +5,7 @@
 //! Data come from a small synthetic rig defined here (a smooth dipole-like
 //! distortion, EM at 40 Hz, optical at 20 Hz, 28 ms latency), so the bench
 //! does not depend on the simulator.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use criterion::{BatchSize, Criterion, Throughput, criterion_group, criterion_main};
 use emcal::core::calibration::{CalibrationOptions, LatencySource, calibrate, running_estimate};

@@ -1,5 +1,6 @@
 //! Per-frame work of the sweep and results screens with 5,000 sweep points
 //! (egui_kittest Harness steps, no rendering). Target: < 4 ms per frame.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use egui_kittest::Harness;

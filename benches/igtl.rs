@@ -2,6 +2,7 @@
 //! pose (from `IgtlServer::publish` to the bytes arriving at a client on
 //! loopback, an upper bound on "pose in to bytes written"), and the codec's
 //! encode and streaming-decode costs.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use emcal::core::pose::pose_from_parts;
 use emcal::devices::igtl::codec::{

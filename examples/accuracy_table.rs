@@ -23,6 +23,7 @@
 //! ~20 s on two cores). An example links the dev-dependencies, so the first
 //! release build also compiles the GUI test stack; `cargo run --profile test
 //! --example accuracy_table` reuses the test build and is about as fast.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use anyhow::Context;
 use clap::Parser;

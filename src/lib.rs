@@ -9,6 +9,7 @@
 //!   (simulator, replay, NDI, Flock of Birds, OpenIGTLink);
 //! - [`io`]: file formats (recording CSV, setup/model/report JSON, pose CSV, PLUS);
 //! - [`core`]: pure numerics and data types, no I/O.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 pub mod app;
 pub mod cli;

@@ -1,4 +1,5 @@
 //! All integration tests in one binary (one link, shared helpers).
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod accuracy;
 mod cli;
