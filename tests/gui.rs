@@ -59,6 +59,16 @@ fn click(h: &mut Harness<'static, EmcalApp>, label: &str) {
     h.step();
 }
 
+/// Click the last button with this label (the page's own, not the top bar's link).
+fn click_last(h: &mut Harness<'static, EmcalApp>, label: &str) {
+    h.query_all_by_role_and_label(egui::accesskit::Role::Button, label)
+        .last()
+        .expect("a button")
+        .click();
+    h.step();
+    h.step();
+}
+
 fn segments(app: &EmcalApp) -> usize {
     app.session()
         .and_then(|s| s.sim())
@@ -184,7 +194,7 @@ fn skip_latency_goes_straight_to_sweep_v() {
     click(&mut h, "Continue");
     click(&mut h, "Skip latency");
     assert_eq!(step(h.state()), Step::SweepV);
-    assert!(h.state().wizard().unwrap().latency_skipped);
+    assert!(h.state().wizard().unwrap().latency_skipped());
     assert!(shows(&h, "Sweep V: sweep the rod"));
     assert!(h.query_by_label("Start").is_some());
 }
@@ -208,7 +218,30 @@ fn discarding_a_sweep_clears_it_and_offers_start_again() {
             .magnetic_valid
             > 0
     );
+    // Discard asks first: the samples stay until the yes.
     click(&mut h, "Discard");
+    assert!(shows(&h, "Discard the sweep V recorded so far?"));
+    assert!(
+        h.state()
+            .wizard()
+            .unwrap()
+            .capture(Capture::V)
+            .unwrap()
+            .magnetic_valid
+            > 0
+    );
+    click(&mut h, "Cancel");
+    assert!(
+        h.state()
+            .wizard()
+            .unwrap()
+            .capture(Capture::V)
+            .unwrap()
+            .magnetic_valid
+            > 0
+    );
+    click(&mut h, "Discard");
+    click(&mut h, "Yes, discard");
     let v = h.state().wizard().unwrap().capture(Capture::V).unwrap();
     assert_eq!((v.run, v.magnetic_valid, v.discarded), (RunState::Ready, 0, 1));
     assert!(h.query_by_label("Start").is_some());
@@ -302,4 +335,245 @@ fn real_trackers_are_chosen_by_spec_and_a_missing_port_is_reported_without_block
     });
     assert!(shows(&h, "stopped:"));
     assert_eq!(step(h.state()), Step::SetUp);
+}
+
+#[test]
+fn real_trackers_chosen_but_not_connected_never_calibrate_on_the_simulator() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(config(dir.path()));
+    h.step();
+    assert!(shows(&h, "Streaming from: the simulated hybrid rig"));
+    h.get_by_label("Real trackers (serial or OpenIGTLink)").click();
+    h.step();
+    h.step();
+    click(&mut h, "Continue");
+    assert_eq!(step(h.state()), Step::SetUp, "left set-up on the simulator");
+    assert!(shows(&h, "press Connect first"));
+    // Enter does not get round it either
+    h.key_press(egui::Key::Enter);
+    h.step();
+    assert_eq!(step(h.state()), Step::SetUp);
+    // back to the simulator (the connected source): now it continues
+    h.get_by_label("Simulated hybrid rig").click();
+    h.step();
+    click(&mut h, "Continue");
+    assert_eq!(step(h.state()), Step::Latency);
+}
+
+#[test]
+fn save_defaults_to_the_session_folder_and_asks_before_overwriting() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(config(dir.path()));
+    calibrate_to_save(&mut h, false);
+    let session_dir = h.state().session().unwrap().recordings_dir().to_path_buf();
+    assert_eq!(
+        h.state().save_path(),
+        session_dir.join("model.json").display().to_string(),
+        "default path not in the session folder"
+    );
+    // an earlier calibration's model and its latency recording are there
+    let out = dir.path().join("earlier");
+    std::fs::create_dir_all(&out).unwrap();
+    let target = out.join("model.json");
+    std::fs::write(&target, b"earlier model").unwrap();
+    std::fs::write(out.join("model.latency.csv"), b"earlier strokes").unwrap();
+    set_path(&mut h, &target);
+    click(&mut h, "Save");
+    until(&mut h, "the question", |a| {
+        a.wizard().is_some_and(|w| w.pending.is_some())
+    });
+    assert!(shows(&h, "Overwrite?"));
+    assert!(shows(&h, "model.latency.csv"));
+    assert_eq!(std::fs::read(&target).unwrap(), b"earlier model");
+    click(&mut h, "Overwrite");
+    until(&mut h, "saving", |a| {
+        a.wizard().is_some_and(|w| w.saved.is_some())
+    });
+    assert!(emcal::io::model::load_model(&target).is_ok());
+    // this calibration skipped the strokes: the old ones are not left beside it
+    assert!(!out.join("model.latency.csv").exists());
+}
+
+#[test]
+fn a_model_no_better_than_uncorrected_is_shown_and_saved_only_after_a_yes() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(config(dir.path()));
+    h.step();
+    // Metal-free recordings given as the two sweeps, as a device would send them.
+    let rig = h.state().rig().unwrap().clone();
+    let kind = emcal::devices::sim::LatencyKind::MetalFree;
+    let s = h.state_mut().session_mut().unwrap();
+    s.clear_devices();
+    s.act(emcal::app::wizard::Action::SetSetup(rig.nominal_setup()));
+    s.act(emcal::app::wizard::Action::Continue);
+    s.act(emcal::app::wizard::Action::SkipLatency);
+    for (seed, t0) in [(141, 0.0), (142, 200.0)] {
+        s.act(emcal::app::wizard::Action::Start);
+        s.handle(emcal::app::wizard::Event::Samples(
+            rig.latency_recording(kind, seed, t0).samples,
+        ));
+        s.act(emcal::app::wizard::Action::Stop);
+    }
+    until(&mut h, "the results", |a| step(a) == Step::Review);
+    assert!(shows(&h, "no better than no correction"));
+    click(&mut h, "Continue");
+    let target = dir.path().join("bad.json");
+    set_path(&mut h, &target);
+    click(&mut h, "Save");
+    assert!(shows(&h, "Save it anyway?"));
+    h.step();
+    assert!(!target.exists(), "saved without a yes");
+    click(&mut h, "Save anyway");
+    until(&mut h, "saving", |a| {
+        a.wizard().is_some_and(|w| w.saved.is_some())
+    });
+    assert!(target.exists());
+}
+
+#[test]
+fn sweep_v_prime_shows_both_sweeps_and_the_done_cue_comes_from_coverage() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(config(dir.path()));
+    h.step();
+    click(&mut h, "Continue");
+    click(&mut h, "Skip latency");
+    // no accuracy number in sweep V: it could only be an optimistic guess
+    assert!(shows(&h, "after sweep V'"));
+    record_capture(&mut h);
+    assert_eq!(step(h.state()), Step::SweepW);
+    let w = h.state().wizard().unwrap();
+    let v_cov = w.capture(Capture::V).unwrap().coverage_fraction();
+    assert!(v_cov > 0.3, "sweep V covers {v_cov}");
+    // before V' starts, the map and the number already show what V covered
+    assert!((w.both.fraction - v_cov).abs() < 1e-9);
+    assert!(shows(&h, &format!("both sweeps {:.0}%", 100.0 * v_cov)));
+    let map_v: u32 = w.combined_grid().unwrap().counts.iter().sum();
+    assert!(map_v > 0, "the map of sweep V' starts empty");
+    record_capture(&mut h);
+    until(&mut h, "the results", |a| step(a) == Step::Review);
+    let w = h.state().wizard().unwrap();
+    let report = w.calibration.as_ref().unwrap().report.coverage_fraction;
+    // one definition: the live number of both sweeps is the report's
+    assert!(
+        (w.both.fraction - report).abs() < 0.05,
+        "live {} vs report {report}",
+        w.both.fraction
+    );
+    assert!(shows(&h, &format!("coverage {:.0}%", 100.0 * report)));
+}
+
+#[test]
+fn after_clicking_a_button_enter_is_the_shortcut_not_that_button() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(config(dir.path()));
+    h.step();
+    click(&mut h, "Continue");
+    click(&mut h, "Skip latency");
+    click(&mut h, "Start");
+    let run = |h: &Harness<'static, EmcalApp>| h.state().wizard().unwrap().capture(Capture::V).unwrap().run;
+    assert_eq!(run(&h), RunState::Running);
+    until(&mut h, "some samples", |a| {
+        a.wizard()
+            .is_some_and(|w| w.capture(Capture::V).is_some_and(|c| c.magnetic_valid > 0))
+    });
+    // The clicked button sits where "Pause" is now; Enter must stop (the
+    // shortcut), not press that button.
+    h.key_press(egui::Key::Enter);
+    h.step();
+    h.step();
+    assert_eq!(step(h.state()), Step::SweepW, "Enter pressed the focused button");
+    assert_eq!(run(&h), RunState::Finished);
+    // Space after clicking Pause resumes (the shortcut), once.
+    click(&mut h, "Start");
+    let w_run = |h: &Harness<'static, EmcalApp>| h.state().wizard().unwrap().capture(Capture::W).unwrap().run;
+    click(&mut h, "Pause");
+    assert_eq!(w_run(&h), RunState::Paused);
+    h.key_press(egui::Key::Space);
+    h.step();
+    assert_eq!(w_run(&h), RunState::Running, "Space pressed the focused button");
+}
+
+#[test]
+fn verify_captures_still_points_into_a_table_and_saves_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(config(dir.path()));
+    calibrate_to_save(&mut h, false);
+    click_last(&mut h, "Verify");
+    assert_eq!(step(h.state()), Step::Verify);
+    // the rod held still at two grid nodes, 40 mm apart
+    let rig = h.state().rig().unwrap().clone();
+    let grid = rig.truth_grid(20.0);
+    let cal = h.state().wizard().unwrap().calibration.clone().unwrap();
+    let nodes: Vec<_> = grid
+        .measured
+        .iter()
+        .zip(&grid.truth)
+        .filter(|(m, _)| cal.model.correct(m).inside)
+        .map(|(_, t)| *t)
+        .collect();
+    let a = nodes[nodes.len() / 3];
+    let b = *nodes
+        .iter()
+        .find(|t| (t.translation.vector - a.translation.vector).norm() > 40.0)
+        .unwrap();
+    let mut still = rig.static_recording(&a, 2.0, 91, 5000.0).recording;
+    still
+        .samples
+        .extend(rig.static_recording(&b, 2.0, 92, 5003.0).recording.samples);
+    let s = h.state_mut().session_mut().unwrap();
+    s.clear_devices();
+    s.add_device(Box::new(Replay::recording(
+        "rod held still",
+        still,
+        Pacing::AsFastAsPossible,
+    )));
+    until(&mut h, "two points", |a| {
+        a.wizard().is_some_and(|w| w.verify.points.len() >= 2)
+    });
+    h.step();
+    assert_eq!(h.state().wizard().unwrap().verify.points.len(), 2);
+    assert!(shows(&h, "Error corrected (mm)"));
+    assert!(shows(&h, "mean over 2 point(s)"));
+    click(&mut h, "Finish verify");
+    assert_eq!(step(h.state()), Step::Save);
+    assert!(shows(&h, "2 verified point(s) will be saved"));
+    let target = dir.path().join("v").join("model.json");
+    set_path(&mut h, &target);
+    click(&mut h, "Save");
+    until(&mut h, "saving", |a| {
+        a.wizard().is_some_and(|w| w.saved.is_some())
+    });
+    let csv = std::fs::read_to_string(dir.path().join("v").join("model.verify.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 3, "{csv}");
+}
+
+#[test]
+fn a_reconnecting_device_is_shown_large_during_a_sweep() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(config(dir.path()));
+    h.step();
+    click(&mut h, "Continue");
+    click(&mut h, "Skip latency");
+    let s = h.state_mut().session_mut().unwrap();
+    s.handle(emcal::app::wizard::Event::DeviceStatus {
+        name: "Aurora".into(),
+        status: emcal::devices::DeviceStatus {
+            connected: true,
+            message: "reconnecting (2/5)".into(),
+            ..Default::default()
+        },
+    });
+    h.step();
+    assert!(shows(&h, "Aurora: reconnecting (2/5)"));
+    let s = h.state_mut().session_mut().unwrap();
+    s.handle(emcal::app::wizard::Event::DeviceStatus {
+        name: "Aurora".into(),
+        status: emcal::devices::DeviceStatus {
+            connected: true,
+            message: "tracking".into(),
+            ..Default::default()
+        },
+    });
+    h.step();
+    assert!(!shows(&h, "Aurora: reconnecting"));
 }

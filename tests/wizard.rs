@@ -7,14 +7,20 @@
 
 use crate::common::mean_grid_error_mm;
 use emcal::app::headless::{Driver, HeadlessOptions, run_simulated, sim_options};
-use emcal::app::session::SimOperator;
-use emcal::app::wizard::{Action, Capture, Cue, Level, RunState, Step, Wizard};
+use emcal::app::session::{
+    SaveOutcome, SimOperator, new_session_dir, next_session_dir, save_outputs, sessions_root,
+};
+use emcal::app::wizard::{
+    Action, Capture, Confirm, Cue, Effect, EstimateJob, Event, Level, RunState, RunningAccuracy, SaveJob,
+    Step, Wizard,
+};
 use emcal::core::pose::Pose;
 use emcal::core::sample::{Recording, Tool};
 use emcal::core::temporal::LatencyMethod;
 use emcal::devices::replay::{Pacing, Replay};
 use emcal::devices::sim::{Pattern, Rig};
 use emcal::io::recording::read_recording;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -193,9 +199,9 @@ fn sweeps_record_exactly_what_the_operator_did_and_show_live_measures() {
         "vs EM readings {j_readings:.2}, truth {j_truth:.2}"
     );
     assert!(v.coverage_fraction() > 0.05, "coverage {}", v.coverage_fraction());
-    let est = v.estimate.expect("a running estimate");
-    assert!(est.accuracy_mm > 0.0 && est.accuracy_mm < 10.0, "{est:?}");
-    assert!(v.pairs > 300);
+    // Sweep V alone has no accuracy estimate: it is scored as the final fit
+    // is, each sweep predicting the other, so it starts in sweep V'.
+    assert!(v.estimate.is_none());
 }
 
 #[test]
@@ -226,7 +232,18 @@ fn discarding_a_sweep_starts_it_again_with_an_empty_file() {
     .unwrap();
     d.session.drain();
     assert!(d.session.wizard.capture(Capture::V).unwrap().magnetic_valid > 100);
+    // Discard asks first; until the yes nothing is lost.
     d.session.act(Action::Discard);
+    assert!(matches!(
+        d.session.wizard.pending,
+        Some(Confirm::Discard(Capture::V))
+    ));
+    assert!(d.session.wizard.capture(Capture::V).unwrap().magnetic_valid > 100);
+    d.session.act(Action::Cancel);
+    assert!(d.session.wizard.pending.is_none());
+    assert!(d.session.wizard.capture(Capture::V).unwrap().magnetic_valid > 100);
+    d.session.act(Action::Discard);
+    d.session.act(Action::Confirm);
     let v = d.session.wizard.capture(Capture::V).unwrap();
     assert_eq!(
         (v.run, v.recording.samples.len(), v.discarded),
@@ -301,7 +318,7 @@ fn verify_compares_the_corrected_pose_with_the_optical_truth_of_a_still_rod() {
     d.session.act(Action::SkipLatency);
     d.capture(&script).unwrap();
     d.capture(&script).unwrap();
-    d.until("the compute step", |s| !s.wizard.computing).unwrap();
+    d.until("the compute step", |s| !s.wizard.computing()).unwrap();
     assert_eq!(d.session.step(), Step::Review);
     d.session.act(Action::Verify);
     assert_eq!(d.session.step(), Step::Verify);
@@ -345,6 +362,394 @@ fn verify_compares_the_corrected_pose_with_the_optical_truth_of_a_still_rod() {
         "{mean} vs {:?}",
         v.uncorrected_error_mm
     );
+    // The still rod gave one verified point (static detection), with the
+    // same honest numbers: near the optical truth, far better than without.
+    let points = &d.session.wizard.verify.points;
+    assert_eq!(points.len(), 1, "{points:?}");
+    let p = points[0];
+    let off = ((p.optical_mm[0] - at.x).powi(2)
+        + (p.optical_mm[1] - at.y).powi(2)
+        + (p.optical_mm[2] - at.z).powi(2))
+    .sqrt();
+    assert!(off < 1.5, "point {off} mm from the node");
+    assert!(p.inside);
+    assert!(
+        p.error_mm < 2.0,
+        "mean corrected error of a still reading {}",
+        p.error_mm
+    );
+    assert!(p.uncorrected_error_mm > 10.0);
     d.session.act(Action::FinishVerify);
     assert_eq!(d.session.step(), Step::Save);
+    // ... and the points are saved with the model.
+    let model_path = dir.path().join("saved").join("model.json");
+    d.session.act(Action::Save {
+        model_path: model_path.clone(),
+    });
+    d.until("saving", |s| s.wizard.saved.is_some()).unwrap();
+    let csv = std::fs::read_to_string(dir.path().join("saved").join("model.verify.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows.len(), 2, "{csv}");
+    assert!(rows[1].starts_with("1,"));
+}
+
+// ---- The wizard alone, driven through `Wizard::handle` (no threads) ----
+
+/// Carry out the effects a session would, inline: the jobs run at once and
+/// their events are fed back. Returns the running estimates made.
+fn run_effects(w: &mut Wizard, fx: Vec<Effect>, estimates: &mut Vec<(EstimateJob, RunningAccuracy)>) {
+    let mut queue: std::collections::VecDeque<Effect> = fx.into();
+    while let Some(e) = queue.pop_front() {
+        let ev = match e {
+            Effect::EstimateLatency(job) => Event::LatencyEstimated(job.run()),
+            Effect::StartCompute(job) => Event::ComputeFinished(job.run().map(Box::new)),
+            Effect::EstimateRunning(job) => {
+                let result = job.run();
+                if let Some(r) = result {
+                    estimates.push(((*job).clone(), r));
+                }
+                Event::RunningEstimated {
+                    generation: job.generation,
+                    result,
+                }
+            }
+            _ => continue,
+        };
+        queue.extend(w.handle(ev));
+    }
+}
+
+fn act(w: &mut Wizard, a: Action) -> Vec<Effect> {
+    w.handle(Event::User(a))
+}
+
+/// Feed a recording in batches of `batch` samples as a device would.
+fn feed(w: &mut Wizard, rec: &Recording, batch: usize, estimates: &mut Vec<(EstimateJob, RunningAccuracy)>) {
+    for chunk in rec.samples.chunks(batch) {
+        let fx = w.handle(Event::Samples(chunk.to_vec()));
+        run_effects(w, fx, estimates);
+    }
+}
+
+fn wizard_on(rig: &Rig, volume: emcal::core::coverage::TargetVolume) -> Wizard {
+    let mut w = Wizard::new(volume);
+    act(&mut w, Action::SetSetup(rig.nominal_setup()));
+    act(&mut w, Action::SetVolume(volume));
+    w
+}
+
+#[test]
+fn handle_walks_the_steps_forward_back_and_into_a_new_calibration() {
+    let opts = sim_options(11);
+    let rig = Rig::new(&opts);
+    let mut w = wizard_on(&rig, opts.volume).with_running_estimate(false);
+    let mut est = vec![];
+    // Nothing to go back to, and no way forward past what is missing.
+    act(&mut w, Action::GoTo(Step::SweepW));
+    assert_eq!(w.step(), Step::SetUp);
+    act(&mut w, Action::Continue);
+    assert_eq!(w.step(), Step::Latency);
+    act(&mut w, Action::Back);
+    assert_eq!(w.step(), Step::SetUp);
+    act(&mut w, Action::Continue);
+    act(&mut w, Action::SkipLatency);
+    assert_eq!(w.step(), Step::SweepV);
+    // sweep V
+    let fx = act(&mut w, Action::Start);
+    assert!(
+        fx.iter()
+            .any(|e| matches!(e, Effect::Cue(Cue::Sweep(Capture::V))))
+    );
+    let v = rig.sweep(Pattern::C, 40.0, 111, 0.0);
+    feed(&mut w, &v, 64, &mut est);
+    act(&mut w, Action::Stop);
+    assert_eq!(w.step(), Step::SweepW);
+    // back to V: it is kept, finished; and forward again
+    act(&mut w, Action::Back);
+    assert_eq!(w.step(), Step::SweepV);
+    assert_eq!(w.capture(Capture::V).unwrap().recording.samples, v.samples);
+    act(&mut w, Action::Continue);
+    assert_eq!(w.step(), Step::SweepW);
+    // going away from a running sweep pauses it (and tells the operator)
+    act(&mut w, Action::Start);
+    let fx = act(&mut w, Action::Back);
+    assert!(fx.iter().any(|e| matches!(e, Effect::Cue(Cue::Idle))));
+    assert_eq!(w.capture(Capture::W).unwrap().run, RunState::Paused);
+    act(&mut w, Action::GoTo(Step::SweepW));
+    assert_eq!(w.step(), Step::SweepW);
+    act(&mut w, Action::Resume);
+    let t0 = v.samples.last().unwrap().t_host_s + 1.0;
+    let sweep_w = rig.sweep(Pattern::C, 40.0, 112, t0);
+    feed(&mut w, &sweep_w, 64, &mut est);
+    let fx = act(&mut w, Action::Stop);
+    assert_eq!(w.step(), Step::Compute);
+    assert!(w.computing());
+    run_effects(&mut w, fx, &mut est);
+    assert_eq!(w.step(), Step::Review);
+    assert!(w.calibration.is_some());
+    // results -> back to V' -> jump to the results again (no recompute)
+    act(&mut w, Action::Back);
+    assert_eq!(w.step(), Step::SweepW);
+    let fx = act(&mut w, Action::GoTo(Step::Review));
+    assert!(!fx.iter().any(|e| matches!(e, Effect::StartCompute(_))));
+    assert_eq!(w.step(), Step::Review);
+    act(&mut w, Action::Continue);
+    assert_eq!(w.step(), Step::Save);
+    // A new calibration with unsaved results asks first, then starts clean
+    // in a new session folder with the same set-up.
+    let fx = act(&mut w, Action::NewCalibration);
+    assert!(fx.is_empty());
+    assert_eq!(w.pending, Some(Confirm::NewCalibration));
+    act(&mut w, Action::Continue); // ignored while the question is open
+    assert_eq!(w.step(), Step::Save);
+    let fx = act(&mut w, Action::Confirm);
+    assert!(fx.iter().any(|e| matches!(e, Effect::NewSession)));
+    assert_eq!(w.step(), Step::Latency);
+    assert!(w.sweep_v.is_none() && w.sweep_w.is_none() && w.calibration.is_none());
+    assert!(w.setup.is_some());
+}
+
+#[test]
+fn discarding_a_finished_sweep_after_the_results_asks_and_drops_them() {
+    let opts = sim_options(12);
+    let rig = Rig::new(&opts);
+    let mut w = wizard_on(&rig, opts.volume).with_running_estimate(false);
+    let mut est = vec![];
+    act(&mut w, Action::Continue);
+    act(&mut w, Action::SkipLatency);
+    act(&mut w, Action::Start);
+    let v = rig.sweep(Pattern::C, 40.0, 121, 0.0);
+    feed(&mut w, &v, 64, &mut est);
+    act(&mut w, Action::Stop);
+    act(&mut w, Action::Start);
+    feed(&mut w, &rig.sweep(Pattern::C, 40.0, 122, 100.0), 64, &mut est);
+    let fx = act(&mut w, Action::Stop);
+    run_effects(&mut w, fx, &mut est);
+    assert!(w.calibration.is_some());
+    act(&mut w, Action::GoTo(Step::SweepV));
+    let fx = act(&mut w, Action::Discard);
+    assert!(!fx.iter().any(|e| matches!(e, Effect::DiscardRecording { .. })));
+    assert!(w.calibration.is_some(), "nothing lost before the yes");
+    let fx = act(&mut w, Action::Confirm);
+    assert!(
+        fx.iter()
+            .any(|e| matches!(e, Effect::DiscardRecording { capture: Capture::V }))
+    );
+    assert!(w.calibration.is_none(), "results of the discarded sweep are gone");
+    assert_eq!(w.capture(Capture::V).unwrap().run, RunState::Ready);
+    assert!(!w.reachable(Step::Review) && !w.reachable(Step::SweepW));
+}
+
+/// Mean error (mm) of `cal` on the simulator's static truth grid, over the
+/// nodes inside the fitted region (where the estimate speaks).
+fn truth_error_inside_mm(rig: &Rig, cal: &emcal::core::calibration::Calibration) -> f64 {
+    let grid = rig.truth_grid(20.0);
+    let errs: Vec<f64> = grid
+        .measured
+        .iter()
+        .zip(&grid.truth)
+        .filter_map(|(m, t)| {
+            let c = cal.model.correct(m);
+            c.inside
+                .then(|| (c.receiver_in_transmitter.translation.vector - t.translation.vector).norm())
+        })
+        .collect();
+    errs.iter().sum::<f64>() / errs.len().max(1) as f64
+}
+
+#[test]
+fn the_running_estimate_is_the_final_scoring_and_honest_along_sweep_v_prime() {
+    let opts = sim_options(13);
+    let rig = Rig::new(&opts);
+    let mut w = wizard_on(&rig, opts.volume);
+    let mut est = vec![];
+    act(&mut w, Action::Continue);
+    act(&mut w, Action::SkipLatency);
+    act(&mut w, Action::Start);
+    let v = rig.sweep(Pattern::C, 40.0, 131, 0.0);
+    feed(&mut w, &v, 32, &mut est);
+    // no number during sweep V
+    assert!(est.is_empty() && w.capture(Capture::V).unwrap().estimate.is_none());
+    act(&mut w, Action::Stop);
+    act(&mut w, Action::Start);
+    let sweep_w = rig.sweep(Pattern::C, 40.0, 132, 100.0);
+    feed(&mut w, &sweep_w, 32, &mut est);
+    let fx = act(&mut w, Action::Stop);
+    run_effects(&mut w, fx, &mut est);
+    assert!(est.len() >= 5, "{} running estimates", est.len());
+    let cal = w.calibration.clone().unwrap();
+    // the last estimate before the stop is the final fit on (almost) the
+    // same data: scored the same way, so it agrees with the final number
+    let (_, last) = est.last().unwrap();
+    let fin = cal.report.cv.estimated_accuracy_mm;
+    assert!(
+        (last.accuracy_mm - fin).abs() < 0.25 * fin,
+        "last {last:?} vs final {fin}"
+    );
+    // and along the sweep, against the simulator's truth for the model
+    // fitted on the data of that moment, it is never far too optimistic
+    // (the old per-sweep estimate said 0.26 mm where the truth was ~2 mm)
+    for (job, e) in &est {
+        let cal_then = job.job.run().unwrap();
+        let truth = truth_error_inside_mm(&rig, &cal_then);
+        eprintln!(
+            "at {:5.1} s: estimate {:.2} mm, truth {:.2} mm, coverage {:.0}%",
+            e.at_elapsed_s,
+            e.accuracy_mm,
+            truth,
+            100.0 * e.coverage_fraction
+        );
+        assert!(
+            e.accuracy_mm >= 0.5 * truth,
+            "estimate {e:?} vs truth {truth:.2} mm"
+        );
+    }
+    // live coverage of both sweeps is the report's coverage (one definition)
+    let live = w.both.fraction;
+    assert!(
+        (live - cal.report.coverage_fraction).abs() < 0.05,
+        "live {live} vs report {}",
+        cal.report.coverage_fraction
+    );
+}
+
+#[test]
+fn a_model_no_better_than_uncorrected_is_never_saved_without_a_yes() {
+    let opts = sim_options(14);
+    let rig = Rig::new(&opts);
+    let mut w = wizard_on(&rig, opts.volume).with_running_estimate(false);
+    let mut est = vec![];
+    act(&mut w, Action::Continue);
+    act(&mut w, Action::SkipLatency);
+    // metal-free latency recordings given as the two sweeps
+    let kind = emcal::devices::sim::LatencyKind::MetalFree;
+    act(&mut w, Action::Start);
+    feed(&mut w, &rig.latency_recording(kind, 141, 0.0), 64, &mut est);
+    act(&mut w, Action::Stop);
+    act(&mut w, Action::Start);
+    feed(&mut w, &rig.latency_recording(kind, 142, 200.0), 64, &mut est);
+    let fx = act(&mut w, Action::Stop);
+    run_effects(&mut w, fx, &mut est);
+    assert_eq!(w.step(), Step::Review, "{:?}", w.compute_error());
+    let r = &w.calibration.as_ref().unwrap().report;
+    eprintln!(
+        "eq18 {:.2} mm, estimate {:.2} mm, uncorrected {:.2} mm",
+        r.cv.eq18_position_mm, r.cv.estimated_accuracy_mm, r.uncorrected_mean_mm
+    );
+    // without distortion there is nothing to correct: the held-out error is
+    // the noise, as large as the error without correction
+    let (cv, unc) = w.no_better().expect("flagged no better");
+    assert!(cv >= (1.0 - emcal::app::wizard::MIN_IMPROVEMENT) * unc);
+    act(&mut w, Action::Continue);
+    let path = PathBuf::from("/nonexistent/model.json");
+    let fx = act(
+        &mut w,
+        Action::Save {
+            model_path: path.clone(),
+        },
+    );
+    assert!(!fx.iter().any(|e| matches!(e, Effect::Save(_))), "saved silently");
+    assert!(matches!(w.pending, Some(Confirm::SaveNoBetter { .. })));
+    act(&mut w, Action::Cancel);
+    let fx = act(
+        &mut w,
+        Action::Save {
+            model_path: path.clone(),
+        },
+    );
+    assert!(!fx.iter().any(|e| matches!(e, Effect::Save(_))));
+    let fx = act(&mut w, Action::Confirm);
+    assert!(
+        fx.iter()
+            .any(|e| matches!(e, Effect::Save(j) if j.model_path == path))
+    );
+}
+
+#[test]
+fn saving_never_replaces_files_without_a_yes_and_removes_stale_companions() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec_dir = dir.path().join("session");
+    std::fs::create_dir_all(&rec_dir).unwrap();
+    let opts = sim_options(15);
+    let rig = Rig::new(&opts);
+    let v = rig.sweep(Pattern::C, 40.0, 151, 0.0);
+    let w = rig.sweep(Pattern::C, 40.0, 152, 100.0);
+    let lat = rig.latency_recording(emcal::devices::sim::LatencyKind::InPlace, 153, 200.0);
+    for (c, r) in [(Capture::V, &v), (Capture::W, &w), (Capture::Latency, &lat)] {
+        emcal::io::recording::write_recording(&rec_dir.join(c.file_name()), r).unwrap();
+    }
+    let cal = emcal::core::calibration::calibrate(
+        &[&v, &w],
+        &rig.nominal_setup(),
+        emcal::core::calibration::LatencySource::FromSweeps,
+        &Default::default(),
+    )
+    .unwrap();
+    let model = dir.path().join("out").join("model.json");
+    let job = |captures: Vec<Capture>, overwrite| SaveJob {
+        model_path: model.clone(),
+        calibration: Box::new(cal.clone()),
+        captures,
+        verify_points: vec![],
+        overwrite,
+    };
+    let all = vec![Capture::Latency, Capture::V, Capture::W];
+    let SaveOutcome::Saved(first) = save_outputs(&job(all, false), &rec_dir).unwrap() else {
+        panic!("a first save into an empty folder needs no yes");
+    };
+    assert_eq!(first.recordings.len(), 3);
+    let out = dir.path().join("out");
+    let before = std::fs::read(&model).unwrap();
+    // A second calibration without latency strokes, saved under the same name.
+    match save_outputs(&job(vec![Capture::V, Capture::W], false), &rec_dir).unwrap() {
+        SaveOutcome::WouldReplace(existing) => {
+            for f in [
+                "model.json",
+                "report.json",
+                "model.V.csv",
+                "model.W.csv",
+                "model.latency.csv",
+            ] {
+                assert!(existing.contains(&out.join(f)), "{f} not listed in {existing:?}");
+            }
+        }
+        other => panic!("replaced without asking: {other:?}"),
+    }
+    assert_eq!(
+        std::fs::read(&model).unwrap(),
+        before,
+        "nothing written before the yes"
+    );
+    assert!(out.join("model.latency.csv").exists());
+    let SaveOutcome::Saved(second) =
+        save_outputs(&job(vec![Capture::V, Capture::W], true), &rec_dir).unwrap()
+    else {
+        panic!("overwrite was allowed");
+    };
+    assert_eq!(second.recordings.len(), 2);
+    // the stale strokes of the first save are not left beside the new model
+    assert!(!out.join("model.latency.csv").exists());
+    assert!(emcal::io::model::load_model(&model).is_ok());
+}
+
+#[test]
+fn sessions_go_to_a_dated_folder_under_the_data_directory() {
+    let root = sessions_root();
+    assert!(root.ends_with("emcal/sessions"), "{}", root.display());
+    let d = new_session_dir();
+    assert_eq!(d.parent(), Some(root.as_path()));
+    let name = d.file_name().unwrap().to_string_lossy().into_owned();
+    // YYYY-MM-DD_HHMMSS
+    assert_eq!(name.len(), 17, "{name}");
+    assert!(
+        chrono::NaiveDateTime::parse_from_str(&name, "%Y-%m-%d_%H%M%S").is_ok(),
+        "{name}"
+    );
+    // the next session never reuses a taken folder
+    let tmp = tempfile::tempdir().unwrap();
+    let a = emcal::app::session::dated_dir_in(tmp.path());
+    std::fs::create_dir_all(&a).unwrap();
+    let b = next_session_dir(&a);
+    assert_ne!(a, b);
+    assert_eq!(b.parent(), Some(tmp.path()));
 }

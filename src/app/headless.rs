@@ -1,10 +1,12 @@
 //! Drives the same wizard from the CLI (`emcal run --headless`) with
 //! simulated devices: set-up -> in-place latency strokes -> sweep V -> sweep
 //! V' -> compute -> save, through a [`Session`] exactly as the GUI does, but
-//! with the simulated trackers replayed as fast as possible.
+//! with the simulated trackers replayed as fast as possible. It never
+//! replaces existing files and never saves a model that is no better than
+//! no correction: both stop the run with an error saying so.
 
 use crate::app::session::Session;
-use crate::app::wizard::{Action, Capture, Step, Wizard};
+use crate::app::wizard::{Action, Capture, Confirm, Step, Wizard, latency_method_text};
 use crate::devices::replay::{Pacing, ScriptHandle};
 use crate::devices::sim::{Pattern, Rig, SimOptions};
 use anyhow::{Context, bail};
@@ -136,8 +138,10 @@ pub fn run_simulated(opts: &HeadlessOptions) -> anyhow::Result<HeadlessOutcome> 
         d.until("the latency estimate", |s| s.wizard.latency_report.is_some())?;
         if let Some(Ok(r)) = &d.session.wizard.latency_report {
             eprintln!(
-                "latency: {:.1} ms +- {:.1} ms ({:?})",
-                r.latency_ms, r.sigma_ms, r.method
+                "latency: {:.1} ms +- {:.1} ms ({})",
+                r.latency_ms,
+                r.sigma_ms,
+                latency_method_text(r.method)
             );
         }
         d.session.act(Action::Continue);
@@ -157,8 +161,8 @@ pub fn run_simulated(opts: &HeadlessOptions) -> anyhow::Result<HeadlessOutcome> 
             );
         }
     }
-    d.until("the compute step", |s| !s.wizard.computing)?;
-    if let Some(e) = &d.session.wizard.compute_error {
+    d.until("the compute step", |s| !s.wizard.computing())?;
+    if let Some(e) = d.session.wizard.compute_error() {
         bail!("compute failed: {e}");
     }
     d.session.act(Action::Continue);
@@ -166,12 +170,33 @@ pub fn run_simulated(opts: &HeadlessOptions) -> anyhow::Result<HeadlessOutcome> 
     d.session.act(Action::Save {
         model_path: model_path.clone(),
     });
-    d.until("saving", |s| s.wizard.saved.is_some())?;
-    let saved = match d.session.wizard.saved.clone() {
-        Some(Ok(s)) => s,
-        Some(Err(e)) => bail!("saving failed: {e}"),
-        None => bail!("saving did not finish"),
-    };
+    d.until("saving", |s| {
+        s.wizard.saved.is_some() || s.wizard.save_error().is_some() || s.wizard.pending.is_some()
+    })?;
+    match &d.session.wizard.pending {
+        Some(Confirm::SaveNoBetter {
+            cv_mm,
+            uncorrected_mm,
+            ..
+        }) => bail!(
+            "not saved: the model is no better than no correction (cross-validated error {cv_mm:.2} mm \
+             against {uncorrected_mm:.2} mm uncorrected); check the recordings in {}",
+            opts.out_dir.display()
+        ),
+        Some(Confirm::Overwrite { existing, .. }) => bail!(
+            "not saved: these files exist and are not replaced: {}",
+            existing
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+        _ => {}
+    }
+    if let Some(e) = d.session.wizard.save_error() {
+        bail!("saving failed: {e}");
+    }
+    let saved = d.session.wizard.saved.clone().context("saving did not finish")?;
     let cal = d.session.wizard.calibration.as_ref().context("no calibration")?;
     let r = &cal.report;
     Ok(HeadlessOutcome {

@@ -1,7 +1,10 @@
 //! Wires a wizard to live device streams: device threads, bounded channels,
 //! a waker, the recording files appended as samples arrive, and the worker
-//! threads of the latency and compute steps. The GUI and the headless run
-//! both drive a [`Session`]; it never blocks on a device.
+//! threads of the latency, running-estimate and compute steps, and saving
+//! (which never replaces a file without the operator's yes). The GUI and the
+//! headless run both drive a [`Session`]; it never blocks on a device.
+//! Sessions record into a dated folder under the user's data directory by
+//! default ([`new_session_dir`]).
 
 use crate::app::wizard::{Action, Capture, Cue, Effect, Event, SaveJob, SavedFiles, Step, Wizard};
 use crate::core::sample::Recording;
@@ -336,12 +339,48 @@ impl Session {
                         |e| Event::ComputeFinished(Err(e)),
                     );
                 }
+                Effect::EstimateRunning(job) => {
+                    self.spawn_job(
+                        move || Event::RunningEstimated {
+                            generation: job.generation,
+                            result: job.run(),
+                        },
+                        // A failed estimate is no estimate; the generation
+                        // is lost here, so the wizard just asks again.
+                        |_| Event::RunningEstimated {
+                            generation: u64::MAX,
+                            result: None,
+                        },
+                    );
+                }
                 Effect::Save(job) => {
                     let dir = self.recorder.dir.clone();
                     self.spawn_job(
-                        move || Event::Saved(save_outputs(&job, &dir)),
+                        move || match save_outputs(&job, &dir) {
+                            Ok(SaveOutcome::Saved(files)) => Event::Saved(Ok(files)),
+                            Ok(SaveOutcome::WouldReplace(existing)) => Event::SaveNeedsConfirmation {
+                                model_path: job.model_path.clone(),
+                                existing,
+                            },
+                            Err(e) => Event::Saved(Err(e)),
+                        },
                         |e| Event::Saved(Err(e)),
                     );
+                }
+                Effect::SaveVerification { model_path, points } => {
+                    let path = verify_path_for(&model_path);
+                    let r = crate::app::wizard::verify::write_points(&path, &points)
+                        .map(|_| path.clone())
+                        .map_err(|e| format!("{}: {e}", path.display()));
+                    self.handle(Event::VerificationSaved(r));
+                }
+                Effect::NewSession => {
+                    let next = next_session_dir(&self.recorder.dir);
+                    self.recorder = Recorder {
+                        dir: next,
+                        writers: HashMap::new(),
+                    };
+                    self.recording_error = false;
                 }
                 Effect::StepChanged(_step) => {}
             }
@@ -379,47 +418,161 @@ pub fn report_path_for(model_path: &Path) -> PathBuf {
     model_path.with_file_name(name)
 }
 
-/// Write the model, the report and copies of the raw recordings (when they
-/// are not already in the model's directory), each atomically.
-pub fn save_outputs(job: &SaveJob, recordings_dir: &Path) -> Result<SavedFiles, String> {
+/// The verified points written next to a model: `<stem>.verify.csv`.
+pub fn verify_path_for(model_path: &Path) -> PathBuf {
+    let stem = model_path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    model_path.with_file_name(format!("{stem}.verify.csv"))
+}
+
+/// What a save did.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SaveOutcome {
+    Saved(SavedFiles),
+    /// Nothing was written: these files exist and the job did not say
+    /// `overwrite` (they would be replaced, or removed as stale companions
+    /// of an earlier save under the same name).
+    WouldReplace(Vec<PathBuf>),
+}
+
+/// Where the data of this user live: `$XDG_DATA_HOME`, else
+/// `~/.local/share` (Linux), `~/Library/Application Support` (macOS),
+/// `%APPDATA%` (Windows); the temp directory as a last resort.
+pub fn user_data_dir() -> PathBuf {
+    let env = |k: &str| std::env::var_os(k).filter(|v| !v.is_empty()).map(PathBuf::from);
+    if let Some(d) = env("XDG_DATA_HOME") {
+        return d;
+    }
+    if cfg!(windows)
+        && let Some(d) = env("APPDATA")
+    {
+        return d;
+    }
+    match env("HOME") {
+        Some(h) if cfg!(target_os = "macos") => h.join("Library").join("Application Support"),
+        Some(h) => h.join(".local").join("share"),
+        None => std::env::temp_dir(),
+    }
+}
+
+/// Where sessions are recorded by default: `<data dir>/emcal/sessions`.
+pub fn sessions_root() -> PathBuf {
+    user_data_dir().join("emcal").join("sessions")
+}
+
+/// A fresh dated folder `YYYY-MM-DD_HHMMSS` (with `-2`, `-3`, ... when
+/// taken) under `root`; not created yet.
+pub fn dated_dir_in(root: &Path) -> PathBuf {
+    let stamp = chrono::Local::now().format("%Y-%m-%d_%H%M%S").to_string();
+    let mut dir = root.join(&stamp);
+    let mut k = 2;
+    while dir.exists() {
+        dir = root.join(format!("{stamp}-{k}"));
+        k += 1;
+    }
+    dir
+}
+
+/// The default folder of a new session.
+pub fn new_session_dir() -> PathBuf {
+    dated_dir_in(&sessions_root())
+}
+
+/// The folder of the next session after `current` (a new dated folder
+/// beside it), so a new calibration never writes over the last one's files.
+pub fn next_session_dir(current: &Path) -> PathBuf {
+    match current.parent() {
+        Some(p) if !p.as_os_str().is_empty() => dated_dir_in(p),
+        _ => dated_dir_in(Path::new(".")),
+    }
+}
+
+/// Write the model, the report, copies of the raw recordings (when they
+/// are not already in the model's directory) and the verified points, each
+/// atomically. Unless `job.overwrite`, nothing is written when any of these
+/// files exists, nor when a companion of an earlier save under the same
+/// name exists that this save would leave stale (e.g. `model.latency.csv`
+/// when this calibration skipped the latency step); with it, those stale
+/// companions are removed.
+pub fn save_outputs(job: &SaveJob, recordings_dir: &Path) -> Result<SaveOutcome, String> {
     let model_path = &job.model_path;
-    if model_path.as_os_str().is_empty() {
+    if model_path.as_os_str().is_empty() || model_path.file_name().is_none() {
         return Err("no file name given".into());
     }
     let dir = match model_path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),
     };
+    let same_dir = std::fs::canonicalize(&dir).ok().is_some()
+        && std::fs::canonicalize(&dir).ok() == std::fs::canonicalize(recordings_dir).ok();
+    let stem = model_path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let report = report_path_for(model_path);
+    let verify = verify_path_for(model_path);
+    // (source, destination) of each recording copy
+    let mut copies = Vec::new();
+    let mut stale = Vec::new();
+    for c in [Capture::Latency, Capture::V, Capture::W] {
+        let src = recordings_dir.join(c.file_name());
+        let dst = if same_dir {
+            src.clone()
+        } else {
+            dir.join(format!("{stem}.{}", c.file_name()))
+        };
+        if job.captures.contains(&c) && src.exists() {
+            copies.push((src, dst));
+        } else if !same_dir && dst.exists() {
+            stale.push(dst);
+        }
+    }
+    let writes_verify = !job.verify_points.is_empty();
+    if !writes_verify && verify.exists() {
+        stale.push(verify.clone());
+    }
+    if !job.overwrite {
+        let mut existing: Vec<PathBuf> = [model_path.clone(), report.clone()]
+            .into_iter()
+            .chain(copies.iter().filter(|(s, d)| s != d).map(|(_, d)| d.clone()))
+            .chain(writes_verify.then(|| verify.clone()))
+            .filter(|p| p.exists())
+            .collect();
+        existing.extend(stale.iter().cloned());
+        if !existing.is_empty() {
+            return Ok(SaveOutcome::WouldReplace(existing));
+        }
+    }
     std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     let cal = &job.calibration;
     crate::io::model::save_model(model_path, &cal.model, &cal.report)
         .map_err(|e| format!("{}: {e}", model_path.display()))?;
-    let report = report_path_for(model_path);
     crate::io::model::write_report(&report, &cal.report).map_err(|e| format!("{}: {e}", report.display()))?;
     let mut recordings = Vec::new();
-    let same_dir = std::fs::canonicalize(&dir).ok() == std::fs::canonicalize(recordings_dir).ok();
-    for c in &job.captures {
-        let src = recordings_dir.join(c.file_name());
-        if !src.exists() {
-            continue;
+    for (src, dst) in copies {
+        if src != dst {
+            let bytes = std::fs::read(&src).map_err(|e| format!("{}: {e}", src.display()))?;
+            crate::io::write_atomic(&dst, |w| w.write_all(&bytes))
+                .map_err(|e| format!("{}: {e}", dst.display()))?;
         }
-        if same_dir {
-            recordings.push(src);
-            continue;
-        }
-        let stem = model_path
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let dst = dir.join(format!("{stem}.{}", c.file_name()));
-        let bytes = std::fs::read(&src).map_err(|e| format!("{}: {e}", src.display()))?;
-        crate::io::write_atomic(&dst, |w| w.write_all(&bytes))
-            .map_err(|e| format!("{}: {e}", dst.display()))?;
         recordings.push(dst);
     }
-    Ok(SavedFiles {
+    let verification = if writes_verify {
+        crate::app::wizard::verify::write_points(&verify, &job.verify_points)
+            .map_err(|e| format!("{}: {e}", verify.display()))?;
+        Some(verify)
+    } else {
+        None
+    };
+    for p in stale {
+        std::fs::remove_file(&p).map_err(|e| format!("cannot remove the stale {}: {e}", p.display()))?;
+    }
+    Ok(SaveOutcome::Saved(SavedFiles {
         model: model_path.clone(),
         report,
         recordings,
-    })
+        verification,
+    }))
 }

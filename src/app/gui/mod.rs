@@ -2,7 +2,9 @@
 //! step plus widgets; it turns clicks and keys into wizard actions and shows
 //! the wizard's state. The only module that imports GUI crates. It never
 //! blocks: devices, latency, compute and saving run on other threads and the
-//! window repaints when their data arrive (the session's waker).
+//! window repaints when their data arrive (the session's waker), at most at
+//! the display rate while something moves on screen (a capture running,
+//! verify) and once a second otherwise (device status), never continuously.
 
 mod results;
 mod save;
@@ -18,6 +20,13 @@ use crate::devices::sim::{Pattern, Rig};
 use egui::{Color32, Key, RichText};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+/// Repaint interval while data move on screen (capture running, verify) (ms).
+pub const LIVE_REPAINT_MS: u64 = 33;
+/// Repaint interval for device data on static screens (status rates) (ms).
+pub const IDLE_REPAINT_MS: u64 = 1000;
 
 /// A save dialog. Implementations block, so the app calls them on a worker
 /// thread; `None` means cancelled or no dialog available (then the app
@@ -78,10 +87,9 @@ pub struct AppConfig {
 impl AppConfig {
     /// The defaults of `cargo run --release`: simulated trackers in real time.
     pub fn interactive() -> Self {
-        let stamp = chrono::Local::now().format("%Y%m%d-%H%M%S");
         Self {
             pacing: Pacing::RealTime,
-            session_dir: std::env::temp_dir().join(format!("emcal-session-{stamp}")),
+            session_dir: crate::app::session::new_session_dir(),
             dialog: Arc::new(NativeDialog),
             demo: None,
             seed: 1,
@@ -127,6 +135,10 @@ pub struct EmcalApp {
     demo_mark: Option<usize>,
     /// Set when a device source could not be opened.
     pub source_error: Option<String>,
+    /// The source the session streams from now (None before the first connect).
+    pub connected: Option<Source>,
+    /// How long device data may wait for a repaint (ms); set every frame.
+    repaint_ms: Arc<AtomicU64>,
 }
 
 impl EmcalApp {
@@ -142,6 +154,8 @@ impl EmcalApp {
             rig: None,
             demo_mark: None,
             source_error: None,
+            connected: None,
+            repaint_ms: Arc::new(AtomicU64::new(IDLE_REPAINT_MS)),
         }
     }
 
@@ -181,17 +195,27 @@ impl EmcalApp {
     /// (Re)connect the devices chosen in set-up.
     pub(crate) fn connect(&mut self, ctx: &egui::Context, source: Source) {
         self.source_error = None;
+        self.connected = Some(source.clone());
         let waker_ctx = ctx.clone();
-        let waker: crate::devices::Waker = Arc::new(move || waker_ctx.request_repaint());
-        // Keep the wizard (and what the operator entered) across reconnects.
-        let wizard = match self.session.take() {
+        let repaint_ms = self.repaint_ms.clone();
+        // Device data and finished jobs repaint no sooner than the policy of
+        // the screen allows (many batches per frame coalesce into one).
+        let waker: crate::devices::Waker = Arc::new(move || {
+            waker_ctx.request_repaint_after(Duration::from_millis(repaint_ms.load(Ordering::Relaxed)))
+        });
+        // Keep the session (its wizard, what the operator entered, and the
+        // open recording files) across reconnects; only the devices change.
+        let mut session = match self.session.take() {
             Some(mut s) => {
                 s.clear_devices();
-                std::mem::take(&mut s.wizard)
+                s
             }
-            None => Wizard::new(crate::app::headless::sim_options(self.config.seed).volume),
+            None => Session::new(
+                Wizard::new(crate::app::headless::sim_options(self.config.seed).volume),
+                &self.config.session_dir,
+                waker,
+            ),
         };
-        let mut session = Session::new(wizard, &self.config.session_dir, waker);
         match source {
             Source::Simulated => {
                 let opts = crate::app::headless::sim_options(self.config.seed);
@@ -254,6 +278,9 @@ impl EmcalApp {
         self.run_demo();
         self.keyboard(&ctx);
         self.save.poll();
+        if let Some(s) = self.session.as_ref() {
+            self.save.follow_session(s.recordings_dir());
+        }
 
         egui::Panel::top("steps").show(ui, |ui| self.top_bar(ui));
         egui::Panel::bottom("status").show(ui, |ui| self.status_bar(ui));
@@ -262,6 +289,7 @@ impl EmcalApp {
                 .auto_shrink([false, false])
                 .show(ui, |ui| {
                     self.notices(ui);
+                    self.confirm(ui);
                     let step = self.session.as_ref().map_or(Step::SetUp, |s| s.step());
                     match step {
                         Step::SetUp => setup::show(self, ui),
@@ -275,9 +303,44 @@ impl EmcalApp {
         let busy = self
             .session
             .as_ref()
-            .is_some_and(|s| s.busy() || s.wizard.computing);
+            .is_some_and(|s| s.busy() || s.wizard.computing());
         if busy || self.save.dialog_open() {
-            ctx.request_repaint_after(std::time::Duration::from_millis(100));
+            ctx.request_repaint_after(Duration::from_millis(100));
+        }
+        self.repaint_ms
+            .store(self.repaint_interval_ms(), Ordering::Relaxed);
+    }
+
+    /// How soon device data need a repaint on the current screen (ms).
+    pub fn repaint_interval_ms(&self) -> u64 {
+        let Some(w) = self.wizard() else {
+            return IDLE_REPAINT_MS;
+        };
+        let live =
+            w.step() == Step::Verify || w.current_capture().is_some_and(|c| c.run == RunState::Running);
+        if live { LIVE_REPAINT_MS } else { IDLE_REPAINT_MS }
+    }
+
+    /// The pending question of the wizard (discard, overwrite, ...), with its two answers.
+    fn confirm(&mut self, ui: &mut egui::Ui) {
+        let Some(q) = self.wizard().and_then(|w| w.pending.clone()) else {
+            return;
+        };
+        let mut answer = None;
+        widgets::alert_frame(ui, true, |ui| {
+            ui.label(RichText::new(q.question()).size(22.0).strong());
+            ui.horizontal(|ui| {
+                if ui.button(RichText::new(q.yes_label()).size(22.0)).clicked() {
+                    answer = Some(Action::Confirm);
+                }
+                if ui.button(RichText::new("Cancel").size(22.0)).clicked() {
+                    answer = Some(Action::Cancel);
+                }
+                ui.label(RichText::new("Esc: cancel").weak());
+            });
+        });
+        if let Some(a) = answer {
+            self.act(a);
         }
     }
 
@@ -292,16 +355,24 @@ impl EmcalApp {
             ui.label(RichText::new("emcal").strong().size(26.0));
             ui.separator();
             let current = self.session.as_ref().map_or(Step::SetUp, |s| s.step());
+            let mut go = None;
             for step in Step::ALL {
                 let text = RichText::new(step.title()).size(18.0);
-                let text = if step == current {
-                    text.strong().color(ui.visuals().selection.stroke.color)
-                } else if step < current {
-                    text
+                let reachable = self.wizard().is_some_and(|w| w.reachable(step));
+                if step == current {
+                    ui.label(text.strong().color(ui.visuals().selection.stroke.color));
+                } else if reachable && step != Step::Compute {
+                    // a step that has what it needs: a link there
+                    if ui
+                        .add(egui::Button::new(text).frame(false))
+                        .on_hover_text(format!("Go to {}", step.title()))
+                        .clicked()
+                    {
+                        go = Some(Action::GoTo(step));
+                    }
                 } else {
-                    text.weak()
-                };
-                ui.label(text);
+                    ui.label(text.weak());
+                }
                 if step != Step::Verify {
                     ui.label(RichText::new("›").weak());
                 }
@@ -312,7 +383,16 @@ impl EmcalApp {
                     self.dark = !self.dark;
                     style(ui.ctx(), self.dark);
                 }
+                if current != Step::SetUp && ui.button("New calibration").clicked() {
+                    go = Some(Action::NewCalibration);
+                }
+                if current != Step::SetUp && ui.button("‹ Back").clicked() {
+                    go = Some(Action::Back);
+                }
             });
+            if let Some(a) = go {
+                self.act(a);
+            }
         });
     }
 
@@ -373,12 +453,28 @@ impl EmcalApp {
         }
     }
 
-    /// Shortcuts (ignored while a text field has the keyboard).
+    /// Shortcuts (ignored while a text field has the keyboard). A button
+    /// that was clicked keeps no keyboard focus here: Enter and Space are
+    /// the wizard's shortcuts, not "press the focused button again".
     fn keyboard(&mut self, ctx: &egui::Context) {
-        if ctx.egui_wants_keyboard_input() {
+        if ctx.text_edit_focused() {
             return;
         }
+        if let Some(id) = ctx.memory(|m| m.focused()) {
+            ctx.memory_mut(|m| m.surrender_focus(id));
+        }
         let Some(s) = self.session.as_ref() else { return };
+        if s.wizard.pending.is_some() {
+            // Only an explicit click answers a question; Esc says no.
+            let esc = ctx.input_mut(|i| i.consume_key(egui::Modifiers::NONE, Key::Escape));
+            for k in [Key::Enter, Key::Space, Key::K, Key::Delete, Key::Backspace] {
+                ctx.input_mut(|i| i.consume_key(egui::Modifiers::NONE, k));
+            }
+            if esc {
+                self.act(Action::Cancel);
+            }
+            return;
+        }
         let step = s.step();
         let run = s.wizard.current_capture().map(|c| c.run);
         let pressed = |k: Key| ctx.input_mut(|i| i.consume_key(egui::Modifiers::NONE, k));
@@ -394,7 +490,7 @@ impl EmcalApp {
             } else if pressed(Key::Enter) {
                 action = match run {
                     Some(RunState::Running | RunState::Paused) => Some(Action::Stop),
-                    _ if step == Step::Latency => Some(Action::Continue),
+                    Some(RunState::Finished) => Some(Action::Continue),
                     _ => None,
                 };
             } else if pressed(Key::Delete) || pressed(Key::Backspace) {
@@ -404,17 +500,48 @@ impl EmcalApp {
             }
         } else if pressed(Key::Enter) {
             action = match step {
-                Step::SetUp => {
-                    self.apply_setup_form();
-                    Some(Action::Continue)
-                }
+                Step::SetUp => self.setup_continue().then_some(Action::Continue),
                 Step::Review => Some(Action::Continue),
                 _ => None,
             };
         }
+        // Keys nobody uses here must not reach a widget either.
+        for k in [Key::Enter, Key::Space, Key::K] {
+            ctx.input_mut(|i| i.consume_key(egui::Modifiers::NONE, k));
+        }
         if let Some(a) = action {
             self.act(a);
         }
+    }
+
+    /// The device source the set-up form states now.
+    pub(crate) fn form_source(&self) -> Source {
+        setup::form_source(&self.setup)
+    }
+
+    /// Check the set-up before leaving it: the chosen trackers must be the
+    /// connected ones (never calibrate on the simulator by mistake), and the
+    /// form valid. False (with the reason shown) otherwise.
+    pub(crate) fn setup_continue(&mut self) -> bool {
+        let chosen = self.form_source();
+        if self.connected.as_ref() != Some(&chosen) {
+            let what = match &chosen {
+                Source::Simulated => "the simulated rig".to_string(),
+                Source::Replay(p) => format!("the replay of {}", p.display()),
+                Source::Devices { .. } => "the real trackers".to_string(),
+            };
+            let now = match &self.connected {
+                Some(Source::Simulated) => "the simulated rig",
+                Some(Source::Replay(_)) => "a replay",
+                Some(Source::Devices { .. }) => "other tracker settings",
+                None => "nothing",
+            };
+            self.setup.error = Some(format!(
+                "You chose {what}, but the session still streams from {now}: press Connect first."
+            ));
+            return false;
+        }
+        self.apply_setup_form()
     }
 
     /// Push the set-up form (transforms, volume) into the wizard; false if invalid.
@@ -445,7 +572,7 @@ impl EmcalApp {
         let run = s.wizard.current_capture().map(|c| c.run);
         let has_latency = s.wizard.latency_report.is_some();
         match step {
-            Step::SetUp if self.apply_setup_form() => self.act(Action::Continue),
+            Step::SetUp if self.setup_continue() => self.act(Action::Continue),
             Step::Latency if demo == Demo::Sweep => self.act(Action::SkipLatency),
             Step::SweepV if demo == Demo::Sweep => {
                 let start = run == Some(RunState::Ready);

@@ -1,27 +1,29 @@
 //! Compute and results steps: a spinner while the engine runs off the UI
-//! thread; then the engine's warnings (prominent), estimated accuracy,
-//! before/after error, latency used, the per-degree cross-validation table
-//! and plots with the chosen degree marked, the residual histogram and the
-//! residual map over the volume.
+//! thread; then a red banner when the model is no better than no
+//! correction, the engine's warnings, estimated accuracy, before/after
+//! error, latency used, the cross-validation table and plots (position in
+//! mm and orientation in degrees on their own axes) with the chosen model
+//! marked and why, the residual histogram (outliers counted, not scaling
+//! the bars) and the residual map over the volume.
 
 use super::{EmcalApp, widgets};
-use crate::app::wizard::{Action, Step};
+use crate::app::wizard::{Action, Step, latency_method_text, no_better_than_uncorrected};
 use crate::core::calibration::Calibration;
-use crate::core::temporal::LatencyMethod;
-use egui::{Align2, FontId, RichText, Sense, Stroke, StrokeKind, pos2, vec2};
-use egui_plot::{Bar, BarChart, Legend, Line, Plot, PlotPoints, Points, VLine};
+use crate::core::selection::{CvReport, SelectionOptions};
+use egui::{Align2, Color32, FontId, RichText, Sense, StrokeKind, pos2, vec2};
+use egui_plot::{Bar, BarChart, Corner, Legend, Line, Plot, PlotPoints, Points, VLine};
 
 pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
     let Some(w) = app.wizard() else { return };
     let mut actions = Vec::new();
     if w.step() == Step::Compute || w.calibration.is_none() {
         ui.heading("Compute");
-        if w.computing {
+        if w.computing() {
             ui.horizontal(|ui| {
                 ui.spinner();
                 ui.label(RichText::new("Fitting the distortion model…").size(22.0));
             });
-        } else if let Some(e) = &w.compute_error {
+        } else if let Some(e) = w.compute_error() {
             widgets::alert_frame(ui, true, |ui| {
                 ui.label(
                     RichText::new(format!("The fit failed: {e}"))
@@ -31,10 +33,10 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
             });
         }
         ui.horizontal(|ui| {
-            if !w.computing && ui.button("Compute again").clicked() {
+            if !w.computing() && ui.button("Compute again").clicked() {
                 actions.push(Action::Compute);
             }
-            if !w.computing && ui.button("Redo sweeps").clicked() {
+            if !w.computing() && ui.button("Redo sweeps").clicked() {
                 actions.push(Action::RedoSweeps);
             }
         });
@@ -60,9 +62,84 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
     }
 }
 
+/// One row of the cross-validation table, whatever the report keys its
+/// rows by (a polynomial degree today; a model family with its
+/// hyper-parameters later): a label and the held-out errors.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CvRowView {
+    pub label: String,
+    /// Position on the plots' x axis (the row's index, or the degree).
+    pub x: f64,
+    pub position_mm: f64,
+    pub orientation_deg: f64,
+    pub chosen_position: bool,
+    pub chosen_orientation: bool,
+}
+
+/// The adapter from the core's CV report to the rows shown.
+pub fn cv_rows(cv: &CvReport) -> Vec<CvRowView> {
+    cv.rows
+        .iter()
+        .map(|r| CvRowView {
+            label: format!("degree {}", r.degree),
+            x: r.degree as f64,
+            position_mm: r.position_mm,
+            orientation_deg: r.orientation_deg,
+            chosen_position: r.degree == cv.chosen_position_degree,
+            chosen_orientation: r.degree == cv.chosen_orientation_degree,
+        })
+        .collect()
+}
+
+/// Why the chosen position model won, in plain words.
+pub fn choice_reason(rows: &[CvRowView]) -> Option<String> {
+    let chosen = rows.iter().find(|r| r.chosen_position)?;
+    let best = rows
+        .iter()
+        .filter(|r| r.position_mm.is_finite())
+        .min_by(|a, b| a.position_mm.total_cmp(&b.position_mm))?;
+    let tol = SelectionOptions::default().tie_tolerance;
+    Some(if best.label == chosen.label {
+        format!(
+            "{} chosen for position: the smallest cross-validated error ({:.3} mm).",
+            chosen.label, chosen.position_mm
+        )
+    } else {
+        format!(
+            "{} chosen for position ({:.3} mm) over {} ({:.3} mm): within {:.0}% of the best, \
+             the simpler model wins (it extrapolates more gently and needs fewer points).",
+            chosen.label,
+            chosen.position_mm,
+            best.label,
+            best.position_mm,
+            100.0 * tol
+        )
+    })
+}
+
 /// The whole results view of one calibration.
 pub fn show_calibration(ui: &mut egui::Ui, cal: &Calibration) {
     let r = &cal.report;
+    if let Some((cv_mm, uncorrected_mm)) = no_better_than_uncorrected(r) {
+        widgets::alert_frame(ui, true, |ui| {
+            ui.label(
+                RichText::new(format!(
+                    "This model is no better than no correction: cross-validated error {cv_mm:.2} mm \
+                     against {uncorrected_mm:.2} mm uncorrected."
+                ))
+                .size(24.0)
+                .strong()
+                .color(widgets::RED),
+            );
+            ui.label(
+                RichText::new(
+                    "Check the recordings (a latency or metal-free file given as a sweep? the rod \
+                     held still?) and redo the sweeps. Saving it needs an explicit yes.",
+                )
+                .size(18.0),
+            );
+        });
+    }
     if !r.warnings.is_empty() {
         widgets::alert_frame(ui, false, |ui| {
             for w in &r.warnings {
@@ -75,6 +152,7 @@ pub fn show_calibration(ui: &mut egui::Ui, cal: &Calibration) {
             }
         });
     }
+    let bad = no_better_than_uncorrected(r).is_some();
     ui.horizontal_wrapped(|ui| {
         widgets::big_number(
             ui,
@@ -83,7 +161,7 @@ pub fn show_calibration(ui: &mut egui::Ui, cal: &Calibration) {
                 "{:.2} mm · {:.2}°",
                 r.cv.estimated_accuracy_mm, r.cv.estimated_accuracy_deg
             ),
-            Some(widgets::GREEN),
+            Some(if bad { widgets::RED } else { widgets::GREEN }),
         );
         ui.add_space(30.0);
         widgets::big_number(
@@ -102,24 +180,17 @@ pub fn show_calibration(ui: &mut egui::Ui, cal: &Calibration) {
             r.cv.noise_position_rms_mm
         ));
         ui.add_space(30.0);
-        let method = match r.latency.method {
-            LatencyMethod::MetalFree => "metal-free recording",
-            LatencyMethod::InPlace => "in-place strokes",
-            LatencyMethod::FromSweep => "from the sweeps",
-            LatencyMethod::Fixed => "given",
-        };
         widgets::big_number(
             ui,
-            &format!("Latency used ({method})"),
+            &format!("Latency used ({})", latency_method_text(r.latency.method)),
             &format!("{:.1} ± {:.1} ms", r.latency.latency_ms, r.latency.sigma_ms),
             None,
         );
     });
+    let rows = cv_rows(&r.cv);
     ui.label(format!(
-        "Chosen degree: position {}, orientation {} · {} pairs ({} per sweep) · coverage {:.0}% · \
-         latency implies {:.2} mm",
-        r.cv.chosen_position_degree,
-        r.cv.chosen_orientation_degree,
+        "{} pairs ({} per sweep) · coverage {:.0}% (both sweeps; share of the volume surrounded by \
+         data, as shown live) · latency implies {:.2} mm",
         r.points.total,
         r.points
             .per_sweep
@@ -130,79 +201,129 @@ pub fn show_calibration(ui: &mut egui::Ui, cal: &Calibration) {
         100.0 * r.coverage_fraction,
         r.latency.implied_position_error_mm,
     ));
+    if let Some(why) = choice_reason(&rows) {
+        ui.label(RichText::new(why).size(18.0));
+    }
     ui.add_space(8.0);
     ui.columns(2, |cols| {
         let ui = &mut cols[0];
-        ui.label(RichText::new("Cross-validation per degree").strong().size(20.0));
-        egui::Grid::new("cv-table")
-            .striped(true)
-            .min_col_width(90.0)
-            .show(ui, |ui| {
-                ui.label(RichText::new("Degree").strong());
-                ui.label(RichText::new("Position (mm)").strong());
-                ui.label(RichText::new("Orientation (°)").strong());
-                ui.label("");
-                ui.end_row();
-                for row in &r.cv.rows {
-                    let pos = row.degree == r.cv.chosen_position_degree;
-                    let ori = row.degree == r.cv.chosen_orientation_degree;
-                    let cell = |v: f64, chosen: bool| {
-                        let t = RichText::new(format!("{v:.3}"));
-                        if chosen {
-                            t.strong().color(widgets::GREEN)
-                        } else {
-                            t
-                        }
-                    };
-                    ui.label(row.degree.to_string());
-                    ui.label(cell(row.position_mm, pos));
-                    ui.label(cell(row.orientation_deg, ori));
-                    let mark = match (pos, ori) {
-                        (true, true) => "« chosen",
-                        (true, false) => "« chosen (position)",
-                        (false, true) => "« chosen (orientation)",
-                        _ => "",
-                    };
-                    ui.label(RichText::new(mark).strong().color(widgets::GREEN));
-                    ui.end_row();
-                }
-            });
-        let pos: Vec<[f64; 2]> =
-            r.cv.rows
-                .iter()
-                .map(|row| [row.degree as f64, row.position_mm])
-                .collect();
-        let ori: Vec<[f64; 2]> =
-            r.cv.rows
-                .iter()
-                .map(|row| [row.degree as f64, row.orientation_deg])
-                .collect();
-        let chosen = r.cv.chosen_position_degree as f64;
-        Plot::new("cv-plot")
-            .height(200.0)
-            .legend(Legend::default())
-            .x_axis_label("degree")
-            .y_axis_label("CV error")
-            .allow_drag(false)
-            .allow_zoom(false)
-            .allow_scroll(false)
-            .include_y(0.0)
-            .show(ui, |p| {
-                p.line(Line::new("position (mm)", PlotPoints::new(pos.clone())));
-                p.points(Points::new("", PlotPoints::new(pos)).radius(4.0));
-                p.line(Line::new("orientation (°)", PlotPoints::new(ori)));
-                p.vline(
-                    VLine::new("chosen degree", chosen)
-                        .color(widgets::GREEN)
-                        .width(2.0),
-                );
-            });
+        ui.label(RichText::new("Cross-validation").strong().size(20.0));
+        cv_table(ui, &rows);
+        cv_plots(ui, &rows);
 
         let ui = &mut cols[1];
         ui.label(RichText::new("Residuals after correction").strong().size(20.0));
         histogram(ui, cal);
         residual_map(ui, cal);
     });
+}
+
+fn cv_table(ui: &mut egui::Ui, rows: &[CvRowView]) {
+    egui::Grid::new("cv-table")
+        .striped(true)
+        .min_col_width(90.0)
+        .show(ui, |ui| {
+            ui.label(RichText::new("Model").strong());
+            ui.label(RichText::new("Position (mm)").strong());
+            ui.label(RichText::new("Orientation (°)").strong());
+            ui.label("");
+            ui.end_row();
+            for row in rows {
+                let cell = |v: f64, chosen: bool| {
+                    let t = RichText::new(format!("{v:.3}"));
+                    if chosen {
+                        t.strong().color(widgets::GREEN)
+                    } else {
+                        t
+                    }
+                };
+                ui.label(&row.label);
+                ui.label(cell(row.position_mm, row.chosen_position));
+                ui.label(cell(row.orientation_deg, row.chosen_orientation));
+                let mark = match (row.chosen_position, row.chosen_orientation) {
+                    (true, true) => "« chosen",
+                    (true, false) => "« chosen (position)",
+                    (false, true) => "« chosen (orientation)",
+                    _ => "",
+                };
+                ui.label(RichText::new(mark).strong().color(widgets::GREEN));
+                ui.end_row();
+            }
+        });
+}
+
+const POSITION_COLOUR: Color32 = Color32::from_rgb(60, 140, 230);
+const ORIENTATION_COLOUR: Color32 = Color32::from_rgb(200, 110, 220);
+
+/// Position and orientation CV errors, each on its own plot and unit, the
+/// markers in the lines' colours, the legend in a corner away from the data.
+fn cv_plots(ui: &mut egui::Ui, rows: &[CvRowView]) {
+    let w = (ui.available_width() - 10.0) / 2.0;
+    let chosen_x = |f: fn(&CvRowView) -> bool| rows.iter().find(|r| f(r)).map(|r| r.x);
+    ui.horizontal(|ui| {
+        for (id, name, unit, colour, value, chosen) in [
+            (
+                "cv-position",
+                "position",
+                "mm",
+                POSITION_COLOUR,
+                (|r: &CvRowView| r.position_mm) as fn(&CvRowView) -> f64,
+                chosen_x(|r| r.chosen_position),
+            ),
+            (
+                "cv-orientation",
+                "orientation",
+                "°",
+                ORIENTATION_COLOUR,
+                |r: &CvRowView| r.orientation_deg,
+                chosen_x(|r| r.chosen_orientation),
+            ),
+        ] {
+            let pts: Vec<[f64; 2]> = rows
+                .iter()
+                .map(|r| [r.x, value(r)])
+                .filter(|p| p[1].is_finite())
+                .collect();
+            ui.vertical(|ui| {
+                ui.set_width(w);
+                Plot::new(id)
+                    .height(190.0)
+                    .width(w)
+                    .legend(Legend::default().position(Corner::RightTop))
+                    .x_axis_label("degree")
+                    .y_axis_label(format!("CV {name} error ({unit})"))
+                    .y_axis_min_width(36.0)
+                    .allow_drag(false)
+                    .allow_zoom(false)
+                    .allow_scroll(false)
+                    .include_y(0.0)
+                    .show(ui, |p| {
+                        p.line(
+                            Line::new(format!("{name} ({unit})"), PlotPoints::new(pts.clone())).color(colour),
+                        );
+                        p.points(
+                            Points::new(format!("{name} ({unit})"), PlotPoints::new(pts))
+                                .radius(4.0)
+                                .color(colour),
+                        );
+                        if let Some(x) = chosen {
+                            p.vline(VLine::new("chosen", x).color(widgets::GREEN).width(2.0));
+                        }
+                    });
+            });
+        }
+    });
+}
+
+/// The value below which `q` of the finite values lie.
+fn quantile(values: &[f64], q: f64) -> Option<f64> {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let i = ((v.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize;
+    v.get(i).copied()
 }
 
 fn histogram(ui: &mut egui::Ui, cal: &Calibration) {
@@ -212,11 +333,19 @@ fn histogram(ui: &mut egui::Ui, cal: &Calibration) {
         .map(|r| r.after_mm)
         .filter(|v| v.is_finite())
         .collect();
-    let max = after.iter().copied().fold(0.0f64, f64::max).max(1e-3);
+    // the bars span 99% of the pairs: one far outlier does not squash them
+    let top = quantile(&after, 0.99).unwrap_or(1.0).max(1e-3);
     let bins = 20usize;
-    let width = max / bins as f64;
+    let width = top / bins as f64;
     let mut counts = vec![0u32; bins];
+    let mut beyond = 0usize;
+    let mut max_beyond = 0.0f64;
     for v in &after {
+        if *v > top {
+            beyond += 1;
+            max_beyond = max_beyond.max(*v);
+            continue;
+        }
         let i = ((v / width) as usize).min(bins - 1);
         counts[i] += 1;
     }
@@ -226,37 +355,44 @@ fn histogram(ui: &mut egui::Ui, cal: &Calibration) {
         .map(|(i, &c)| Bar::new((i as f64 + 0.5) * width, c as f64).width(width * 0.9))
         .collect();
     Plot::new("residual-histogram")
-        .height(160.0)
+        .height(170.0)
         .x_axis_label("|residual| (mm)")
         .y_axis_label("pairs")
+        .y_axis_min_width(44.0)
         .allow_drag(false)
         .allow_zoom(false)
         .allow_scroll(false)
+        .include_y(0.0)
+        .include_y(counts.iter().copied().max().unwrap_or(1) as f64 * 1.1)
         .show(ui, |p| {
             p.bar_chart(BarChart::new("residuals", bars).color(widgets::GREEN));
         });
+    if beyond > 0 {
+        ui.label(
+            RichText::new(format!(
+                "{beyond} pair(s) beyond {top:.1} mm, not drawn (largest {max_beyond:.1} mm)"
+            ))
+            .color(widgets::AMBER),
+        );
+    }
 }
 
-/// Where in the volume the residuals are large: x-y scatter coloured by |residual|.
+/// Where in the volume the residuals are large: x-y scatter coloured by
+/// |residual|, the colour scale up to the 95th percentile (outliers red).
 fn residual_map(ui: &mut egui::Ui, cal: &Calibration) {
     let v = cal.report.volume;
-    let scale = cal
-        .residuals
-        .iter()
-        .map(|r| r.after_mm)
-        .filter(|x| x.is_finite())
-        .fold(0.0f64, f64::max)
-        .max(0.5);
+    let after: Vec<f64> = cal.residuals.iter().map(|r| r.after_mm).collect();
+    let scale = quantile(&after, 0.95).unwrap_or(0.5).max(0.5);
     // equal axes: one mm is the same length along x and y
     let (sx, sy) = (v.size_mm[0].max(1e-6), v.size_mm[1].max(1e-6));
-    // as large as fits (at most 260 px), never below 120 px on its long side
-    let fit_w = ui.available_width().min(260.0) as f64;
-    let fit_h = (ui.available_height() - 24.0).clamp(120.0, 260.0) as f64;
+    ui.label(format!(
+        "Residual map (x-y, all z, {sx:.0} x {sy:.0} mm, {} pairs): green 0 mm to red {scale:.1} mm and above",
+        cal.residuals.len()
+    ));
+    let fit_w = ui.available_width() as f64;
+    let fit_h = (ui.available_height() - 8.0).clamp(160.0, 420.0) as f64;
     let px_per_mm = (fit_w / sx).min(fit_h / sy);
     let (w_px, h_px) = ((sx * px_per_mm) as f32, (sy * px_per_mm) as f32);
-    ui.label(format!(
-        "Residual map (x-y, all z, {sx:.0} x {sy:.0} mm): green 0 mm to red {scale:.1} mm"
-    ));
     let (resp, painter) = ui.allocate_painter(vec2(w_px, h_px), Sense::hover());
     let rect = resp.rect;
     painter.rect_stroke(
@@ -284,11 +420,52 @@ fn residual_map(ui: &mut egui::Ui, cal: &Calibration) {
         painter.circle_filled(p, 2.5, widgets::error_colour(r.after_mm, scale));
     }
     painter.text(
-        rect.left_top() + vec2(4.0, 2.0),
-        Align2::LEFT_TOP,
-        format!("{} pairs", cal.residuals.len()),
+        rect.left_bottom() + vec2(4.0, -2.0),
+        Align2::LEFT_BOTTOM,
+        "x to the right, y up",
         FontId::proportional(13.0),
         ui.visuals().weak_text_color(),
     );
-    let _ = Stroke::NONE;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(label: &str, x: f64, p: f64, chosen: bool) -> CvRowView {
+        CvRowView {
+            label: label.into(),
+            x,
+            position_mm: p,
+            orientation_deg: 0.0,
+            chosen_position: chosen,
+            chosen_orientation: false,
+        }
+    }
+
+    #[test]
+    fn the_reason_names_the_best_when_a_simpler_model_wins() {
+        let rows = [
+            row("degree 2", 2.0, 2.567, true),
+            row("degree 3", 3.0, 2.530, false),
+        ];
+        let why = choice_reason(&rows).unwrap();
+        assert!(
+            why.contains("degree 2") && why.contains("degree 3") && why.contains("2.530"),
+            "{why}"
+        );
+        let rows = [
+            row("degree 3", 3.0, 2.530, true),
+            row("degree 2", 2.0, 2.6, false),
+        ];
+        assert!(choice_reason(&rows).unwrap().contains("smallest"));
+    }
+
+    #[test]
+    fn quantiles_of_a_ramp() {
+        let v: Vec<f64> = (0..=100).map(f64::from).collect();
+        assert_eq!(quantile(&v, 0.99), Some(99.0));
+        assert_eq!(quantile(&v, 0.0), Some(0.0));
+        assert_eq!(quantile(&[], 0.5), None);
+    }
 }

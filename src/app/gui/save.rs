@@ -1,7 +1,10 @@
 //! Save step: a native save dialog (rfd, run on its own thread so the window
-//! never blocks) for the model JSON; the report and the raw recordings are
-//! written alongside, each atomically. Where no dialog is available the path
-//! field is the way, never a crash.
+//! never blocks) for the model JSON; the report, the raw recordings and the
+//! verified points are written alongside, each atomically. The default is
+//! `model.json` in the session's dated folder; existing files are replaced
+//! only after a yes, and a model no better than no correction is saved only
+//! after a yes. Where no dialog is available the path field is the way,
+//! never a crash.
 
 use super::{EmcalApp, SaveDialog, widgets};
 use crate::app::wizard::Action;
@@ -17,16 +20,34 @@ pub struct SaveForm {
     pending: Option<Receiver<Option<PathBuf>>>,
     /// Shown when the dialog gave nothing (no portal, or cancelled).
     pub fallback_note: Option<String>,
+    /// The session folder the default path was made for (None once the
+    /// operator chose a path).
+    follows: Option<PathBuf>,
 }
 
 impl SaveForm {
     pub fn new(session_dir: &Path, dialog: Arc<dyn SaveDialog>) -> Self {
-        let default_dir = std::env::current_dir().unwrap_or_else(|_| session_dir.to_path_buf());
         Self {
-            path: default_dir.join("model.json").display().to_string(),
+            path: session_dir.join("model.json").display().to_string(),
             dialog,
             pending: None,
             fallback_note: None,
+            follows: Some(session_dir.to_path_buf()),
+        }
+    }
+
+    /// Keep the default path in the session's folder (a new calibration
+    /// records into a new one) until the operator picks a path.
+    pub fn follow_session(&mut self, dir: &Path) {
+        if let Some(f) = &self.follows
+            && f != dir
+        {
+            if self.path == f.join("model.json").display().to_string() {
+                self.path = dir.join("model.json").display().to_string();
+                self.follows = Some(dir.to_path_buf());
+            } else {
+                self.follows = None;
+            }
         }
     }
 
@@ -65,6 +86,7 @@ impl SaveForm {
         match rx.try_recv() {
             Ok(Some(p)) => {
                 self.path = p.display().to_string();
+                self.follows = None;
                 self.fallback_note = None;
                 self.pending = None;
             }
@@ -82,10 +104,28 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
     let ctx = ui.ctx().clone();
     ui.heading("Save the model");
     let mut actions = Vec::new();
-    let (saving, saved) = match app.wizard() {
-        Some(w) => (w.saving, w.saved.clone()),
+    let (saving, saved, error, points, no_better) = match app.wizard() {
+        Some(w) => (
+            w.saving(),
+            w.saved.clone(),
+            w.save_error().map(str::to_string),
+            w.verify.points.len(),
+            w.no_better(),
+        ),
         None => return,
     };
+    if let Some((cv, unc)) = no_better {
+        widgets::alert_frame(ui, true, |ui| {
+            ui.label(
+                RichText::new(format!(
+                    "This model is no better than no correction ({cv:.2} mm against {unc:.2} mm \
+                     uncorrected): saving it asks for a yes."
+                ))
+                .size(20.0)
+                .color(widgets::RED),
+            );
+        });
+    }
     let f = &mut app.save;
     ui.horizontal(|ui| {
         if ui
@@ -109,7 +149,8 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
     });
     ui.label(
         RichText::new(
-            "The report (report.json or <name>.report.json) and the raw recordings are saved next to it.",
+            "The report (report.json or <name>.report.json), the raw recordings and the verified points \
+             are saved next to it. Existing files are only replaced after you confirm.",
         )
         .weak(),
     );
@@ -133,32 +174,45 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
         }
         ui.label(RichText::new("Ctrl+S: save").weak());
     });
-    match &saved {
-        Some(Ok(files)) => {
-            widgets::alert_frame_ok(ui, |ui| {
-                ui.label(RichText::new(format!("Saved model to {}", files.model.display())).size(20.0));
-                ui.label(format!("report: {}", files.report.display()));
-                for r in &files.recordings {
-                    ui.label(format!("recording: {}", r.display()));
-                }
-            });
-        }
-        Some(Err(e)) => {
-            ui.label(
-                RichText::new(format!("Not saved: {e}"))
-                    .color(widgets::RED)
-                    .size(20.0),
-            );
-        }
-        None => {}
+    if points > 0 && saved.is_none() {
+        ui.label(format!(
+            "{points} verified point(s) will be saved with the model."
+        ));
+    }
+    if let Some(files) = &saved {
+        widgets::alert_frame_ok(ui, |ui| {
+            ui.label(RichText::new(format!("Saved model to {}", files.model.display())).size(20.0));
+            ui.label(format!("report: {}", files.report.display()));
+            for r in &files.recordings {
+                ui.label(format!("recording: {}", r.display()));
+            }
+            if let Some(v) = &files.verification {
+                ui.label(format!("verified points: {}", v.display()));
+            }
+        });
+    }
+    if let Some(e) = &error {
+        ui.label(
+            RichText::new(format!("Not saved: {e}"))
+                .color(widgets::RED)
+                .size(20.0),
+        );
     }
     ui.add_space(10.0);
     ui.horizontal(|ui| {
         if ui.button("Verify").clicked() {
             actions.push(Action::Verify);
         }
-        ui.label("Optional: check the correction live on independent points.");
+        ui.label("Optional: check the correction live on independent points (saved with the model).");
     });
+    if saved.is_some() {
+        ui.horizontal(|ui| {
+            if ui.button("New calibration").clicked() {
+                actions.push(Action::NewCalibration);
+            }
+            ui.label("Start again with the same set-up, in a new session folder.");
+        });
+    }
     if let Some(cal) = app.wizard().and_then(|w| w.calibration.as_ref()) {
         ui.add_space(10.0);
         ui.collapsing("Results of this calibration", |ui| {

@@ -31,6 +31,8 @@ pub struct SetupForm {
     pub volume_centre_mm: [f64; 3],
     pub volume_size_mm: [f64; 3],
     pub error: Option<String>,
+    /// Serial ports found (listed when "Real trackers" is chosen).
+    pub ports: Option<Vec<String>>,
 }
 
 fn pose_text(p: &Pose) -> String {
@@ -89,6 +91,7 @@ impl SetupForm {
             volume_centre_mm: v.centre_mm,
             volume_size_mm: v.size_mm,
             error: None,
+            ports: None,
         }
     }
 
@@ -129,6 +132,22 @@ impl SetupForm {
     }
 }
 
+/// The device source the form states now (what Connect would open).
+pub(super) fn form_source(f: &SetupForm) -> Source {
+    match &f.source {
+        Source::Simulated => Source::Simulated,
+        Source::Replay(_) => Source::Replay(f.replay_path.trim().into()),
+        Source::Devices { .. } => real_source(f),
+    }
+}
+
+/// Serial ports on this machine, as `emcal devices` lists them.
+fn serial_ports() -> Vec<String> {
+    serialport::available_ports()
+        .map(|v| v.into_iter().map(|p| p.port_name).collect())
+        .unwrap_or_default()
+}
+
 /// The real-tracker choice as the form states it now.
 fn real_source(f: &SetupForm) -> Source {
     Source::Devices {
@@ -165,6 +184,19 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
             f.source = real_source(f);
         }
         if real {
+            let ports = f.ports.get_or_insert_with(serial_ports).clone();
+            ui.horizontal_wrapped(|ui| {
+                ui.label("Serial ports:");
+                if ports.is_empty() {
+                    ui.label(RichText::new("none found").weak());
+                }
+                for p in &ports {
+                    ui.label(RichText::new(p).monospace());
+                }
+                if ui.button("Refresh").clicked() {
+                    f.ports = Some(serial_ports());
+                }
+            });
             for (label, text, hint) in [
                 (
                     "Magnetic tracker",
@@ -184,13 +216,11 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
             ] {
                 ui.horizontal(|ui| {
                     let l = ui.label(label);
-                    ui.add(
-                        egui::TextEdit::singleline(text)
-                            .hint_text(hint)
-                            .desired_width(320.0),
-                    )
-                    .labelled_by(l.id);
+                    ui.add(egui::TextEdit::singleline(text).desired_width(ui.available_width()))
+                        .labelled_by(l.id);
                 });
+                // the examples in full, below the field (a hint inside it is cut off)
+                ui.label(RichText::new(format!("e.g. {hint}")).weak().size(14.0));
             }
         } else if sim {
             ui.horizontal(|ui| {
@@ -221,13 +251,30 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
                     .labelled_by(l.id);
             });
         }
-        if ui.button("Connect").clicked() {
-            connect = Some(match &f.source {
-                Source::Simulated => Source::Simulated,
-                Source::Replay(_) => Source::Replay(f.replay_path.trim().into()),
-                Source::Devices { .. } => real_source(f),
-            });
-        }
+        let chosen = form_source(f);
+        let stale = app.connected.as_ref() != Some(&chosen);
+        ui.horizontal(|ui| {
+            let text = RichText::new("Connect").size(if stale { 22.0 } else { 17.0 });
+            if ui.button(text).clicked() {
+                connect = Some(chosen.clone());
+            }
+            if stale {
+                ui.label(
+                    RichText::new("press Connect to use this choice")
+                        .color(widgets::AMBER)
+                        .strong(),
+                );
+            }
+        });
+        let now = match &app.connected {
+            Some(Source::Simulated) => "Streaming from: the simulated hybrid rig".to_string(),
+            Some(Source::Replay(p)) => format!("Streaming from: a replay of {}", p.display()),
+            Some(Source::Devices {
+                magnetic, optical, ..
+            }) => format!("Streaming from: real trackers ({magnetic} {optical})"),
+            None => "Not connected".to_string(),
+        };
+        ui.label(RichText::new(now).size(19.0).strong());
         if let Some(e) = &app.source_error {
             ui.label(RichText::new(e).color(widgets::RED));
         }
@@ -339,7 +386,7 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
             ui.label(RichText::new(e).color(widgets::RED));
         }
         ui.add_space(14.0);
-        if ui.button(RichText::new("Continue").size(24.0)).clicked() && app.apply_setup_form() {
+        if ui.button(RichText::new("Continue").size(24.0)).clicked() && app.setup_continue() {
             app.act(Action::Continue);
         }
         ui.label(RichText::new("Enter: continue").weak());

@@ -1,9 +1,11 @@
 //! Verify step (optional): the corrected EM position of the rod against its
-//! optical position, live, with the current error, so the operator can check
-//! independent points.
+//! optical position, live, with the current error; points are captured by
+//! themselves when the rod is held still (one per place), listed in a
+//! table, and saved with the model.
 
 use super::{EmcalApp, widgets};
 use crate::app::wizard::Action;
+use crate::app::wizard::verify::{MOVE_AWAY_MM, STILL_S};
 use egui::RichText;
 
 pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
@@ -11,11 +13,18 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
     let v = &w.verify;
     let mut actions = Vec::new();
     ui.horizontal(|ui| {
-        ui.heading("Verify: hold the rod at independent points");
-        if ui.button("Finish verify").clicked() {
+        ui.heading("Verify: hold the rod still at independent points");
+        if ui.button(RichText::new("Finish verify").size(22.0)).clicked() {
             actions.push(Action::FinishVerify);
         }
     });
+    ui.label(
+        RichText::new(format!(
+            "Hold the rod still for {STILL_S:.0} s: a point is captured by itself. Then move at least \
+             {MOVE_AWAY_MM:.0} mm to the next place. The points are saved with the model."
+        ))
+        .size(18.0),
+    );
     let mm = |x: Option<f64>| x.map_or("—".to_string(), |x| format!("{x:.2} mm"));
     ui.horizontal_wrapped(|ui| {
         let colour = v.error_mm.map(|e| widgets::error_colour(e, 3.0));
@@ -23,28 +32,60 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
         ui.add_space(30.0);
         widgets::big_number(ui, "Without correction", &mm(v.uncorrected_error_mm), None);
         ui.add_space(30.0);
-        widgets::big_number(ui, "Mean of the last 40", &mm(v.mean_recent_error_mm()), None);
+        widgets::big_number(ui, "Points captured", &v.points.len().to_string(), None);
     });
-    let p = |x: Option<[f64; 3]>| {
-        x.map_or("—".to_string(), |p| {
-            format!("{:.1}, {:.1}, {:.1} mm", p[0], p[1], p[2])
-        })
-    };
-    ui.label(RichText::new(format!("corrected EM: {}", p(v.corrected_mm))).size(20.0));
-    ui.label(RichText::new(format!("optical:      {}", p(v.optical_mm))).size(20.0));
-    match v.inside {
-        Some(false) => {
+    match (v.inside, v.still) {
+        (None, _) => {
+            ui.label("waiting for samples…");
+        }
+        (Some(false), _) => {
             ui.label(
                 RichText::new("outside the calibrated region: the correction is limited")
                     .color(widgets::AMBER),
             );
         }
-        Some(true) => {
+        (Some(true), true) => {
+            ui.label(RichText::new("still: captured here").color(widgets::GREEN));
+        }
+        (Some(true), false) => {
             ui.label("inside the calibrated region");
         }
-        None => {
-            ui.label("waiting for samples…");
-        }
+    }
+    if !v.points.is_empty() {
+        ui.add_space(8.0);
+        egui::Grid::new("verify-points")
+            .striped(true)
+            .min_col_width(80.0)
+            .show(ui, |ui| {
+                for h in [
+                    "Point",
+                    "Optical x, y, z (mm)",
+                    "Error corrected (mm)",
+                    "Uncorrected (mm)",
+                    "Inside",
+                ] {
+                    ui.label(RichText::new(h).strong());
+                }
+                ui.end_row();
+                for (i, p) in v.points.iter().enumerate() {
+                    ui.label((i + 1).to_string());
+                    ui.label(format!(
+                        "{:.1}, {:.1}, {:.1}",
+                        p.optical_mm[0], p.optical_mm[1], p.optical_mm[2]
+                    ));
+                    ui.label(RichText::new(format!("{:.2}", p.error_mm)).strong());
+                    ui.label(format!("{:.2}", p.uncorrected_error_mm));
+                    ui.label(if p.inside { "yes" } else { "no" });
+                    ui.end_row();
+                }
+            });
+        let n = v.points.len() as f64;
+        ui.label(format!(
+            "mean over {} point(s): {:.2} mm corrected, {:.2} mm uncorrected",
+            v.points.len(),
+            v.points.iter().map(|p| p.error_mm).sum::<f64>() / n,
+            v.points.iter().map(|p| p.uncorrected_error_mm).sum::<f64>() / n
+        ));
     }
     for a in actions {
         app.act(a);

@@ -71,32 +71,42 @@ fn lerp_colour(a: Color32, b: Color32, f: f32) -> Color32 {
 }
 
 /// The coverage map: one x-y map per z layer, cells coloured by sample
-/// count, missing cells marked, and the tool's current position.
-pub fn coverage_map(ui: &mut egui::Ui, grid: &CoverageGrid, tool_mm: Option<[f64; 3]>, height: f32) {
+/// count, cells outside the covered region (`cells_inside` < 1/2, the
+/// report's definition) outlined red, and the tool's current position.
+pub fn coverage_map(
+    ui: &mut egui::Ui,
+    grid: &CoverageGrid,
+    cells_inside: &[f32],
+    tool_mm: Option<[f64; 3]>,
+    height: f32,
+) {
     let [nx, ny, nz] = grid.cells;
     if nx == 0 || ny == 0 || nz == 0 {
         return;
     }
     let dark = ui.visuals().dark_mode;
     let gap = 16.0;
+    let label_h = 26.0;
+    // room around each layer so the rod's dot never covers a label
+    let pad = 8.0;
     let avail = ui.available_width();
-    let side = ((avail - gap * (nz as f32 - 1.0)) / nz as f32)
-        .min(height - 24.0)
+    let side = ((avail - gap * (nz as f32 - 1.0)) / nz as f32 - 2.0 * pad)
+        .min(height - label_h - 2.0 * pad)
         .max(60.0);
-    let (resp, painter) = ui.allocate_painter(vec2(avail, side + 24.0), Sense::hover());
+    let (resp, painter) = ui.allocate_painter(vec2(avail, side + label_h + 2.0 * pad), Sense::hover());
     let v = grid.volume;
     let tool_cell = tool_mm.and_then(|p| grid.cell_of(p));
     for iz in 0..nz {
-        let x0 = resp.rect.left() + iz as f32 * (side + gap);
-        let rect = Rect::from_min_size(pos2(x0, resp.rect.top() + 22.0), vec2(side, side));
+        let x0 = resp.rect.left() + pad + iz as f32 * (side + 2.0 * pad + gap);
+        let rect = Rect::from_min_size(pos2(x0, resp.rect.top() + label_h + pad), vec2(side, side));
         let z_lo = v.centre_mm[2] - 0.5 * v.size_mm[2] + v.size_mm[2] * iz as f64 / nz as f64;
         let z_hi = z_lo + v.size_mm[2] / nz as f64;
         let missing = (0..nx * ny)
-            .filter(|&k| grid.counts.get(k + nx * ny * iz).is_some_and(|&c| c == 0))
+            .filter(|&k| cells_inside.get(k + nx * ny * iz).is_none_or(|&f| f < 0.5))
             .count();
         painter.text(
-            rect.left_top() - vec2(0.0, 4.0),
-            Align2::LEFT_BOTTOM,
+            pos2(x0, resp.rect.top() + 2.0),
+            Align2::LEFT_TOP,
             format!("z {z_lo:.0}..{z_hi:.0} mm · {missing} cells missing"),
             FontId::proportional(15.0),
             ui.visuals().text_color(),
@@ -107,6 +117,7 @@ pub fn coverage_map(ui: &mut egui::Ui, grid: &CoverageGrid, tool_mm: Option<[f64
             for ix in 0..nx {
                 let idx = ix + nx * (iy + ny * iz);
                 let count = grid.counts.get(idx).copied().unwrap_or(0);
+                let inside = cells_inside.get(idx).copied().unwrap_or(0.0) >= 0.5;
                 // y up on screen
                 let r = Rect::from_min_size(
                     pos2(rect.left() + ix as f32 * cw, rect.bottom() - (iy + 1) as f32 * ch),
@@ -114,11 +125,11 @@ pub fn coverage_map(ui: &mut egui::Ui, grid: &CoverageGrid, tool_mm: Option<[f64
                 )
                 .shrink(1.0);
                 painter.rect_filled(r, 2.0, cell_colour(count, dark));
-                if count == 0 {
+                if !inside {
                     painter.rect_stroke(
                         r,
                         2.0,
-                        Stroke::new(1.0, RED.gamma_multiply(0.6)),
+                        Stroke::new(1.5, RED.gamma_multiply(0.8)),
                         StrokeKind::Inside,
                     );
                 }
@@ -146,14 +157,38 @@ pub fn coverage_map(ui: &mut egui::Ui, grid: &CoverageGrid, tool_mm: Option<[f64
             } else {
                 Color32::GRAY
             };
-            painter.circle_filled(pos, if in_layer { 7.0 } else { 4.0 }, colour);
-            painter.circle_stroke(
-                pos,
-                if in_layer { 7.0 } else { 4.0 },
-                Stroke::new(1.5, Color32::WHITE),
-            );
+            let radius = if in_layer { 7.0 } else { 4.0 };
+            painter.circle_filled(pos, radius, colour);
+            painter.circle_stroke(pos, radius, Stroke::new(1.5, Color32::WHITE));
         }
     }
+}
+
+/// The key to the coverage map's colours.
+pub fn coverage_legend(ui: &mut egui::Ui) {
+    let dark = ui.visuals().dark_mode;
+    ui.horizontal_wrapped(|ui| {
+        let swatch = |ui: &mut egui::Ui, fill: Color32, red_edge: bool, text: &str| {
+            let (r, p) = ui.allocate_painter(vec2(18.0, 18.0), Sense::hover());
+            p.rect_filled(r.rect.shrink(1.0), 2.0, fill);
+            if red_edge {
+                p.rect_stroke(r.rect.shrink(1.0), 2.0, Stroke::new(1.5, RED), StrokeKind::Inside);
+            }
+            ui.label(RichText::new(text).size(15.0));
+        };
+        swatch(ui, cell_colour(0, dark), true, "no data");
+        swatch(ui, cell_colour(1, dark), false, "a few samples");
+        swatch(
+            ui,
+            cell_colour(WELL_SAMPLED, dark),
+            false,
+            &format!("{WELL_SAMPLED}+ samples"),
+        );
+        swatch(ui, cell_colour(3, dark), true, "red edge: not yet covered");
+        let (r, p) = ui.allocate_painter(vec2(18.0, 18.0), Sense::hover());
+        p.circle_filled(r.rect.center(), 6.0, Color32::from_rgb(30, 140, 255));
+        ui.label(RichText::new("the rod (grey: in the other layer) · x right, y up").size(15.0));
+    });
 }
 
 /// A large horizontal speed gauge: scale 0..max, the recommended band in
@@ -169,10 +204,26 @@ pub fn speed_gauge(ui: &mut egui::Ui, speed_mm_s: Option<f64>, band: (f64, f64),
     let hi = Rect::from_x_y_ranges(x_of(band.1)..=bar.right(), bar.y_range());
     painter.rect_filled(hi, 0.0, RED.gamma_multiply(0.45));
     let text = ui.visuals().text_color();
-    for v in [0.0, band.0, 100.0, 200.0, band.1] {
+    let mut ticks = vec![0.0, band.0, band.1];
+    for t in [100.0, 200.0, 400.0] {
+        // no tick crowding a band edge (their labels would overlap)
+        if t < max && ticks.iter().all(|&b: &f64| (b - t).abs() > 0.08 * max) {
+            ticks.push(t);
+        }
+    }
+    for v in ticks {
+        let x = x_of(v);
+        // labels at the ends stay inside the gauge
+        let align = if x - bar.left() < 12.0 {
+            Align2::LEFT_TOP
+        } else if bar.right() - x < 16.0 {
+            Align2::RIGHT_TOP
+        } else {
+            Align2::CENTER_TOP
+        };
         painter.text(
-            pos2(x_of(v), bar.bottom() + 2.0),
-            Align2::CENTER_TOP,
+            pos2(x, bar.bottom() + 2.0),
+            align,
             format!("{v:.0}"),
             FontId::proportional(13.0),
             text,
