@@ -577,3 +577,41 @@ fn a_reconnecting_device_is_shown_large_during_a_sweep() {
     h.step();
     assert!(!shows(&h, "Aurora: reconnecting"));
 }
+
+#[test]
+fn back_through_the_steps_and_a_new_calibration_in_a_new_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(config(dir.path()));
+    calibrate_to_save(&mut h, false);
+    click(&mut h, "‹ Back");
+    assert_eq!(step(h.state()), Step::Review);
+    click(&mut h, "‹ Back");
+    assert_eq!(step(h.state()), Step::SweepW);
+    assert!(shows(&h, "Finished"));
+    // the results are one click away in the top bar (no recompute)
+    click(&mut h, "Results");
+    assert_eq!(step(h.state()), Step::Review);
+    let first = h.state().session().unwrap().recordings_dir().to_path_buf();
+    click(&mut h, "New calibration");
+    assert!(
+        shows(&h, "Start a new calibration?"),
+        "unsaved results dropped without asking"
+    );
+    click(&mut h, "Yes, start again");
+    assert_eq!(step(h.state()), Step::Latency);
+    let w = h.state().wizard().unwrap();
+    assert!(w.calibration.is_none() && w.sweep_v.is_none());
+    let second = h.state().session().unwrap().recordings_dir().to_path_buf();
+    assert_ne!(
+        first, second,
+        "a new calibration must not write over the last one's recordings"
+    );
+    assert!(
+        first.join("V.csv").is_file(),
+        "the first session's recordings are kept"
+    );
+    assert_eq!(
+        h.state().save_path(),
+        second.join("model.json").display().to_string()
+    );
+}
