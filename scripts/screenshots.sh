@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Screenshots of the wizard for the README, taken in a real window under Xvfb.
-# Installs nothing itself; needs (Debian/Ubuntu):
+# Installs nothing itself; sessions go to a scratch data directory. Needs (Debian/Ubuntu):
 #   apt-get install -y xvfb imagemagick xdotool
 # Usage: scripts/screenshots.sh   (from the repo root; writes docs/screenshots/*.png)
 # EMCAL_DEMO=sweep opens sweep V running on the simulated rig in real time;
@@ -12,6 +12,8 @@ BIN="${CARGO_TARGET_DIR:-target}/release/emcal"
 OUT=docs/screenshots
 mkdir -p "$OUT"
 export DISPLAY=:91
+export XDG_DATA_HOME
+XDG_DATA_HOME=$(mktemp -d)
 Xvfb :91 -screen 0 1280x800x24 >/dev/null 2>&1 &
 XVFB=$!
 trap 'kill $XVFB 2>/dev/null || true' EXIT
@@ -26,6 +28,6 @@ shot() { # demo, seconds to wait, file
     wait "$app" 2>/dev/null || true
 }
 
-shot sweep 12 sweep.png
-shot results 10 results.png
+shot sweep 14 sweep.png
+shot results 20 results.png
 echo "wrote $OUT/sweep.png and $OUT/results.png"

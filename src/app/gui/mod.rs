@@ -23,10 +23,14 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
-/// Repaint interval while data move on screen (capture running, verify) (ms).
-pub const LIVE_REPAINT_MS: u64 = 33;
-/// Repaint interval for device data on static screens (status rates) (ms).
-pub const IDLE_REPAINT_MS: u64 = 1000;
+/// Repaint interval while data move on screen (capture running, verify)
+/// (ms): 10 frames a second. A frame costs ~40 ms of CPU under software
+/// rendering (llvmpipe, 1280 x 800), so this is what fits the budget of 40%
+/// of one core; the gauge and the map need no more.
+pub const LIVE_REPAINT_MS: u64 = 100;
+/// Repaint interval for device data on static screens (status rates) (ms);
+/// input, spinners and questions repaint at once regardless.
+pub const IDLE_REPAINT_MS: u64 = 3000;
 
 /// A save dialog. Implementations block, so the app calls them on a worker
 /// thread; `None` means cancelled or no dialog available (then the app
@@ -272,8 +276,13 @@ impl EmcalApp {
             style(&ctx, self.dark);
             self.connect(&ctx, Source::Simulated);
         }
+        // Live screens take a bounded share per frame (frames stay short and
+        // come often); static screens repaint rarely, so they take all that
+        // queued meanwhile (else the device channels fill up and their
+        // threads wait busily).
+        let live = self.repaint_interval_ms() == LIVE_REPAINT_MS;
         if let Some(s) = self.session.as_mut() {
-            s.pump(16);
+            s.pump(if live { 16 } else { usize::MAX });
         }
         self.run_demo();
         self.keyboard(&ctx);
