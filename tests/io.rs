@@ -374,6 +374,40 @@ fn setup_a() -> Setup {
 }
 
 #[test]
+fn an_absurd_setup_translation_is_refused_with_its_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = "{\"transmitter_in_generator_marker\": {\"translation_mm\": [1, 2, 3], \"rotation_wxyz\": [1, 0, 0, 0]},\n\
+                \"receiver_in_stylus_marker\": {\"translation_mm\": [0, 1e19, -100], \"rotation_wxyz\": [1, 0, 0, 0]}}\n";
+    let p = write_tmp(dir.path(), "setup.json", text);
+    let e = read_setup(&p).unwrap_err();
+    assert_eq!(e.line, Some(2), "{e}");
+    assert!(e.message.contains("not physical"), "{e}");
+}
+
+#[test]
+fn unknown_nested_model_keys_are_refused() {
+    let (model, report) = sample_model();
+    let good = model_io::model_to_json(&model_io::ModelFile::new(&model, &report)).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    for (path, what) in [
+        (&["model", "region"][..], "region"),
+        (&["model", "position", "normalisation"][..], "normalisation"),
+        (&["report", "latency"][..], "latency"),
+        (&["report", "points"][..], "points"),
+    ] {
+        let mut v: serde_json::Value = serde_json::from_str(&good).unwrap();
+        let mut at = &mut v;
+        for k in path {
+            at = &mut at[*k];
+        }
+        at.as_object_mut().unwrap().insert("surprise".into(), 1.into());
+        let p = write_tmp(dir.path(), "m.json", &v.to_string());
+        let e = load_model(&p).expect_err(what);
+        assert!(e.message.contains("surprise"), "{what}: {e}");
+    }
+}
+
+#[test]
 fn setup_round_trips_and_reads_the_documented_shape() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("setup.json");

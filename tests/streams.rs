@@ -74,8 +74,14 @@ fn absurd_header() -> Vec<u8> {
 
 /// Read from `s` until a TRANSFORM arrives, the peer closes, or `deadline`.
 fn first_transform(s: &mut TcpStream, deadline: Instant) -> Option<Message> {
+    first_transform_with(s, &mut Decoder::default(), deadline)
+}
+
+/// [`first_transform`] with a decoder that lives across calls, so a message
+/// split across two calls is not lost (a fresh decoder would start in the
+/// middle of it and never find the next header).
+fn first_transform_with(s: &mut TcpStream, d: &mut Decoder, deadline: Instant) -> Option<Message> {
     s.set_read_timeout(Some(Duration::from_millis(50))).unwrap();
-    let mut d = Decoder::default();
     let mut buf = [0u8; 4096];
     while Instant::now() < deadline {
         match s.read(&mut buf) {
@@ -206,14 +212,33 @@ fn fast_connect_close_cycles_leak_no_slot() {
     );
     // (the accept queue may still hold some of them: publish until the
     // newcomer is registered, within a bound)
+    // (a newcomer that meets 16 of those still registered is refused, the
+    // connection closed: a client then connects again, as Slicer does)
     let mut c = TcpStream::connect(addr).unwrap();
     let deadline = Instant::now() + Duration::from_secs(20);
     let mut m = None;
+    let mut d = Decoder::default();
+    let mut refusals = 0;
     while m.is_none() && Instant::now() < deadline {
         server.publish(&corrected(1));
-        m = first_transform(&mut c, Instant::now() + Duration::from_millis(100));
+        m = first_transform_with(&mut c, &mut d, Instant::now() + Duration::from_millis(100));
+        let mut probe = [0u8; 1];
+        c.set_nonblocking(true).unwrap();
+        let closed = matches!(c.peek(&mut probe), Ok(0));
+        c.set_nonblocking(false).unwrap();
+        if m.is_none() && closed {
+            refusals += 1;
+            c = TcpStream::connect(addr).unwrap();
+            d = Decoder::default();
+        }
     }
-    assert!(m.is_some(), "a new client after 2000 cycles got nothing");
+    eprintln!("new client served after {refusals} refusal(s)");
+    assert!(
+        m.is_some(),
+        "a new client after 2000 cycles got nothing; {} clients; log tail {:?}",
+        server.clients().len(),
+        log.lock().unwrap().iter().rev().take(8).collect::<Vec<_>>()
+    );
     // the connection log was rate-limited: 4000 events, a handful of lines
     let lines = log.lock().unwrap().len();
     assert!(lines < 200, "{lines} log lines for 2000 connections");

@@ -27,6 +27,7 @@ pub const MIN_HALF_EXTENT_MM: f64 = 1.0;
 /// Affine map from millimetres to the unit-ish coordinates the polynomials
 /// are evaluated on: `u = (p - centre_mm) / half_extent_mm`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Normalisation {
     pub centre_mm: [f64; 3],
     pub half_extent_mm: [f64; 3],

@@ -72,6 +72,7 @@ impl Default for CalibrationOptions {
 
 /// Counts of the data that went into the fit.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PointCounts {
     /// Hybrid pairs per sweep.
     pub per_sweep: Vec<usize>,
@@ -85,6 +86,7 @@ pub struct PointCounts {
 
 /// The fit report (report JSON).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct FitReport {
     pub latency: LatencyReport,
     pub cv: CvReport,

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 /// The box the operator means to calibrate (mm, transmitter frame).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TargetVolume {
     pub centre_mm: [f64; 3],
     pub size_mm: [f64; 3],
@@ -222,6 +223,7 @@ pub struct SampledRegion {
 
 /// The serialised form of a [`SampledRegion`] (plain numbers and arrays).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct RegionData {
     pub volume: TargetVolume,
     /// Voxel edge (mm).

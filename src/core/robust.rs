@@ -37,6 +37,7 @@ const MAX_GAP_S: f64 = 0.5;
 
 /// What the gates removed.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Rejections {
     /// Pairs with non-physical coordinates or errors.
     pub non_physical: usize,

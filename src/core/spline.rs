@@ -49,6 +49,7 @@ pub const MAX_BAKE_NODES: usize = 1 << 20;
 
 /// Isotropic map to spline coordinates: `u = (p - centre_mm) / scale_mm`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct SplineScale {
     pub centre_mm: [f64; 3],
     pub scale_mm: f64,

@@ -57,10 +57,26 @@ pub(crate) fn json_error(path: &Path, e: &serde_json::Error) -> FormatError {
     FormatError::new(path, line, msg)
 }
 
+/// Largest translation a fixed transform of the set-up may have (mm, 10 m).
+pub const MAX_SETUP_TRANSLATION_MM: f64 = 1.0e4;
+
 /// Parse setup JSON text; `path` is only used in error messages.
 pub fn parse_setup(text: &str, path: &Path) -> Result<Setup, FormatError> {
     let raw: SetupJson = serde_json::from_str(text).map_err(|e| json_error(path, &e))?;
     let pose = |key: &str, p: &PoseJson| {
+        // a fixed transform is a few hundred mm at most; 1e19 is a typo or
+        // corruption, refused here rather than found as "poor coverage" later
+        if let Some(v) = p
+            .translation_mm
+            .iter()
+            .find(|v| v.abs() > MAX_SETUP_TRANSLATION_MM)
+        {
+            return Err(FormatError::new(
+                path,
+                line_of_key(text, key),
+                format!("{key}: translation {v} mm is not physical (at most {MAX_SETUP_TRANSLATION_MM} mm)"),
+            ));
+        }
         p.to_pose()
             .map_err(|e| FormatError::new(path, line_of_key(text, key), format!("{key}: {e}")))
     };

@@ -113,7 +113,9 @@ mod tests {
             }
         }
         let c = Coverage::of(&pts, &grid);
-        assert!((c.fraction - 0.5).abs() < 0.03, "{}", c.fraction);
+        // half, plus the guard's margin of 5 mm beyond the data (a 10 mm voxel
+        // whose centre lies within it counts)
+        assert!((0.5..=0.56).contains(&c.fraction), "{}", c.fraction);
         assert!((coverage_fraction(&pts, &volume) - c.fraction).abs() < 1e-12);
         // left cells inside, right cells outside
         let [nx, _, _] = grid.cells;

@@ -38,6 +38,7 @@ pub enum LatencyMethod {
 
 /// Outcome of temporal calibration, as written into the fit report.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct LatencyReport {
     pub method: LatencyMethod,
     pub latency_ms: f64,
