@@ -29,7 +29,7 @@ use anyhow::Context;
 use clap::Parser;
 use emcal::core::calibration::{CalibrationOptions, LatencySource, calibrate};
 use emcal::devices::sim::{
-    FieldKind, Pattern, ReferencePolynomial, Rig, SimOptions, SweepStyle, paper_method,
+    FieldKind, Pattern, ReferencePolynomial, Rig, SimOptions, SweepStyle, paper_method, spearman,
 };
 use serde::Serialize;
 use std::path::PathBuf;
@@ -244,25 +244,6 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
     }
     run.seconds = t.elapsed().as_secs_f64();
     run
-}
-
-/// Spearman rank correlation of two equally long samples.
-fn spearman(a: &[f64], b: &[f64]) -> f64 {
-    let rank = |v: &[f64]| {
-        let mut idx: Vec<usize> = (0..v.len()).collect();
-        idx.sort_by(|&i, &j| v[i].total_cmp(&v[j]));
-        let mut r = vec![0.0; v.len()];
-        for (k, &i) in idx.iter().enumerate() {
-            r[i] = k as f64;
-        }
-        r
-    };
-    let (ra, rb) = (rank(a), rank(b));
-    let n = ra.len() as f64;
-    let m = (n - 1.0) / 2.0;
-    let cov: f64 = ra.iter().zip(&rb).map(|(x, y)| (x - m) * (y - m)).sum();
-    let var: f64 = ra.iter().map(|x| (x - m).powi(2)).sum();
-    cov / var
 }
 
 /// Median, min and max of the finite values (NaN when none).

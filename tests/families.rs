@@ -6,7 +6,9 @@
 //! grid (an oracle: `ReferencePolynomial`, not the engine's code).
 
 use emcal::core::calibration::{Calibration, CalibrationOptions, LatencySource, calibrate};
-use emcal::devices::sim::{FieldKind, Pattern, ReferencePolynomial, Rig, SimOptions, SweepStyle, TruthGrid};
+use emcal::devices::sim::{
+    FieldKind, Pattern, ReferencePolynomial, Rig, SimOptions, SweepStyle, TruthGrid, spearman,
+};
 
 struct Case {
     cal: Calibration,
@@ -151,21 +153,4 @@ fn on_the_default_field_the_candidates_cost_nothing_against_the_polynomials() {
             e.best_poly_mm
         );
     }
-}
-
-fn spearman(a: &[f64], b: &[f64]) -> f64 {
-    let rank = |v: &[f64]| {
-        let mut idx: Vec<usize> = (0..v.len()).collect();
-        idx.sort_by(|&i, &j| v[i].total_cmp(&v[j]));
-        let mut r = vec![0.0; v.len()];
-        for (k, &i) in idx.iter().enumerate() {
-            r[i] = k as f64;
-        }
-        r
-    };
-    let (ra, rb) = (rank(a), rank(b));
-    let m = (ra.len() as f64 - 1.0) / 2.0;
-    let cov: f64 = ra.iter().zip(&rb).map(|(x, y)| (x - m) * (y - m)).sum();
-    let var: f64 = ra.iter().map(|x| (x - m).powi(2)).sum();
-    cov / var
 }

@@ -32,7 +32,7 @@ mod reference;
 
 pub use field::{Field, FieldKind, MetalGeometry, Solution};
 pub use motion::SweepPath;
-pub use reference::{PositionPair, ReferencePolynomial, paper_method};
+pub use reference::{PositionPair, ReferencePolynomial, paper_method, spearman};
 
 use crate::core::coverage::TargetVolume;
 use crate::core::hybrid::Setup;

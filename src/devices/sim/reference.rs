@@ -184,3 +184,22 @@ pub fn paper_method(
     let model = ReferencePolynomial::fit(&all, best as u32, centre_mm, half_mm)?;
     Some((model, cv))
 }
+
+/// Spearman rank correlation of two equally long samples (ties broken by
+/// order): how well an expected error per grid node ranks the true one.
+pub fn spearman(a: &[f64], b: &[f64]) -> f64 {
+    let rank = |v: &[f64]| {
+        let mut idx: Vec<usize> = (0..v.len()).collect();
+        idx.sort_by(|&i, &j| v[i].total_cmp(&v[j]));
+        let mut r = vec![0.0; v.len()];
+        for (k, &i) in idx.iter().enumerate() {
+            r[i] = k as f64;
+        }
+        r
+    };
+    let (ra, rb) = (rank(a), rank(b));
+    let m = (ra.len() as f64 - 1.0) / 2.0;
+    let cov: f64 = ra.iter().zip(&rb).map(|(x, y)| (x - m) * (y - m)).sum();
+    let var: f64 = ra.iter().map(|x| (x - m).powi(2)).sum();
+    if var > 0.0 { cov / var } else { f64::NAN }
+}
