@@ -2,24 +2,8 @@
 //! failures naming the file and line (exit 1), streaming `correct`, and
 //! simulate -> fit -> correct -> evaluate end to end on pattern C.
 
-use crate::common::emcal_bin;
+use crate::common::{emcal, p, stderr};
 use std::path::Path;
-use std::process::{Command, Output};
-
-fn emcal(args: &[&str]) -> Output {
-    Command::new(emcal_bin())
-        .args(args)
-        .output()
-        .expect("cannot run emcal")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().unwrap()
-}
 
 #[test]
 fn help_works_on_every_file_subcommand() {

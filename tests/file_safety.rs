@@ -4,25 +4,11 @@
 //! never over an input; Ctrl-C during `correct` leaves no temporary file;
 //! a write error (full disk) keeps the old output; `--latency-ms -28`.
 
+use crate::common::{emcal, p, stderr};
 use crate::common::{emcal_bin, write_constant_model};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 use std::time::{Duration, Instant};
-
-fn emcal(args: &[&str]) -> Output {
-    Command::new(emcal_bin())
-        .args(args)
-        .output()
-        .expect("cannot run emcal")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().unwrap()
-}
 
 /// Hidden temporary files emcal left in `dir` (`.NAME.tmp-PID`, `.NAME.old-PID`, `.emcal-run-PID`).
 fn leftovers(dir: &Path) -> Vec<String> {

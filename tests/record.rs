@@ -2,6 +2,7 @@
 //! pseudo-terminals: every delivered frame lands in the file, a device
 //! failing mid-run keeps what was received, Ctrl-C stops cleanly.
 
+use crate::common::stderr;
 use emcal::core::pose::{Pose, pose_from_parts, pose_to_parts};
 use emcal::devices::ndi::codec::HandleState;
 use emcal::devices::ndi::emulator::{EmulatedPose, Emulator, EmulatorLog, EmulatorOptions, Fault};
@@ -126,10 +127,6 @@ fn write_roms(dir: &Path) -> (String, String) {
     std::fs::write(&a, b"NDI\0stylus-definition").unwrap();
     std::fs::write(&b, b"NDI\0generator-definition").unwrap();
     (a.to_str().unwrap().into(), b.to_str().unwrap().into())
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 #[test]

@@ -6,6 +6,7 @@
 //! backwards, reads a transform without status as invalid, and imports in
 //! memory that does not grow with the file.
 
+use crate::common::p;
 use crate::common::{emcal_bin, write_constant_model};
 use emcal::core::pose::pose_to_parts;
 use emcal::core::sample::{Recording, Sample, Tool};
@@ -13,10 +14,6 @@ use rand::{Rng, SeedableRng};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-
-fn p(path: &Path) -> &str {
-    path.to_str().unwrap()
-}
 
 /// Run `cmd` to its end; its exit success, stderr and peak resident memory
 /// (KiB): the largest `VmHWM` of the child's own address space, read from

@@ -12,6 +12,24 @@ pub fn mean_grid_error_mm(
     grid.mean_error_mm(correct)
 }
 
+/// Run the built `emcal` with `args` and collect its output.
+pub fn emcal(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(emcal_bin())
+        .args(args)
+        .output()
+        .expect("cannot run emcal")
+}
+
+/// A process's stderr as text.
+pub fn stderr(o: &std::process::Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// A path as a command-line argument (test paths are UTF-8).
+pub fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
 /// Path of the built `emcal` binary.
 pub fn emcal_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_emcal"))
