@@ -1,12 +1,16 @@
 //! Criterion benches of the CSV paths (issue 13): formatting and parsing a
-//! pose CSV (what `emcal correct` does per row, without the correction),
-//! and reading a recording CSV (what `fit`, `latency` and replay do). The
-//! whole-process numbers of `emcal correct` are measured with
-//! `scripts/measure_csv.sh`.
+//! pose CSV, the whole per-row work of `emcal correct` on one core (parse,
+//! correct, format: what each of its workers does with a block), and
+//! reading a recording CSV (what `fit`, `latency` and replay do), from
+//! memory and from a file. The whole-process numbers of `emcal correct` are
+//! measured with `scripts/measure_csv.sh`.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use emcal::core::calibration::{CalibrationOptions, LatencySource, calibrate};
+use emcal::core::model::DistortionModel;
 use emcal::core::pose::pose_from_parts;
 use emcal::core::sample::{Recording, Sample, Tool};
+use emcal::devices::sim::{FieldKind, Pattern, Rig, SimOptions, SweepStyle};
 use emcal::io::pose_csv::{PoseCsvReader, PoseCsvWriter, PoseRow};
 use std::hint::black_box;
 use std::path::Path;
@@ -83,7 +87,7 @@ fn recording_csv(c: &mut Criterion) {
     let mut g = c.benchmark_group("recording_csv");
     g.throughput(Throughput::Elements(n as u64));
     g.sample_size(20);
-    g.bench_function("parse 300k rows (two threads)", |b| {
+    g.bench_function("parse 300k rows (one thread per core)", |b| {
         b.iter(|| {
             black_box(
                 emcal::io::recording::parse_recording(&text, Path::new("r.csv"))
@@ -93,6 +97,13 @@ fn recording_csv(c: &mut Criterion) {
             )
         })
     });
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("r.csv");
+    std::fs::write(&file, &text).unwrap();
+    g.bench_function(
+        "read_recording 300k rows from a file (one thread per core)",
+        |b| b.iter(|| black_box(emcal::io::recording::read_recording(&file).unwrap().samples.len())),
+    );
     g.bench_function("write 300k rows", |b| {
         let mut out = Vec::with_capacity(text.len());
         b.iter(|| {
@@ -104,5 +115,103 @@ fn recording_csv(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, pose_csv, recording_csv);
+/// A model fitted on two simulated sweeps, as `emcal fit` makes it.
+fn simulated_model(pattern: Pattern, field: FieldKind, style: SweepStyle, splines: bool) -> DistortionModel {
+    let rig = Rig::new(&SimOptions {
+        metal: field.metal(),
+        sweep_style: style,
+        ..SimOptions::default()
+    });
+    let v = rig.sweep(pattern, 40.0, 2, 0.0);
+    let w = rig.sweep(pattern, 40.0, 3, 120.0);
+    let options = CalibrationOptions {
+        splines,
+        ..CalibrationOptions::default()
+    };
+    calibrate(
+        &[&v, &w],
+        &rig.nominal_setup(),
+        LatencySource::FixedMs(28.0),
+        &options,
+    )
+    .unwrap()
+    .model
+}
+
+/// Pose CSV text like a tracker's session in the volume (shortest digits).
+fn session_text(rows: usize) -> Vec<u8> {
+    let mut bytes = Vec::new();
+    let mut w = PoseCsvWriter::new(&mut bytes, false).unwrap();
+    for i in 0..rows {
+        let a = i as f64 * 7.3e-3;
+        let pose = pose_from_parts(
+            [
+                95.0 * a.sin(),
+                95.0 * (1.3 * a).cos(),
+                200.0 + 9.0 * (0.7 * a).sin(),
+            ],
+            [(a / 3.0).cos(), (a / 3.0).sin() * 0.6, 0.0, (a / 3.0).sin() * 0.8],
+        )
+        .unwrap();
+        let row = PoseRow {
+            t_s: 1.7e9 + 0.025 * i as f64,
+            valid: true,
+            receiver_in_transmitter: pose,
+            inside: None,
+            expected_error_mm: None,
+        };
+        w.write(&row).unwrap();
+    }
+    w.finish().unwrap();
+    bytes
+}
+
+/// `correct`'s whole per-row work on one core: one worker's blocks.
+fn correct_rows(c: &mut Criterion) {
+    use emcal::cli::correct::{CorrectStats, correct_block};
+    let text = session_text(ROWS);
+    let path = Path::new("in.csv");
+    let models = [
+        (
+            "degree <= 4 polynomials",
+            simulated_model(Pattern::C, FieldKind::Default, SweepStyle::Swaying, false),
+        ),
+        (
+            "splines",
+            simulated_model(Pattern::E, FieldKind::Harder, SweepStyle::Straight, true),
+        ),
+    ];
+    for (name, m) in &models {
+        eprintln!(
+            "correct_rows, {name}: position {}, orientation {}",
+            m.position.family().label(),
+            m.orientation.family().label()
+        );
+    }
+    let mut g = c.benchmark_group("correct_rows");
+    g.throughput(Throughput::Elements(ROWS as u64));
+    g.sample_size(20);
+    for (name, model) in &models {
+        let mut out = Vec::with_capacity(text.len() * 2);
+        g.bench_function(format!("parse+correct+format 100k rows, one core, {name}"), |b| {
+            b.iter(|| {
+                let (mut blocks, columns, _) = PoseCsvReader::new(&text[..], path).unwrap().into_blocks();
+                let mut block = Vec::new();
+                let mut stats = CorrectStats::default();
+                out.clear();
+                loop {
+                    let n = blocks.next_block(&mut block, 128 * 1024).unwrap();
+                    if n == 0 {
+                        break;
+                    }
+                    correct_block(&block[..n], columns, model, &mut out, &mut stats).unwrap();
+                }
+                black_box((stats.rows, out.len()))
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, pose_csv, recording_csv, correct_rows);
 criterion_main!(benches);

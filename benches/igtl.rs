@@ -22,6 +22,7 @@ fn pose(i: u64) -> CorrectedPose {
         valid: true,
         receiver_in_transmitter: pose_from_parts([a, -a, 250.0], [a.cos(), 0.0, 0.0, a.sin()]).unwrap(),
         inside: true,
+        expected_error_mm: f64::NAN,
     }
 }
 

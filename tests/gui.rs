@@ -6,10 +6,10 @@
 
 use egui_kittest::Harness;
 use egui_kittest::kittest::Queryable;
-use emcal::app::gui::{AppConfig, EmcalApp, SaveDialog};
+use emcal::app::gui::{AppConfig, EmcalApp, SaveDialog, Source};
 use emcal::app::wizard::{Capture, RunState, Step};
 use emcal::devices::replay::{Pacing, Replay};
-use emcal::devices::sim::Pattern;
+use emcal::devices::sim::{FieldKind, Pattern, SweepStyle};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -96,10 +96,19 @@ fn config(dir: &Path) -> AppConfig {
 
 /// From a fresh window to the save step, by clicking.
 fn calibrate_to_save(h: &mut Harness<'static, EmcalApp>, with_latency: bool) {
+    calibrate_to_results(h, with_latency);
+    click(h, "Continue");
+    assert_eq!(step(h.state()), Step::Save);
+}
+
+/// From a fresh window to the results step, by clicking.
+fn calibrate_to_results(h: &mut Harness<'static, EmcalApp>, with_latency: bool) {
     h.step();
     assert_eq!(step(h.state()), Step::SetUp);
     assert!(shows(h, "Simulated hybrid rig"));
     click(h, "Continue");
+    assert_eq!(step(h.state()), Step::Rig);
+    click(h, "Skip rig");
     assert_eq!(step(h.state()), Step::Latency);
     if with_latency {
         record_capture(h);
@@ -119,8 +128,6 @@ fn calibrate_to_save(h: &mut Harness<'static, EmcalApp>, with_latency: bool) {
     assert!(shows(h, "Estimated accuracy"));
     assert!(shows(h, "« chosen"));
     assert!(shows(h, "Latency used"));
-    click(h, "Continue");
-    assert_eq!(step(h.state()), Step::Save);
 }
 
 fn set_path(h: &mut Harness<'static, EmcalApp>, path: &Path) {
@@ -192,6 +199,7 @@ fn skip_latency_goes_straight_to_sweep_v() {
     let mut h = harness(config(dir.path()));
     h.step();
     click(&mut h, "Continue");
+    click(&mut h, "Skip rig");
     click(&mut h, "Skip latency");
     assert_eq!(step(h.state()), Step::SweepV);
     assert!(h.state().wizard().unwrap().latency_skipped());
@@ -205,6 +213,7 @@ fn discarding_a_sweep_clears_it_and_offers_start_again() {
     let mut h = harness(config(dir.path()));
     h.step();
     click(&mut h, "Continue");
+    click(&mut h, "Skip rig");
     click(&mut h, "Skip latency");
     let before = segments(h.state());
     click(&mut h, "Start");
@@ -254,6 +263,7 @@ fn a_device_dropping_out_mid_sweep_is_shown_and_its_data_kept() {
     let mut h = harness(config(dir.path()));
     h.step();
     click(&mut h, "Continue");
+    click(&mut h, "Skip rig");
     click(&mut h, "Skip latency");
     // Swap the simulated rig for a device that delivers part of a sweep, then unplugs.
     let rig = h.state().rig().unwrap().clone();
@@ -289,6 +299,9 @@ fn the_theme_toggles_and_the_keyboard_drives_a_sweep() {
     click(&mut h, if dark { "Light theme" } else { "Dark theme" });
     assert_ne!(h.ctx.theme() == egui::Theme::Dark, dark);
     h.key_press(egui::Key::Enter);
+    h.step();
+    assert_eq!(step(h.state()), Step::Rig);
+    h.key_press(egui::Key::K);
     h.step();
     assert_eq!(step(h.state()), Step::Latency);
     h.key_press(egui::Key::K);
@@ -357,7 +370,7 @@ fn real_trackers_chosen_but_not_connected_never_calibrate_on_the_simulator() {
     h.get_by_label("Simulated hybrid rig").click();
     h.step();
     click(&mut h, "Continue");
-    assert_eq!(step(h.state()), Step::Latency);
+    assert_eq!(step(h.state()), Step::Rig);
 }
 
 #[test]
@@ -406,6 +419,7 @@ fn a_model_no_better_than_uncorrected_is_shown_and_saved_only_after_a_yes() {
     s.clear_devices();
     s.act(emcal::app::wizard::Action::SetSetup(rig.nominal_setup()));
     s.act(emcal::app::wizard::Action::Continue);
+    s.act(emcal::app::wizard::Action::SkipRig);
     s.act(emcal::app::wizard::Action::SkipLatency);
     for (seed, t0) in [(141, 0.0), (142, 200.0)] {
         s.act(emcal::app::wizard::Action::Start);
@@ -436,6 +450,7 @@ fn sweep_v_prime_shows_both_sweeps_and_the_done_cue_comes_from_coverage() {
     let mut h = harness(config(dir.path()));
     h.step();
     click(&mut h, "Continue");
+    click(&mut h, "Skip rig");
     click(&mut h, "Skip latency");
     // no accuracy number in sweep V: it could only be an optimistic guess
     assert!(shows(&h, "after sweep V'"));
@@ -468,6 +483,7 @@ fn after_clicking_a_button_enter_is_the_shortcut_not_that_button() {
     let mut h = harness(config(dir.path()));
     h.step();
     click(&mut h, "Continue");
+    click(&mut h, "Skip rig");
     click(&mut h, "Skip latency");
     click(&mut h, "Start");
     let run = |h: &Harness<'static, EmcalApp>| h.state().wizard().unwrap().capture(Capture::V).unwrap().run;
@@ -548,11 +564,75 @@ fn verify_captures_still_points_into_a_table_and_saves_them() {
 }
 
 #[test]
+fn verify_shows_the_calibration_holding_then_stale_after_the_plate_moved() {
+    use emcal::core::alarm::AlarmState;
+    use emcal::devices::sim::WorldChange;
+    let dir = tempfile::tempdir().unwrap();
+    // calibrated as in tests/alarm.rs (pattern D), where its rates are measured
+    let mut c = config(dir.path());
+    c.pattern = Pattern::D;
+    let mut h = harness(c);
+    calibrate_to_save(&mut h, false);
+    click_last(&mut h, "Verify");
+    assert_eq!(step(h.state()), Step::Verify);
+    // the operator sweeps on; at 5 s into verification the plate moves 20 mm
+    let rig = h.state().rig().unwrap().clone();
+    // on the sweeps' clock, just after them (the latency and drift were
+    // estimated there)
+    let w = h.state().wizard().unwrap();
+    let end = w
+        .capture(Capture::W)
+        .unwrap()
+        .recording
+        .samples
+        .iter()
+        .map(|s| s.t_host_s)
+        .fold(0.0, f64::max);
+    let (t0, t_change) = (end + 2.0, end + 7.0);
+    let after = rig.changed(WorldChange::PlateMoved, 1);
+    let samples: Vec<_> = rig
+        .live_changing(&after, t_change, Pattern::E, 40.0, 31, t0)
+        .take_while(|s| s.t_host_s < t_change + 6.0)
+        .collect();
+    let s = h.state_mut().session_mut().unwrap();
+    s.clear_devices();
+    s.add_device(Box::new(Replay::recording(
+        "plate moved during verify",
+        emcal::core::sample::Recording { samples },
+        Pacing::AsFastAsPossible,
+    )));
+    until(&mut h, "the alarm", |a| {
+        a.wizard()
+            .is_some_and(|w| w.verify.alarm.is_some_and(|s| s.state == AlarmState::Stale))
+    });
+    assert!(shows(&h, "STALE calibration: residual"));
+    let summary = h.state().wizard().unwrap().verify.alarm_summary().unwrap();
+    let states: Vec<_> = summary
+        .events
+        .iter()
+        .map(|e| {
+            (
+                e.status.state,
+                e.t_s,
+                e.status.residual_mm,
+                e.status.expected_mm,
+                e.status.pairs,
+            )
+        })
+        .collect();
+    assert_eq!(states[0].0, AlarmState::Holds, "{states:?}");
+    assert!(states[0].1 < t_change);
+    let raised = states.iter().find(|s| s.0 == AlarmState::Stale).unwrap().1;
+    assert!(raised >= t_change && raised <= t_change + 3.0, "{states:?}");
+}
+
+#[test]
 fn a_reconnecting_device_is_shown_large_during_a_sweep() {
     let dir = tempfile::tempdir().unwrap();
     let mut h = harness(config(dir.path()));
     h.step();
     click(&mut h, "Continue");
+    click(&mut h, "Skip rig");
     click(&mut h, "Skip latency");
     let s = h.state_mut().session_mut().unwrap();
     s.handle(emcal::app::wizard::Event::DeviceStatus {
@@ -614,4 +694,359 @@ fn back_through_the_steps_and_a_new_calibration_in_a_new_folder() {
         h.state().save_path(),
         second.join("model.json").display().to_string()
     );
+}
+
+#[test]
+fn a_replay_is_read_off_the_ui_thread_and_a_bad_file_keeps_the_simulator_streaming() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(config(dir.path()));
+    h.step();
+    let rig = h.state().rig().unwrap().clone();
+    let rec = rig.sweep(Pattern::C, 40.0, 7, 1000.0);
+    let good = dir.path().join("sweep.csv");
+    emcal::io::recording::write_recording(&good, &rec).unwrap();
+    let bad = dir.path().join("bad.csv");
+    std::fs::write(&bad, "not,a,recording\n1,2\n").unwrap();
+    h.get_by_label("Replay a recording file").click();
+    h.step();
+    h.step();
+    // a malformed file: its error is shown, and the session keeps the
+    // simulator it had (no devices torn down for nothing)
+    type_into(&mut h, "Recording file", bad.to_str().unwrap());
+    click(&mut h, "Connect");
+    until(&mut h, "the bad file to be read", |a| a.loading().is_none());
+    assert!(
+        h.state()
+            .source_error
+            .as_deref()
+            .is_some_and(|e| e.contains("bad.csv"))
+    );
+    assert_eq!(h.state().connected, Some(Source::Simulated));
+    assert!(h.state().session().unwrap().any_device_open());
+    // a good one: replayed, and the volume is centred on its receiver data
+    type_into(&mut h, "Recording file", good.to_str().unwrap());
+    click(&mut h, "Connect");
+    until(&mut h, "the recording to be read", |a| a.loading().is_none());
+    assert_eq!(h.state().source_error, None);
+    assert_eq!(h.state().connected, Some(Source::Replay(good.clone())));
+    let centre = emcal::core::sample::receiver_centroid_mm([&rec]).unwrap();
+    assert!(shows(&h, "Streaming from: a replay of"));
+    until(&mut h, "the replay to be the one device", |a| {
+        a.wizard().is_some_and(|w| {
+            w.devices.iter().map(|d| d.name.as_str()).collect::<Vec<_>>() == ["Replay of sweep.csv"]
+        })
+    });
+    click(&mut h, "Continue");
+    let volume = h.state().wizard().unwrap().volume;
+    for a in 0..3 {
+        assert!(
+            (volume.centre_mm[a] - centre[a]).abs() < 1e-9,
+            "volume {volume:?} vs centroid {centre:?}"
+        );
+    }
+}
+
+/// A dialog that opens one fixed file, like a user picking it.
+struct Opens(PathBuf);
+
+impl SaveDialog for Opens {
+    fn pick(&self, _suggested: &Path) -> Option<PathBuf> {
+        None
+    }
+
+    fn pick_open(&self, _what: &str, _extensions: &[&str], _start: Option<&Path>) -> Option<PathBuf> {
+        Some(self.0.clone())
+    }
+}
+
+#[test]
+fn browse_fills_the_recording_field_and_the_simulation_choices_reach_the_rig() {
+    let dir = tempfile::tempdir().unwrap();
+    let picked = dir.path().join("picked.csv");
+    let mut c = config(dir.path());
+    c.dialog = Arc::new(Opens(picked.clone()));
+    let mut h = harness(c);
+    h.step();
+    // the simulated rig: straight passes in the harder field, chosen on the
+    // form, are what the session simulates after Continue (no Connect needed)
+    assert_eq!(
+        h.state().rig().unwrap().options().sweep_style,
+        SweepStyle::Swaying
+    );
+    for (shown, choice) in [
+        ("Sweep style", "straight passes"),
+        ("Metal", "a nearer plate and an object by a corner"),
+    ] {
+        h.get_by_label(shown).click();
+        h.step();
+        h.step();
+        h.get_by_label(choice).click();
+        h.step();
+        h.step();
+    }
+    assert!(shows(&h, "press Connect to use this choice"));
+    click(&mut h, "Continue");
+    assert_eq!(step(h.state()), Step::Rig);
+    let opts = h.state().rig().unwrap().options();
+    assert_eq!(opts.sweep_style, SweepStyle::Straight);
+    assert_eq!(opts.metal, FieldKind::Harder.metal());
+    // back to set-up: the recording's "Browse…" puts the picked path in its field
+    click(&mut h, "‹ Back");
+    h.get_by_label("Replay a recording file").click();
+    h.step();
+    h.step();
+    let browse: Vec<_> = h.query_all_by_label("Browse…").collect();
+    assert_eq!(browse.len(), 2, "recording and setup file each have one");
+    browse[0].click();
+    until(&mut h, "the dialog's path in the field", |a| {
+        a.replay_path_field() == picked.display().to_string()
+    });
+}
+
+#[test]
+fn the_rig_step_shows_a_gauge_per_axis_and_its_transforms_fill_the_set_up() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(config(dir.path()));
+    h.step();
+    click(&mut h, "Continue");
+    assert_eq!(step(h.state()), Step::Rig);
+    assert!(shows(&h, "Rig: measure the two fixed transforms"));
+    assert!(shows(&h, "Press Start, then turn the rod"));
+    // every axis turned for 20 s: the capture stops by itself
+    click(&mut h, "Start");
+    until(&mut h, "the turns to stop by themselves", |a| {
+        a.wizard()
+            .and_then(|w| w.capture(Capture::Rig))
+            .is_some_and(|c| c.run == RunState::Finished)
+    });
+    assert!(h.query_by_label("Stop").is_none());
+    until(&mut h, "the rig estimate", |a| {
+        a.wizard().is_some_and(|w| w.rig_result.is_some())
+    });
+    // every axis turned about: three full gauges, the result and its figures
+    let w = h.state().wizard().unwrap();
+    let spread = &w.capture(Capture::Rig).unwrap().rotations;
+    assert!(
+        spread.gauges().iter().all(|g| *g >= 1.0),
+        "{:?}",
+        spread.axis_spread_deg()
+    );
+    assert!(shows(&h, "All three axes turned"));
+    assert!(shows(&h, "Residuals (RMS)"));
+    assert!(shows(&h, "transmitter in generator marker"));
+    assert!(shows(&h, "standard error"));
+    let e = w.usable_rig_estimate().expect("usable").clone();
+    let rig = h.state().rig().unwrap().clone();
+    let (mm, deg) = emcal::core::handeye::pose_difference(
+        &e.setup.receiver_in_stylus_marker,
+        &rig.true_setup().receiver_in_stylus_marker,
+    );
+    assert!(mm <= 0.3 && deg <= 0.15, "{mm} mm {deg} deg");
+    click(&mut h, "Use these transforms");
+    assert_eq!(step(h.state()), Step::Latency);
+    assert_eq!(h.state().wizard().unwrap().setup, Some(e.setup));
+    // the set-up form shows them, so going back and on keeps them
+    click(&mut h, "‹ Back");
+    click(&mut h, "‹ Back");
+    assert_eq!(step(h.state()), Step::SetUp);
+    click(&mut h, "Continue");
+    let w = h.state().wizard().unwrap();
+    assert!(w.setup_from_rig, "the form lost the rig's transforms");
+    let (mm, _) = emcal::core::handeye::pose_difference(
+        &w.setup.unwrap().transmitter_in_generator_marker,
+        &e.setup.transmitter_in_generator_marker,
+    );
+    assert!(mm < 0.01);
+}
+
+#[test]
+fn turns_about_one_axis_show_the_missing_axes_and_a_red_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = harness(config(dir.path()));
+    h.step();
+    click(&mut h, "Continue");
+    if let Some(op) = h.state_mut().session_mut().unwrap().sim_mut() {
+        op.rig_turns = emcal::devices::sim::RigTurns::One;
+    }
+    record_capture(&mut h);
+    until(&mut h, "the rig estimate", |a| {
+        a.wizard().is_some_and(|w| w.rig_result.is_some())
+    });
+    assert!(shows(&h, "Turn more about the transmitter's x and y axes"));
+    assert!(shows(&h, "Rotations too poor to pin the transforms"));
+    assert!(h.query_by_label("Use these transforms").is_none());
+    h.key_press(egui::Key::Enter);
+    h.step();
+    assert_eq!(step(h.state()), Step::Rig, "Enter must not take poor transforms");
+    click(&mut h, "Skip rig");
+    assert_eq!(step(h.state()), Step::Latency);
+}
+
+/// The number after `key` in `text` (e.g. "x " -> the x value).
+fn number_after(text: &str, key: &str) -> f64 {
+    numbers_after(text, key, 1)[0]
+}
+
+/// `n` numbers separated by ", " after `key` in `text`.
+fn numbers_after(text: &str, key: &str, n: usize) -> Vec<f64> {
+    let i = text.find(key).unwrap_or_else(|| panic!("no {key:?} in {text:?}")) + key.len();
+    let mut rest = &text[i..];
+    let mut out = vec![];
+    for _ in 0..n {
+        let end = rest
+            .find(|c: char| !(c.is_ascii_digit() || c == '.' || c == '-'))
+            .unwrap_or(rest.len());
+        out.push(
+            rest[..end]
+                .parse()
+                .unwrap_or_else(|_| panic!("no number after {key:?} in {text:?}")),
+        );
+        rest = rest[end..].strip_prefix(", ").unwrap_or(&rest[end..]);
+    }
+    out
+}
+
+#[test]
+fn the_results_show_the_distortion_picture_and_hovering_reads_the_models_correction() {
+    use egui_kittest::kittest::NodeT;
+    use emcal::core::pose::Pose;
+    use nalgebra::{Translation3, UnitQuaternion};
+    let dir = tempfile::tempdir().unwrap();
+    // tall enough that the picture below the CV and residual plots is on screen
+    let mut h = Harness::builder()
+        .with_size(egui::vec2(1280.0, 1900.0))
+        .build_ui_state(
+            |ui, app: &mut EmcalApp| app.show(ui),
+            EmcalApp::new(config(dir.path())),
+        );
+    calibrate_to_results(&mut h, false);
+    until(&mut h, "the distortion picture", |a| {
+        a.wizard().is_some_and(|w| w.distortion.is_some())
+    });
+    assert!(shows(&h, "Distortion over the target volume"));
+    assert!(
+        shows(&h, "position correction (mm)"),
+        "the legend names quantity and unit"
+    );
+    let w = h.state().wizard().unwrap();
+    let model = w.model().unwrap().clone();
+    let volume = w.calibration.as_ref().unwrap().report.volume;
+    let z_layers: Vec<f64> = w
+        .distortion
+        .as_ref()
+        .unwrap()
+        .layers
+        .iter()
+        .map(|l| l.z_mm)
+        .collect();
+    assert_eq!(z_layers.len(), 2, "a 20 mm slab in two 10 mm layers");
+    let rig = h.state().rig().unwrap().clone();
+    let lo = [
+        volume.centre_mm[0] - 0.5 * volume.size_mm[0],
+        volume.centre_mm[1] - 0.5 * volume.size_mm[1],
+    ];
+    let read_at = |h: &mut Harness<'static, EmcalApp>, fx: f32, fy: f32| -> String {
+        let rect = h.get_by_label("Distortion map").rect();
+        h.hover_at(rect.left_top() + egui::vec2(fx * rect.width(), fy * rect.height()));
+        h.step();
+        h.step();
+        let text = h
+            .get_by_label_contains("At x ")
+            .accesskit_node()
+            .value()
+            .unwrap_or_default();
+        // the place read is the one under the pointer (equal axes: the map spans the volume)
+        let x_want = lo[0] + f64::from(fx) * volume.size_mm[0];
+        let y_want = lo[1] + f64::from(1.0 - fy) * volume.size_mm[1];
+        let px_mm = volume.size_mm[0] / f64::from(rect.width());
+        assert!(
+            (number_after(&text, "At x ") - x_want).abs() < 2.0 * px_mm + 0.05,
+            "{text}"
+        );
+        assert!(
+            (number_after(&text, ", y ") - y_want).abs() < 2.0 * px_mm + 0.05,
+            "{text}"
+        );
+        text
+    };
+    let mut inside_seen = 0;
+    for (layer, (fx, fy)) in [
+        (0, (0.3, 0.4)),
+        (0, (0.55, 0.7)),
+        (1, (0.7, 0.25)),
+        (1, (0.02, 0.97)),
+    ] {
+        if layer == 1 {
+            click(&mut h, &format!("z = {:.0} mm", z_layers[1]));
+        }
+        let text = read_at(&mut h, fx, fy);
+        let place = numbers_after(&text, "At x ", 1)[0];
+        let place = [place, number_after(&text, ", y "), number_after(&text, ", z ")];
+        assert!((place[2] - z_layers[layer]).abs() < 0.05, "{text}");
+        let reading = numbers_after(&text, "EM reads ", 3);
+        // the model corrects the reading shown to the place pointed at (the
+        // label rounds to 0.1 mm; the correction changes < 0.5 mm per mm)
+        let pose = Pose::from_parts(
+            Translation3::new(reading[0], reading[1], reading[2]),
+            UnitQuaternion::identity(),
+        );
+        let c = model.correct(&pose);
+        let corrected = c.receiver_in_transmitter.translation.vector;
+        for a in 0..3 {
+            assert!(
+                (corrected[a] - place[a]).abs() < 0.15,
+                "{text}: corrected to {corrected:?}"
+            );
+        }
+        let d = corrected - pose.translation.vector;
+        let tol = 0.01 + 0.05 * 1.5;
+        assert!(
+            (number_after(&text, "position correction ") - d.norm()).abs() < tol,
+            "{text} vs {d:?}"
+        );
+        assert!((number_after(&text, "(dx ") - d.x).abs() < tol, "{text}");
+        assert!((number_after(&text, "dy ") - d.y).abs() < tol, "{text}");
+        let angle = c.receiver_in_transmitter.rotation.angle().to_degrees();
+        assert!(
+            (number_after(&text, "orientation correction ") - angle).abs() < 0.02,
+            "{text}"
+        );
+        assert!(
+            (number_after(&text, "expected error ") - c.expected_error_mm).abs() < 0.03,
+            "{text}"
+        );
+        assert_eq!(text.contains("inside (interpolated)"), c.inside, "{text}");
+        // where the model interpolates, the reading it implies is the
+        // simulator's own (noise-free) reading at that place, to within
+        // the model's error there
+        if c.inside {
+            inside_seen += 1;
+            let truth = rig
+                .reading_noise_free(
+                    &Pose::from_parts(
+                        Translation3::new(place[0], place[1], place[2]),
+                        UnitQuaternion::identity(),
+                    ),
+                    true,
+                )
+                .unwrap()
+                .translation
+                .vector;
+            let off = (truth - pose.translation.vector).norm();
+            assert!(
+                off < 2.0,
+                "{text}: the simulator reads {truth:?} there ({off:.2} mm off)"
+            );
+            assert!(
+                (truth - pose.translation.vector).norm() < 0.3 * d.norm(),
+                "{text}"
+            );
+        }
+    }
+    assert!(inside_seen >= 2, "{inside_seen}");
+    // the toggles switch the map and its legend
+    click(&mut h, "Expected error");
+    assert!(shows(&h, "expected error (mm)"));
+    click(&mut h, "Orientation correction");
+    assert!(shows(&h, "orientation correction (deg)"));
 }

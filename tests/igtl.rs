@@ -468,6 +468,7 @@ fn server_serves_several_clients_at_once() {
             valid: true,
             receiver_in_transmitter: test_pose(i),
             inside: true,
+            expected_error_mm: f64::NAN,
         });
     }
     let deadline = Instant::now() + Duration::from_secs(15);
@@ -503,6 +504,7 @@ fn slow_client_drops_its_oldest_messages_and_memory_stays_bounded() {
             valid: true,
             receiver_in_transmitter: Pose::translation(i as f64, 0.0, 0.0),
             inside: true,
+            expected_error_mm: f64::NAN,
         });
         if i % 1000 == 0 {
             max_queued = server
@@ -572,6 +574,7 @@ fn server_answers_queries_negotiates_v3_and_rejects_oversized_input() {
         valid: true,
         receiver_in_transmitter: test_pose(3),
         inside: false,
+        expected_error_mm: f64::NAN,
     });
     let get = Message::v1(
         "",
@@ -622,7 +625,7 @@ fn peer_script(name: &str) -> PathBuf {
 
 /// True if python3 with pyigtl is available; panics when it is missing and
 /// EMCAL_REQUIRE_PEERS=1 (CI), otherwise prints a note.
-fn pyigtl_available() -> bool {
+pub(crate) fn pyigtl_available() -> bool {
     let ok = Command::new("python3")
         .args(["-c", "import pyigtl"])
         .stdout(Stdio::null())
@@ -638,13 +641,13 @@ fn pyigtl_available() -> bool {
     ok
 }
 
-struct Peer {
+pub(crate) struct Peer {
     child: Child,
     lines: Receiver<String>,
 }
 
 impl Peer {
-    fn spawn(script: &str, args: &[String]) -> Peer {
+    pub(crate) fn spawn(script: &str, args: &[String]) -> Peer {
         let mut child = Command::new("python3")
             .arg(peer_script(script))
             .args(args)
@@ -658,14 +661,14 @@ impl Peer {
         }
     }
     /// Next line, waiting at most until `deadline`.
-    fn line(&self, deadline: Instant) -> String {
+    pub(crate) fn line(&self, deadline: Instant) -> String {
         let left = deadline.saturating_duration_since(Instant::now());
         self.lines
             .recv_timeout(left)
             .expect("peer did not answer in time")
     }
     /// Lines until "DONE".
-    fn until_done(&self, deadline: Instant) -> Vec<String> {
+    pub(crate) fn until_done(&self, deadline: Instant) -> Vec<String> {
         let mut out = Vec::new();
         loop {
             let l = self.line(deadline);
@@ -684,7 +687,7 @@ impl Drop for Peer {
     }
 }
 
-fn line_channel(r: impl Read + Send + 'static) -> Receiver<String> {
+pub(crate) fn line_channel(r: impl Read + Send + 'static) -> Receiver<String> {
     let (tx, rx) = channel();
     std::thread::spawn(move || {
         for l in BufReader::new(r).lines() {
@@ -697,7 +700,7 @@ fn line_channel(r: impl Read + Send + 'static) -> Receiver<String> {
     rx
 }
 
-fn json(l: &str) -> serde_json::Value {
+pub(crate) fn json(l: &str) -> serde_json::Value {
     serde_json::from_str(l).unwrap_or_else(|e| panic!("peer line '{l}': {e}"))
 }
 
@@ -825,6 +828,12 @@ fn pyigtl_clients_decode_the_servers_stream_v1_and_v3() {
             valid: true,
             receiver_in_transmitter: test_pose(7 * i),
             inside: (i / 10) % 2 == 0,
+            // unknown for every 7th pose: no metadata key then
+            expected_error_mm: if i % 7 == 3 {
+                f64::NAN
+            } else {
+                0.25 + 0.125 * i as f64
+            },
         })
         .collect();
     for p in &poses {
@@ -852,6 +861,14 @@ fn pyigtl_clients_decode_the_servers_stream_v1_and_v3() {
                 let want = if p.inside { "INSIDE" } else { "OUTSIDE" };
                 assert_eq!(t["metadata"]["CorrectionStatus"], want, "pose {i}");
                 assert_eq!(t["metadata"]["TransformStatus"], "OK");
+                match t["metadata"]["expected_error_mm"].as_str() {
+                    Some(v) => assert!(
+                        (v.parse::<f64>().unwrap() - p.expected_error_mm).abs() < 1e-3,
+                        "pose {i}: {v} vs {}",
+                        p.expected_error_mm
+                    ),
+                    None => assert!(p.expected_error_mm.is_nan(), "pose {i}: no expected_error_mm"),
+                }
             } else {
                 assert_eq!(t["header_version"], 1);
                 assert!(t["metadata"].as_object().unwrap().is_empty());

@@ -621,7 +621,7 @@ fn sample_model() -> (DistortionModel, FitReport) {
 /// Validate a JSON file against a schema in assets/ with the third-party
 /// `jsonschema` Python package. Returns None when the peer is missing and
 /// not required (the caller skips), Some(Ok) if valid, Some(Err(msg)) if not.
-fn validate_with_jsonschema(schema: &str, doc: &Path) -> Option<Result<(), String>> {
+pub(crate) fn validate_with_jsonschema(schema: &str, doc: &Path) -> Option<Result<(), String>> {
     const SCRIPT: &str = r#"
 import json, sys, pathlib
 try:
@@ -837,7 +837,7 @@ fn a_model_that_could_not_be_loaded_back_is_never_written() {
 }
 
 /// The fenced code blocks of docs/FORMATS.md, in order.
-fn doc_blocks() -> Vec<String> {
+pub(crate) fn doc_blocks() -> Vec<String> {
     let doc = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/FORMATS.md")).unwrap();
     let mut blocks = vec![];
     let mut cur: Option<String> = None;

@@ -2,9 +2,11 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod accuracy;
+mod alarm;
 mod cli;
 mod common;
 mod core_fit;
+mod export;
 mod families;
 mod file_safety;
 mod fob;
@@ -14,6 +16,8 @@ mod io;
 mod ndi;
 mod plus;
 mod record;
+mod report;
+mod rig;
 mod robust;
 mod sim;
 mod streaming;

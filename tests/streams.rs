@@ -49,6 +49,7 @@ fn corrected(i: usize) -> CorrectedPose {
         valid: true,
         receiver_in_transmitter: pose(i),
         inside: true,
+        expected_error_mm: f64::NAN,
     }
 }
 

@@ -63,6 +63,8 @@ fn driver_at_latency(
         .add_simulated_rig(rig.clone(), Pattern::C, 40.0, seed, Pacing::AsFastAsPossible);
     d.session.act(Action::SetSetup(rig.nominal_setup()));
     d.session.act(Action::Continue);
+    assert_eq!(d.session.step(), Step::Rig);
+    d.session.act(Action::SkipRig);
     assert_eq!(d.session.step(), Step::Latency);
     (d, rig, script)
 }
@@ -266,6 +268,7 @@ fn a_device_closing_mid_sweep_warns_and_keeps_the_samples() {
     let mut d = Driver::new(Wizard::new(opts.volume), dir.path(), TIMEOUT);
     d.session.act(Action::SetSetup(rig.nominal_setup()));
     d.session.act(Action::Continue);
+    d.session.act(Action::SkipRig);
     d.session.act(Action::SkipLatency);
     d.session.act(Action::Start);
     // The device delivers half a sweep, then its stream ends (unplugged).
@@ -306,9 +309,14 @@ fn the_operator_seeds_differ_per_cue() {
         Cue::LatencyStrokes,
         Cue::Sweep(Capture::V),
         Cue::Sweep(Capture::W),
+        Cue::RigTurns,
     ]
     .map(|c| SimOperator::seed_for(1, c));
-    assert!(s[0] != s[1] && s[1] != s[2] && s[0] != s[2]);
+    for i in 0..s.len() {
+        for j in 0..i {
+            assert_ne!(s[i], s[j], "cues {i} and {j}");
+        }
+    }
 }
 
 #[test]
@@ -404,6 +412,7 @@ fn run_effects(w: &mut Wizard, fx: Vec<Effect>, estimates: &mut Vec<(EstimateJob
     while let Some(e) = queue.pop_front() {
         let ev = match e {
             Effect::EstimateLatency(job) => Event::LatencyEstimated(job.run()),
+            Effect::EstimateRig(job) => Event::RigEstimated(job.run()),
             Effect::StartCompute(job) => Event::ComputeFinished(job.run().map(Box::new)),
             Effect::EstimateRunning(job) => {
                 let result = job.run();
@@ -450,10 +459,15 @@ fn handle_walks_the_steps_forward_back_and_into_a_new_calibration() {
     act(&mut w, Action::GoTo(Step::SweepW));
     assert_eq!(w.step(), Step::SetUp);
     act(&mut w, Action::Continue);
+    assert_eq!(w.step(), Step::Rig);
+    act(&mut w, Action::SkipRig);
     assert_eq!(w.step(), Step::Latency);
+    act(&mut w, Action::Back);
+    assert_eq!(w.step(), Step::Rig);
     act(&mut w, Action::Back);
     assert_eq!(w.step(), Step::SetUp);
     act(&mut w, Action::Continue);
+    act(&mut w, Action::SkipRig);
     act(&mut w, Action::SkipLatency);
     assert_eq!(w.step(), Step::SweepV);
     // sweep V
@@ -518,6 +532,7 @@ fn discarding_a_finished_sweep_after_the_results_asks_and_drops_them() {
     let mut w = wizard_on(&rig, opts.volume).with_running_estimate(false);
     let mut est = vec![];
     act(&mut w, Action::Continue);
+    act(&mut w, Action::SkipRig);
     act(&mut w, Action::SkipLatency);
     act(&mut w, Action::Start);
     let v = rig.sweep(Pattern::C, 40.0, 121, 0.0);
@@ -566,6 +581,7 @@ fn the_running_estimate_is_the_final_scoring_and_honest_along_sweep_v_prime() {
     let mut w = wizard_on(&rig, opts.volume);
     let mut est = vec![];
     act(&mut w, Action::Continue);
+    act(&mut w, Action::SkipRig);
     act(&mut w, Action::SkipLatency);
     act(&mut w, Action::Start);
     let v = rig.sweep(Pattern::C, 40.0, 131, 0.0);
@@ -622,6 +638,7 @@ fn a_model_no_better_than_uncorrected_is_never_saved_without_a_yes() {
     let mut w = wizard_on(&rig, opts.volume).with_running_estimate(false);
     let mut est = vec![];
     act(&mut w, Action::Continue);
+    act(&mut w, Action::SkipRig);
     act(&mut w, Action::SkipLatency);
     // metal-free latency recordings given as the two sweeps
     let kind = emcal::devices::sim::LatencyKind::MetalFree;
@@ -693,7 +710,9 @@ fn saving_never_replaces_files_without_a_yes_and_removes_stale_companions() {
         calibration: Box::new(cal.clone()),
         captures,
         verify_points: vec![],
+        rig_setup: None,
         overwrite,
+        report: Default::default(),
     };
     let all = vec![Capture::Latency, Capture::V, Capture::W];
     let SaveOutcome::Saved(first) = save_outputs(&job(all, false), &rec_dir).unwrap() else {
@@ -754,4 +773,129 @@ fn sessions_go_to_a_dated_folder_under_the_data_directory() {
     let b = next_session_dir(&a);
     assert_ne!(a, b);
     assert_eq!(b.parent(), Some(tmp.path()));
+}
+
+#[test]
+fn the_rig_step_guides_by_axis_and_its_transforms_become_the_set_up() {
+    let opts = sim_options(21);
+    let rig = Rig::new(&opts);
+    let mut w = wizard_on(&rig, opts.volume).with_running_estimate(false);
+    let mut est = vec![];
+    act(&mut w, Action::Continue);
+    assert_eq!(w.step(), Step::Rig);
+    // nothing to use yet: Continue says so and stays
+    act(&mut w, Action::Continue);
+    assert_eq!(w.step(), Step::Rig);
+    assert!(w.notices.last().unwrap().text.contains("Record the turns first"));
+    let fx = act(&mut w, Action::Start);
+    assert!(fx.iter().any(|e| matches!(e, Effect::Cue(Cue::RigTurns))));
+    // the turns go about one axis after the other: the live gauges fill in turn
+    let rec = rig.rig_recording(emcal::devices::sim::RigTurns::All, 31, 0.0);
+    let quarter = rec.samples.iter().position(|s| s.t_host_s > 5.5).unwrap();
+    feed(
+        &mut w,
+        &Recording {
+            samples: rec.samples[..quarter].to_vec(),
+        },
+        64,
+        &mut est,
+    );
+    let spread = &w.capture(Capture::Rig).unwrap().rotations;
+    let first = spread.gauges();
+    assert_eq!(
+        first.iter().filter(|g| **g >= 1.0).count(),
+        1,
+        "one axis turned after a quarter: {:?}",
+        spread.axis_spread_deg()
+    );
+    assert_eq!(spread.missing_axes().len(), 2);
+    assert!(spread.guidance().contains("Turn more about"));
+    feed(
+        &mut w,
+        &Recording {
+            samples: rec.samples[quarter..].to_vec(),
+        },
+        64,
+        &mut est,
+    );
+    let spread = &w.capture(Capture::Rig).unwrap().rotations;
+    assert!(spread.missing_axes().is_empty(), "{:?}", spread.axis_spread_deg());
+    // every axis turned for 20 s: the capture stopped by itself, and the
+    // estimate ran as a job and came back
+    assert_eq!(w.capture(Capture::Rig).unwrap().run, RunState::Finished);
+    assert!(!w.rig_estimating());
+    let e = w.usable_rig_estimate().expect("a usable estimate").clone();
+    for (a, b) in [
+        (
+            e.setup.transmitter_in_generator_marker,
+            rig.true_setup().transmitter_in_generator_marker,
+        ),
+        (
+            e.setup.receiver_in_stylus_marker,
+            rig.true_setup().receiver_in_stylus_marker,
+        ),
+    ] {
+        let (mm, deg) = emcal::core::handeye::pose_difference(&a, &b);
+        assert!(mm <= 0.3 && deg <= 0.15, "{mm} mm {deg} deg");
+    }
+    act(&mut w, Action::UseRigSetup);
+    assert_eq!(w.step(), Step::Latency);
+    assert_eq!(w.setup, Some(e.setup));
+    assert!(w.setup_from_rig);
+    // later captures see the rod through the new transforms
+    act(&mut w, Action::SkipLatency);
+    act(&mut w, Action::Start);
+    let v = rig.sweep(Pattern::C, 40.0, 2, 100.0);
+    feed(&mut w, &v, 64, &mut est);
+    assert!(w.capture(Capture::V).unwrap().coverage_fraction() > 0.3);
+    // back in the rig step, discarding the capture drops its estimate
+    act(&mut w, Action::GoTo(Step::Rig));
+    assert_eq!(w.step(), Step::Rig);
+    act(&mut w, Action::Discard);
+    act(&mut w, Action::Confirm);
+    assert!(w.rig_result.is_none() && w.capture(Capture::Rig).unwrap().recording.samples.is_empty());
+    // turns about one axis only: flagged, not usable, the set-up unchanged
+    act(&mut w, Action::Start);
+    let one = rig.rig_recording(emcal::devices::sim::RigTurns::One, 32, 200.0);
+    feed(&mut w, &one, 64, &mut est);
+    let spread = &w.capture(Capture::Rig).unwrap().rotations;
+    assert_eq!(spread.missing_axes(), vec!["x".to_string(), "y".to_string()]);
+    let fx = act(&mut w, Action::Stop);
+    run_effects(&mut w, fx, &mut est);
+    let Some(Ok(poor)) = &w.rig_result else {
+        panic!("no estimate")
+    };
+    assert!(poor.report.poor);
+    assert!(w.notices.last().unwrap().text.contains("too poor"));
+    act(&mut w, Action::UseRigSetup);
+    assert_eq!(w.step(), Step::Rig);
+    assert_eq!(w.setup, Some(e.setup));
+    // skipping keeps the set-up's transforms
+    act(&mut w, Action::SkipRig);
+    assert_eq!(w.step(), Step::Latency);
+    assert_eq!(w.setup, Some(e.setup));
+}
+
+#[test]
+fn a_headless_run_with_the_rig_step_saves_its_transforms_beside_the_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let mut opts = HeadlessOptions::new(&out);
+    opts.seed = 3;
+    opts.rig = true;
+    opts.skip_latency = true;
+    let o = run_simulated(&opts).unwrap();
+    let setup = emcal::io::setup::read_setup(&out.join("model.setup.json")).unwrap();
+    let rig = Rig::new(&sim_options(3));
+    let (mm, deg) = emcal::core::handeye::pose_difference(
+        &setup.transmitter_in_generator_marker,
+        &rig.true_setup().transmitter_in_generator_marker,
+    );
+    assert!(mm <= 0.3 && deg <= 0.15, "{mm} mm {deg} deg");
+    assert!(out.join("rig.csv").is_file());
+    assert!(
+        o.recordings.iter().any(|r| r.ends_with("rig.csv")),
+        "{:?}",
+        o.recordings
+    );
 }

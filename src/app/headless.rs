@@ -1,5 +1,5 @@
 //! Drives the same wizard from the CLI (`emcal run --headless`) with
-//! simulated devices: set-up -> in-place latency strokes -> sweep V -> sweep
+//! simulated devices: set-up -> (rig turns, with `--rig`) -> in-place latency strokes -> sweep V -> sweep
 //! V' -> compute -> save, through a [`Session`] exactly as the GUI does, but
 //! with the simulated trackers replayed as fast as possible. It never
 //! replaces existing files and never saves a model that is no better than
@@ -27,6 +27,8 @@ pub struct HeadlessOptions {
     pub field: FieldKind,
     pub out_dir: PathBuf,
     pub skip_latency: bool,
+    /// Measure the fixed transforms in the rig step (else keep the nominal ones).
+    pub rig: bool,
     pub max_degree: u32,
     /// Upper bound on any single wait (a safety net, not a timing).
     pub timeout: Duration,
@@ -42,6 +44,7 @@ impl HeadlessOptions {
             field: FieldKind::Default,
             out_dir: out_dir.to_path_buf(),
             skip_latency: false,
+            rig: false,
             max_degree: 4,
             timeout: Duration::from_secs(120),
         }
@@ -53,6 +56,8 @@ impl HeadlessOptions {
 pub struct HeadlessOutcome {
     pub model: PathBuf,
     pub report: PathBuf,
+    /// The HTML report (`report.html`).
+    pub html_report: PathBuf,
     pub recordings: Vec<PathBuf>,
     pub latency_ms: f64,
     pub latency_sigma_ms: f64,
@@ -138,8 +143,23 @@ pub fn run_simulated(opts: &HeadlessOptions) -> anyhow::Result<HeadlessOutcome> 
     d.session.act(Action::SetSetup(rig.nominal_setup()));
     d.session.act(Action::SetVolume(sim.volume));
     d.session.act(Action::Continue);
-    if d.session.step() != Step::Latency {
+    if d.session.step() != Step::Rig {
         bail!("the wizard did not leave set-up");
+    }
+    if opts.rig {
+        d.capture(&script)?;
+        d.until("the rig estimate", |s| s.wizard.rig_result.is_some())?;
+        match &d.session.wizard.rig_result {
+            Some(Ok(e)) => eprint!("{}", crate::core::handeye::summary(&e.report, &e.setup)),
+            Some(Err(e)) => bail!("rig step failed: {e}"),
+            None => {}
+        }
+        d.session.act(Action::UseRigSetup);
+        if d.session.step() != Step::Latency {
+            bail!("the rig step's transforms are too poor to use (see the warning above)");
+        }
+    } else {
+        d.session.act(Action::SkipRig);
     }
     if opts.skip_latency {
         d.session.act(Action::SkipLatency);
@@ -212,6 +232,7 @@ pub fn run_simulated(opts: &HeadlessOptions) -> anyhow::Result<HeadlessOutcome> 
     Ok(HeadlessOutcome {
         model: saved.model,
         report: saved.report,
+        html_report: saved.html_report,
         recordings: saved.recordings,
         latency_ms: r.latency.latency_ms,
         latency_sigma_ms: r.latency.sigma_ms,

@@ -9,7 +9,7 @@
 use crate::app::wizard::{Action, Capture, Cue, Effect, Event, SaveJob, SavedFiles, Step, Wizard};
 use crate::core::sample::Recording;
 use crate::devices::replay::{Pacing, Replay, SampleSource, ScriptHandle};
-use crate::devices::sim::{LatencyKind, Pattern, Rig};
+use crate::devices::sim::{LatencyKind, Pattern, Rig, RigTurns};
 use crate::devices::{DeviceEvent, StreamHandle, Tracker, Waker, spawn_stream};
 use crate::io::recording::RecordingWriter;
 use std::collections::HashMap;
@@ -34,6 +34,8 @@ pub struct SimOperator {
     pub seed: u64,
     pub pacing: Pacing,
     pub script: ScriptHandle,
+    /// The turns the operator makes when the rig step asks for them.
+    pub rig_turns: RigTurns,
 }
 
 impl SimOperator {
@@ -43,9 +45,11 @@ impl SimOperator {
         let k = match cue {
             Cue::Idle => 0,
             Cue::LatencyStrokes => 3,
+            Cue::RigTurns => 4,
             Cue::Sweep(Capture::V) => 1,
             Cue::Sweep(Capture::W) => 2,
             Cue::Sweep(Capture::Latency) => 3,
+            Cue::Sweep(Capture::Rig) => 4,
         };
         seed.wrapping_mul(10).wrapping_add(k)
     }
@@ -58,6 +62,9 @@ impl SimOperator {
             Cue::Idle => None,
             Cue::LatencyStrokes | Cue::Sweep(Capture::Latency) => {
                 Some(self.rig.latency_recording(LatencyKind::InPlace, seed, t0_s))
+            }
+            Cue::RigTurns | Cue::Sweep(Capture::Rig) => {
+                Some(self.rig.rig_recording(self.rig_turns, seed, t0_s))
             }
             Cue::Sweep(_) => Some(self.rig.sweep(self.pattern, self.speed_mm_s, seed, t0_s)),
         }
@@ -201,6 +208,7 @@ impl Session {
             seed,
             pacing,
             script: script.clone(),
+            rig_turns: RigTurns::All,
         };
         op.act(Cue::Idle);
         self.sim = Some(op);
@@ -209,6 +217,11 @@ impl Session {
 
     pub fn sim(&self) -> Option<&SimOperator> {
         self.sim.as_ref()
+    }
+
+    /// The simulated operator, to change how it acts (tests, demos).
+    pub fn sim_mut(&mut self) -> Option<&mut SimOperator> {
+        self.sim.as_mut()
     }
 
     /// Jobs (latency, compute, save) still running.
@@ -333,10 +346,25 @@ impl Session {
                         |e| Event::LatencyEstimated(Err(e)),
                     );
                 }
+                Effect::EstimateRig(job) => {
+                    self.spawn_job(
+                        move || Event::RigEstimated(job.run()),
+                        |e| Event::RigEstimated(Err(e)),
+                    );
+                }
                 Effect::StartCompute(job) => {
                     self.spawn_job(
                         move || Event::ComputeFinished(job.run().map(Box::new)),
                         |e| Event::ComputeFinished(Err(e)),
+                    );
+                }
+                Effect::ComputeDistortion(cal) => {
+                    self.spawn_job(
+                        move || {
+                            let maps = crate::core::distortion::DistortionMaps::of(&cal);
+                            Event::DistortionComputed(Ok(Arc::new(maps)))
+                        },
+                        |e| Event::DistortionComputed(Err(e)),
                     );
                 }
                 Effect::EstimateRunning(job) => {
@@ -367,11 +395,19 @@ impl Session {
                         |e| Event::Saved(Err(e)),
                     );
                 }
-                Effect::SaveVerification { model_path, points } => {
+                Effect::SaveVerification {
+                    model_path,
+                    points,
+                    report,
+                } => {
                     let path = verify_path_for(&model_path);
                     let r = crate::app::wizard::verify::write_points(&path, &points)
                         .map(|_| path.clone())
-                        .map_err(|e| format!("{}: {e}", path.display()));
+                        .map_err(|e| format!("{}: {e}", path.display()))
+                        .and_then(|p| {
+                            rewrite_html_report(&model_path, report.as_deref().map(|(c, x)| (c, x)), &points)
+                                .map(|_| p)
+                        });
                     self.handle(Event::VerificationSaved(r));
                 }
                 Effect::NewSession => {
@@ -512,11 +548,12 @@ pub fn save_outputs(job: &SaveJob, recordings_dir: &Path) -> Result<SaveOutcome,
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
     let report = report_path_for(model_path);
+    let html = crate::app::report::html_path_for(model_path);
     let verify = verify_path_for(model_path);
     // (source, destination) of each recording copy
     let mut copies = Vec::new();
     let mut stale = Vec::new();
-    for c in [Capture::Latency, Capture::V, Capture::W] {
+    for c in [Capture::Rig, Capture::Latency, Capture::V, Capture::W] {
         let src = recordings_dir.join(c.file_name());
         let dst = if same_dir {
             src.clone()
@@ -533,11 +570,16 @@ pub fn save_outputs(job: &SaveJob, recordings_dir: &Path) -> Result<SaveOutcome,
     if !writes_verify && verify.exists() {
         stale.push(verify.clone());
     }
+    let setup_path = model_path.with_file_name(format!("{stem}.setup.json"));
+    if job.rig_setup.is_none() && setup_path.exists() {
+        stale.push(setup_path.clone());
+    }
     if !job.overwrite {
-        let mut existing: Vec<PathBuf> = [model_path.clone(), report.clone()]
+        let mut existing: Vec<PathBuf> = [model_path.clone(), report.clone(), html.clone()]
             .into_iter()
             .chain(copies.iter().filter(|(s, d)| s != d).map(|(_, d)| d.clone()))
             .chain(writes_verify.then(|| verify.clone()))
+            .chain(job.rig_setup.map(|_| setup_path.clone()))
             .filter(|p| p.exists())
             .collect();
         existing.extend(stale.iter().cloned());
@@ -550,6 +592,13 @@ pub fn save_outputs(job: &SaveJob, recordings_dir: &Path) -> Result<SaveOutcome,
     crate::io::model::save_model(model_path, &cal.model, &cal.report)
         .map_err(|e| format!("{}: {e}", model_path.display()))?;
     crate::io::model::write_report(&report, &cal.report).map_err(|e| format!("{}: {e}", report.display()))?;
+    let input = crate::app::report::ReportInput {
+        calibration: cal,
+        context: &job.report,
+        verify_points: &job.verify_points,
+        model_path: Some(model_path),
+    };
+    crate::app::report::write_html(&html, &input).map_err(|e| format!("{}: {e}", html.display()))?;
     let mut recordings = Vec::new();
     for (src, dst) in copies {
         if src != dst {
@@ -558,6 +607,10 @@ pub fn save_outputs(job: &SaveJob, recordings_dir: &Path) -> Result<SaveOutcome,
                 .map_err(|e| format!("{}: {e}", dst.display()))?;
         }
         recordings.push(dst);
+    }
+    if let Some(setup) = &job.rig_setup {
+        crate::io::setup::write_setup(&setup_path, setup)
+            .map_err(|e| format!("{}: {e}", setup_path.display()))?;
     }
     let verification = if writes_verify {
         crate::app::wizard::verify::write_points(&verify, &job.verify_points)
@@ -574,5 +627,29 @@ pub fn save_outputs(job: &SaveJob, recordings_dir: &Path) -> Result<SaveOutcome,
         report,
         recordings,
         verification,
+        html_report: html,
     }))
+}
+
+/// Write the HTML report of a saved model again, now with verified points
+/// (nothing to do without the calibration).
+fn rewrite_html_report(
+    model_path: &Path,
+    report: Option<(
+        &crate::core::calibration::Calibration,
+        &crate::app::report::ReportContext,
+    )>,
+    points: &[crate::app::wizard::VerifyPoint],
+) -> Result<(), String> {
+    let Some((calibration, context)) = report else {
+        return Ok(());
+    };
+    let html = crate::app::report::html_path_for(model_path);
+    let input = crate::app::report::ReportInput {
+        calibration,
+        context,
+        verify_points: points,
+        model_path: Some(model_path),
+    };
+    crate::app::report::write_html(&html, &input).map_err(|e| format!("{}: {e}", html.display()))
 }

@@ -2,17 +2,23 @@
 //! on files of any size), written atomically. Valid rows are corrected and
 //! flagged `inside`; invalid rows pass through with `valid=0`, `inside=0`.
 //!
-//! Two threads: one reads, parses and corrects batches of rows, the other
-//! formats and writes them. Ctrl-C (or SIGTERM) while correcting leaves no
-//! temporary file, and an existing output file keeps its old content.
+//! Blocks in parallel, order kept: one thread reads the input in blocks of
+//! whole lines, one worker per core parses, corrects and formats a block
+//! at a time into its own output buffer, and this thread writes the
+//! outputs in file order. Blocks and their buffers come from a fixed pool
+//! and go back to it once written, so memory does not grow with the file
+//! and nothing is allocated per row or per block once running. Ctrl-C (or
+//! SIGTERM) while correcting leaves no temporary file, and an existing
+//! output file keeps its old content.
 
 use crate::cli::progress;
 use crate::core::model::DistortionModel;
-use crate::io::FormatError;
 use crate::io::model::load_model;
-use crate::io::pose_csv::{PoseCsvReader, PoseCsvWriter, PoseRow};
+use crate::io::pose_csv::{Columns, HEADER_CORRECTED, PoseCsvReader, PoseRow, parse_block, push_row_with_t};
+use crate::io::{BlockReader, FormatError};
 use anyhow::Context;
 use std::path::PathBuf;
+use std::sync::Mutex;
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 
 #[derive(Debug, clap::Args)]
@@ -36,15 +42,49 @@ pub struct CorrectStats {
     pub outside: u64,
 }
 
-/// Rows per batch handed from the parsing thread to the writing thread.
-const BATCH_ROWS: usize = 4096;
+impl CorrectStats {
+    fn add(&mut self, other: &Self) {
+        self.rows += other.rows;
+        self.invalid += other.invalid;
+        self.outside += other.outside;
+    }
+}
 
-/// What the parsing thread sends the writing thread.
-enum Batch {
-    Rows(Vec<PoseRow>),
-    /// The input ended well: the output may be renamed into place.
-    Done(CorrectStats),
-    Failed(FormatError),
+/// Input bytes per block (about 1,500 rows): large enough that handing a
+/// block between threads costs nothing per row, small enough that the pool
+/// stays a few MB.
+const BLOCK_BYTES: usize = 128 * 1024;
+
+/// One block on its way through the threads; the buffers are reused.
+struct Job {
+    /// Position in the file (blocks are written in this order).
+    seq: usize,
+    /// The block's lines are `input[..input_len]` (the rest is scratch).
+    input: Vec<u8>,
+    input_len: usize,
+    /// The input failed after the block's lines (read error, overlong line).
+    read_error: Option<std::io::Error>,
+    /// No block follows.
+    last: bool,
+    output: Vec<u8>,
+    stats: CorrectStats,
+    /// Lines in the block, or the bad line's index in it and the message.
+    parsed: Result<usize, (usize, String)>,
+}
+
+impl Job {
+    fn new() -> Self {
+        Self {
+            seq: 0,
+            input: Vec::new(),
+            input_len: 0,
+            read_error: None,
+            last: false,
+            output: Vec::with_capacity(2 * BLOCK_BYTES),
+            stats: CorrectStats::default(),
+            parsed: Ok(0),
+        }
+    }
 }
 
 /// Correct one row (valid rows only; invalid ones pass through).
@@ -70,44 +110,63 @@ fn correct_row(model: &DistortionModel, row: PoseRow, stats: &mut CorrectStats) 
     }
 }
 
-/// Parse and correct on this thread, sending batches (recycled through
-/// `empty`, so no allocation per batch once running).
-fn produce<R: std::io::Read>(
-    rows: PoseCsvReader<R>,
+/// What a worker does with one block of input lines (whole lines, after
+/// the header): parse, correct and append the output rows to `out`,
+/// counting into `stats`. Returns the number of lines, or the bad line's
+/// index in the block and its message.
+pub fn correct_block(
+    block: &[u8],
+    columns: Columns,
     model: &DistortionModel,
-    full: &SyncSender<Batch>,
-    empty: &Receiver<Vec<PoseRow>>,
-) {
-    let mut stats = CorrectStats::default();
-    let mut rows = rows;
-    loop {
-        let mut batch = empty
-            .try_recv()
-            .unwrap_or_else(|_| Vec::with_capacity(BATCH_ROWS));
-        batch.clear();
-        let mut failed = None;
-        for row in rows.by_ref() {
-            match row {
-                Ok(r) => batch.push(correct_row(model, r, &mut stats)),
-                Err(e) => {
-                    failed = Some(e);
-                    break;
-                }
-            }
-            if batch.len() == BATCH_ROWS {
-                break;
-            }
-        }
-        let last = batch.len() < BATCH_ROWS || failed.is_some();
-        if !batch.is_empty() && full.send(Batch::Rows(batch)).is_err() {
-            return; // the writer gave up
-        }
-        if let Some(e) = failed {
-            let _ = full.send(Batch::Failed(e));
+    out: &mut Vec<u8>,
+    stats: &mut CorrectStats,
+) -> Result<usize, (usize, String)> {
+    // (`t` passes through unchanged: its text is copied where it can be)
+    parse_block(block, columns, |row, t_text| {
+        push_row_with_t(out, &correct_row(model, row, stats), true, t_text);
+    })
+}
+
+/// The reading thread: fill free blocks from the input, in order.
+fn read_blocks<R: std::io::Read>(mut blocks: BlockReader<R>, free: &Receiver<Job>, work: &SyncSender<Job>) {
+    let mut seq = 0;
+    while let Ok(mut job) = free.recv() {
+        job.seq = seq;
+        seq += 1;
+        (job.input_len, job.read_error) = match blocks.next_block(&mut job.input, BLOCK_BYTES) {
+            Ok(n) => (n, None),
+            Err((n, e)) => (n, Some(e)),
+        };
+        job.last = job.input_len == 0 || job.read_error.is_some();
+        let last = job.last;
+        if work.send(job).is_err() || last {
             return;
         }
-        if last {
-            let _ = full.send(Batch::Done(stats));
+    }
+}
+
+/// A worker: parse, correct and format whole blocks until the input ends.
+fn work_blocks(
+    queue: &Mutex<Receiver<Job>>,
+    done: &SyncSender<Job>,
+    model: &DistortionModel,
+    columns: Columns,
+) {
+    loop {
+        let job = match queue.lock() {
+            Ok(rx) => rx.recv(),
+            Err(_) => return,
+        };
+        let Ok(mut job) = job else { return };
+        job.output.clear();
+        job.stats = CorrectStats::default();
+        let (out, stats) = (&mut job.output, &mut job.stats);
+        // (a bug must not leave the writer waiting for this block forever)
+        let parsed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            correct_block(&job.input[..job.input_len], columns, model, out, stats)
+        }));
+        job.parsed = parsed.unwrap_or_else(|_| Err((0, "internal error while correcting".to_string())));
+        if done.send(job).is_err() {
             return;
         }
     }
@@ -126,40 +185,77 @@ pub fn run(args: CorrectArgs) -> anyhow::Result<()> {
     let len = file.metadata().map(|m| m.len()).unwrap_or(0);
     let pb = progress::bytes(len, "correcting");
     // the header is checked before the output is touched
-    let rows = PoseCsvReader::new(pb.wrap_read(file), &args.input)?;
+    let (blocks, columns, header_lines) = PoseCsvReader::new(pb.wrap_read(file), &args.input)?.into_blocks();
+    let workers = std::thread::available_parallelism().map_or(2, |n| n.get().clamp(1, 16));
+    // enough blocks for every worker to hold one while others wait
+    let pool = 2 * workers + 2;
     let mut format_error: Option<FormatError> = None;
     let mut stats = CorrectStats::default();
-    let (full_tx, full_rx) = sync_channel::<Batch>(4);
-    let (empty_tx, empty_rx) = sync_channel::<Vec<PoseRow>>(8);
+    let (free_tx, free_rx) = sync_channel::<Job>(pool);
+    let (work_tx, work_rx) = sync_channel::<Job>(pool);
+    // (room for the whole pool: a worker never waits to hand a block on)
+    let (done_tx, done_rx) = sync_channel::<Job>(pool);
+    for _ in 0..pool {
+        let _ = free_tx.send(Job::new());
+    }
+    let work_rx = Mutex::new(work_rx);
+    let input_path = &args.input;
     let written = std::thread::scope(|s| {
         let model = &model;
-        s.spawn(move || produce(rows, model, &full_tx, &empty_rx));
-        // Parsing and correcting on one thread, formatting and writing on
-        // this one; the output is renamed into place only after `Done`.
+        s.spawn(move || read_blocks(blocks, &free_rx, &work_tx));
+        for _ in 0..workers {
+            let (queue, done) = (&work_rx, done_tx.clone());
+            s.spawn(move || work_blocks(queue, &done, model, columns));
+        }
+        drop(done_tx);
+        // The blocks in file order; the output is renamed into place only
+        // after the last. Returning drops `free_tx` and `done_rx`, which
+        // ends the other threads.
         crate::io::write_atomic(&args.out, |w| {
-            let full_rx = full_rx;
-            let mut out = PoseCsvWriter::new(w, true)?;
-            loop {
-                match full_rx.recv() {
-                    Ok(Batch::Rows(batch)) => {
-                        for row in &batch {
-                            out.write(row)?;
-                        }
-                        let _ = empty_tx.try_send(batch);
+            let (free_tx, done_rx) = (free_tx, done_rx);
+            w.write_all(HEADER_CORRECTED.as_bytes())?;
+            w.write_all(b"\n")?;
+            let mut early: Vec<Option<Job>> = (0..pool).map(|_| None).collect();
+            let mut line = header_lines;
+            for next in 0.. {
+                // blocks in flight have `seq` in next..next + pool: one slot each
+                let job = loop {
+                    if let Some(j) = early[next % pool].take() {
+                        break j;
                     }
-                    Ok(Batch::Done(s)) => {
-                        stats = s;
-                        break;
+                    let j = done_rx
+                        .recv()
+                        .map_err(|_| std::io::Error::other("a correcting thread stopped"))?;
+                    if j.seq == next {
+                        break j;
                     }
-                    Ok(Batch::Failed(e)) => {
+                    let slot = j.seq % pool;
+                    early[slot] = Some(j);
+                };
+                let lines = match &job.parsed {
+                    Ok(n) => *n,
+                    Err((k, m)) => {
+                        let e = FormatError::new(input_path, Some(line + k + 1), m.clone());
                         let msg = e.to_string();
                         format_error = Some(e);
                         return Err(std::io::Error::other(msg));
                     }
-                    Err(_) => return Err(std::io::Error::other("the parsing thread stopped")),
+                };
+                w.write_all(&job.output)?;
+                stats.add(&job.stats);
+                line += lines;
+                if let Some(e) = &job.read_error {
+                    let e = FormatError::new(input_path, Some(line + 1), format!("cannot read: {e}"));
+                    let msg = e.to_string();
+                    format_error = Some(e);
+                    return Err(std::io::Error::other(msg));
                 }
+                if job.last {
+                    break;
+                }
+                let _ = free_tx.send(job);
             }
-            out.finish().map(|_| ())
+            Ok(())
         })
     });
     pb.finish_and_clear();

@@ -1,13 +1,19 @@
 //! `emcal fit`: one or two calibration sweeps (+ optional latency recording
-//! or fixed latency) -> model JSON (and report JSON); a short human summary
-//! on stderr. Poor coverage fails with a plain message (exit 1).
+//! or fixed latency), or one or two pairs CSVs of poses a reference already
+//! paired (`--pairs`: no latency, no set-up) -> model JSON (and report
+//! JSON); a short human summary on stderr. Poor coverage fails with a plain
+//! message (exit 1).
 
 use crate::cli::progress;
-use crate::core::calibration::{CalibrationOptions, FitReport, LatencySource, calibrate};
+use crate::core::calibration::{
+    Calibration, CalibrationOptions, FitReport, LatencySource, calibrate, fit_paired, reference_volume,
+};
 use crate::core::coverage::TargetVolume;
 use crate::core::model::{DistortionModel, FieldFamily};
 use crate::core::sample::{Recording, Tool, receiver_centroid_mm};
+use crate::core::temporal::LatencyMethod;
 use crate::io::model::{ModelFile, model_to_json, report_to_json};
+use crate::io::pairs_csv::read_pairs;
 use crate::io::recording::read_recording;
 use crate::io::setup::read_setup;
 use anyhow::Context;
@@ -17,11 +23,16 @@ use std::path::PathBuf;
 #[derive(Debug, clap::Args)]
 pub struct FitArgs {
     /// Setup JSON with the two fixed transforms.
-    #[arg(long)]
-    pub setup: PathBuf,
+    #[arg(long, required_unless_present = "pairs")]
+    pub setup: Option<PathBuf>,
     /// Calibration sweep recording; give it twice (V and V') for the paper's 2-fold scheme.
-    #[arg(long = "recording", value_name = "CSV", required = true, action = ArgAction::Append)]
+    #[arg(long = "recording", value_name = "CSV", required_unless_present = "pairs", action = ArgAction::Append)]
     pub recordings: Vec<PathBuf>,
+    /// Pairs CSV of measured and reference poses already paired (a robot, a phantom grid),
+    /// instead of recordings and set-up; give it twice for the 2-fold scheme.
+    #[arg(long = "pairs", value_name = "CSV", action = ArgAction::Append,
+          conflicts_with_all = ["setup", "recordings", "latency_recording", "latency_ms"])]
+    pub pairs: Vec<PathBuf>,
     /// Dedicated latency recording (metal-free or in-place strokes).
     #[arg(long, value_name = "CSV", conflicts_with = "latency_ms")]
     pub latency_recording: Option<PathBuf>,
@@ -37,10 +48,12 @@ pub struct FitArgs {
     /// Save the model even when it is no better than no correction.
     #[arg(long)]
     pub allow_worse: bool,
-    /// Centre of the target volume, `x,y,z` in mm (default: centroid of the sweeps).
+    /// Centre of the target volume, `x,y,z` in mm (default: centroid of the sweeps;
+    /// with --pairs, centre of the reference positions' bounding box).
     #[arg(long, value_name = "X,Y,Z", value_parser = parse_triple, allow_hyphen_values = true)]
     pub volume_centre: Option<[f64; 3]>,
-    /// Size of the target volume, `x,y,z` in mm (default 200,200,20).
+    /// Size of the target volume, `x,y,z` in mm (default 200,200,20; with --pairs,
+    /// the reference positions' bounding box).
     #[arg(long, value_name = "X,Y,Z", value_parser = parse_size)]
     pub volume_size: Option<[f64; 3]>,
     /// Folds of single-sweep cross-validation.
@@ -101,17 +114,22 @@ pub fn require_all_tools(path: &std::path::Path, recording: &Recording) -> anyho
 pub fn summary(report: &FitReport) -> String {
     let mut s = String::new();
     let l = &report.latency;
+    let paired = l.method == LatencyMethod::Paired;
+    if paired {
+        s.push_str("latency: none (poses given paired)\n");
+    } else {
+        s.push_str(&format!(
+            "latency: {:.1} +/- {:.1} ms ({:?}{}), drift {:.1} ppm; implied position error {:.2} mm\n",
+            l.latency_ms,
+            l.sigma_ms,
+            l.method,
+            if l.identifiable { "" } else { ", not identifiable" },
+            l.drift_ppm,
+            l.implied_position_error_mm
+        ));
+    }
     s.push_str(&format!(
-        "latency: {:.1} +/- {:.1} ms ({:?}{}), drift {:.1} ppm; implied position error {:.2} mm\n",
-        l.latency_ms,
-        l.sigma_ms,
-        l.method,
-        if l.identifiable { "" } else { ", not identifiable" },
-        l.drift_ppm,
-        l.implied_position_error_mm
-    ));
-    s.push_str(&format!(
-        "points: {} in the model ({} per sweep), {} dropped, {} invalid; coverage {:.0}% of {}x{}x{} mm\n",
+        "points: {} in the model ({} per {}), {} dropped, {} invalid; coverage {:.0}% of {}x{}x{} mm\n",
         report.points.total,
         report
             .points
@@ -120,6 +138,7 @@ pub fn summary(report: &FitReport) -> String {
             .map(|n| n.to_string())
             .collect::<Vec<_>>()
             .join(" + "),
+        if paired { "file" } else { "sweep" },
         report.points.dropped,
         report.points.invalid,
         100.0 * report.coverage_fraction,
@@ -163,8 +182,9 @@ pub fn summary(report: &FitReport) -> String {
 /// `--out` or `--report` naming an input file (or each other) would
 /// destroy data: refused before anything is read.
 fn refuse_output_over_input(args: &FitArgs) -> anyhow::Result<()> {
-    let mut inputs: Vec<&std::path::Path> = vec![&args.setup];
+    let mut inputs: Vec<&std::path::Path> = args.setup.iter().map(PathBuf::as_path).collect();
     inputs.extend(args.recordings.iter().map(PathBuf::as_path));
+    inputs.extend(args.pairs.iter().map(PathBuf::as_path));
     inputs.extend(args.latency_recording.as_deref());
     let outputs = std::iter::once(("--out", &args.out)).chain(args.report.iter().map(|r| ("--report", r)));
     for (flag, out) in outputs {
@@ -202,7 +222,72 @@ fn write_outputs(args: &FitArgs, model: &DistortionModel, report: &FitReport) ->
     Ok(())
 }
 
+/// Refuse a model no better than no correction (unless `--allow-worse`),
+/// else write both files and print the summary.
+fn finish(args: &FitArgs, cal: &Calibration) -> anyhow::Result<()> {
+    if !cal.report.better_than_uncorrected && !args.allow_worse {
+        eprint!("{}", summary(&cal.report));
+        anyhow::bail!(
+            "not saved: the model is no better than no correction on its own data (see the warning \
+             above); check the inputs (recordings and set-up, or pairs), or pass --allow-worse to save it anyway"
+        );
+    }
+    write_outputs(args, &cal.model, &cal.report)?;
+    eprint!("{}", summary(&cal.report));
+    eprintln!("model written to {}", args.out.display());
+    Ok(())
+}
+
+fn options_of(args: &FitArgs, volume: Option<TargetVolume>) -> CalibrationOptions {
+    CalibrationOptions {
+        max_degree: args.max_degree,
+        volume,
+        k_folds: usize::try_from(args.k_folds).unwrap_or(5),
+        splines: !args.no_splines,
+        ..CalibrationOptions::default()
+    }
+}
+
+/// `fit --pairs`: the same fit on pairs read from one or two pairs CSVs.
+fn run_pairs(args: &FitArgs) -> anyhow::Result<()> {
+    if args.pairs.len() > 2 {
+        anyhow::bail!("give one or two --pairs files, not {}", args.pairs.len());
+    }
+    refuse_output_over_input(args)?;
+    let per_set = args
+        .pairs
+        .iter()
+        .map(|p| read_pairs(p))
+        .collect::<Result<Vec<_>, _>>()?;
+    for (p, set) in args.pairs.iter().zip(&per_set) {
+        if set.is_empty() {
+            anyhow::bail!("{}: no pairs after the header", p.display());
+        }
+    }
+    let volume = match (args.volume_centre, args.volume_size) {
+        (None, None) => None,
+        (centre, size) => {
+            let reference =
+                reference_volume(&per_set).context("no reference position to build the volume on")?;
+            Some(TargetVolume {
+                centre_mm: centre.unwrap_or(reference.centre_mm),
+                size_mm: size.unwrap_or(reference.size_mm),
+            })
+        }
+    };
+    let pb = progress::spinner("fitting");
+    let result = fit_paired(per_set, &options_of(args, volume));
+    pb.finish_and_clear();
+    finish(args, &result.map_err(|e| anyhow::anyhow!("{e}"))?)
+}
+
 pub fn run(args: FitArgs) -> anyhow::Result<()> {
+    if !args.pairs.is_empty() {
+        return run_pairs(&args);
+    }
+    let Some(setup_path) = args.setup.as_deref() else {
+        anyhow::bail!("--setup is required with --recording");
+    };
     if args.recordings.len() > 2 {
         anyhow::bail!(
             "give one or two --recording sweeps, not {}",
@@ -215,7 +300,7 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
         anyhow::bail!("--latency-ms must be a finite number");
     }
     refuse_output_over_input(&args)?;
-    let setup = read_setup(&args.setup)?;
+    let setup = read_setup(setup_path)?;
     let sweeps = args
         .recordings
         .iter()
@@ -251,27 +336,10 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
             })
         }
     };
-    let options = CalibrationOptions {
-        max_degree: args.max_degree,
-        volume,
-        k_folds: usize::try_from(args.k_folds).unwrap_or(5),
-        splines: !args.no_splines,
-        ..CalibrationOptions::default()
-    };
+    let options = options_of(&args, volume);
     let refs: Vec<&Recording> = sweeps.iter().collect();
     let pb = progress::spinner("fitting");
     let result = calibrate(&refs, &setup, latency, &options);
     pb.finish_and_clear();
-    let cal = result.map_err(|e| anyhow::anyhow!("{e}"))?;
-    if !cal.report.better_than_uncorrected && !args.allow_worse {
-        eprint!("{}", summary(&cal.report));
-        anyhow::bail!(
-            "not saved: the model is no better than no correction on its own sweeps (see the warning \
-             above); check the recordings and set-up, or pass --allow-worse to save it anyway"
-        );
-    }
-    write_outputs(&args, &cal.model, &cal.report)?;
-    eprint!("{}", summary(&cal.report));
-    eprintln!("model written to {}", args.out.display());
-    Ok(())
+    finish(&args, &result.map_err(|e| anyhow::anyhow!("{e}"))?)
 }

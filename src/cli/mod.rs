@@ -7,11 +7,13 @@ use std::process::ExitCode;
 pub mod correct;
 pub mod devices;
 pub mod evaluate;
+pub mod export_field;
 pub mod fit;
 pub mod latency;
 pub mod plus;
 pub mod progress;
 pub mod record;
+pub mod rig;
 pub mod run;
 pub mod serve;
 pub mod simulate;
@@ -31,6 +33,8 @@ pub struct Cli {
 pub enum Command {
     /// Simulate a hybrid rig and write recordings, setup and a truth grid.
     Simulate(simulate::SimulateArgs),
+    /// Estimate the two fixed transforms from a recording of the rod turned near the transmitter.
+    Rig(rig::RigArgs),
     /// Estimate the latency between the trackers from a recording (JSON to stdout).
     Latency(latency::LatencyArgs),
     /// Fit a distortion model to one or two calibration sweeps.
@@ -39,6 +43,8 @@ pub enum Command {
     Correct(correct::CorrectArgs),
     /// Error of a model on the simulator's truth grid.
     Evaluate(evaluate::EvaluateArgs),
+    /// Write a model's position correction as a displacement field for 3D Slicer.
+    ExportField(export_field::ExportFieldArgs),
     /// Run the whole guided calibration (headless or GUI).
     Run(run::RunArgs),
     /// List serial ports.
@@ -78,10 +84,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         None => run::open_gui(),
         Some(Command::Simulate(a)) => simulate::run(a),
+        Some(Command::Rig(a)) => rig::run(a),
         Some(Command::Latency(a)) => latency::run(a),
         Some(Command::Fit(a)) => fit::run(a),
         Some(Command::Correct(a)) => correct::run(a),
         Some(Command::Evaluate(a)) => evaluate::run(a),
+        Some(Command::ExportField(a)) => export_field::run(a),
         Some(Command::Run(a)) => run::run(a),
         Some(Command::Devices(a)) => devices::run(a),
         Some(Command::Record(a)) => record::run(a),

@@ -48,10 +48,15 @@ pub struct RunArgs {
     /// Skip the in-place latency step (the sweeps estimate the latency).
     #[arg(long)]
     pub skip_latency: bool,
+    /// Measure the two fixed transforms in the rig step (turns near the
+    /// transmitter) instead of using the set-up's (writes rig.csv and
+    /// model.setup.json too).
+    #[arg(long)]
+    pub rig: bool,
     /// Highest polynomial degree tried.
     #[arg(long, default_value_t = 4)]
     pub max_degree: u32,
-    /// Output directory: model.json, report.json and the raw recordings
+    /// Output directory: model.json, report.json, report.html and the raw recordings
     /// (refused if it holds any of them already, unless --force).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -61,7 +66,16 @@ pub struct RunArgs {
 }
 
 /// Files a headless run writes into its output directory.
-const RUN_OUTPUTS: [&str; 5] = ["model.json", "report.json", "latency.csv", "V.csv", "W.csv"];
+const RUN_OUTPUTS: [&str; 8] = [
+    "model.json",
+    "report.json",
+    "report.html",
+    "latency.csv",
+    "V.csv",
+    "W.csv",
+    "rig.csv",
+    "model.setup.json",
+];
 
 /// A headless run into `out` that never leaves a partial or mixed set of
 /// files there: existing outputs are refused unless `force`; the run writes
@@ -104,6 +118,7 @@ fn run_staged(
     }
     o.model = moved(&o.model);
     o.report = moved(&o.report);
+    o.html_report = moved(&o.html_report);
     o.recordings = o.recordings.iter().map(|r| moved(r)).collect();
     drop(staged);
     drop(stage);
@@ -130,6 +145,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     opts.sweep_style = args.style;
     opts.field = args.field;
     opts.skip_latency = args.skip_latency;
+    opts.rig = args.rig;
     opts.max_degree = args.max_degree;
     let o = run_staged(&out, args.force, &mut opts)?;
     eprintln!(
@@ -143,7 +159,12 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     for w in &o.warnings {
         eprintln!("warning: {w}");
     }
-    eprintln!("wrote {} and {}", o.model.display(), o.report.display());
+    eprintln!(
+        "wrote {}, {} and {}",
+        o.model.display(),
+        o.report.display(),
+        o.html_report.display()
+    );
     for r in &o.recordings {
         eprintln!("wrote {}", r.display());
     }

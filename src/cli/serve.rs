@@ -16,13 +16,27 @@
 //! an absurd header (a 4 GiB TRANSFORM) or bytes that are not OpenIGTLink is
 //! named, reconnected with backoff, and serving goes on; transforms under
 //! names nobody mapped are counted and logged a few lines per second.
+//!
+//! Stale-calibration alarm (`core::alarm`): with `--optical` (a device spec
+//! as for `emcal record`, or `replay:FILE.csv`) and `--setup`, the EM
+//! samples are paired with the optical ones (the model's latency), and
+//! every change of the alarm's state goes to all clients as a STATUS under
+//! `--alarm-name`: code 1 `HOLDS` when the calibration holds, code 10
+//! (configuration error) `STALE` when it does not, the subcode the windowed
+//! residual in micrometres, the message "STALE calibration: residual X mm
+//! vs expected Y mm", and v3 metadata `CalibrationStatus`, `residual_mm`,
+//! `expected_mm`. Every v3 TRANSFORM carries `expected_error_mm`.
 
-use crate::core::sample::{Sample, Tool};
+use crate::core::alarm::{AlarmState, AlarmStatus, CalibrationWatch};
+use crate::core::sample::{Device, Sample, Tool};
 use crate::devices::igtl::client::{IgtlOptions, IgtlTracker, parse_tool_map};
-use crate::devices::igtl::server::{CorrectedPose, IgtlServer, ServerOptions, VersionPolicy};
+use crate::devices::igtl::codec::{STATUS_OK, Status};
+use crate::devices::igtl::server::{CorrectedPose, IgtlServer, NamedStatus, ServerOptions, VersionPolicy};
+use crate::devices::open::{load_roms, open_tracker, parse_spec};
 use crate::devices::{DeviceError, DeviceEvent, DeviceStatus, Tracker, spawn_stream};
 use crate::io::model::load_model;
 use crate::io::recording::read_recording;
+use crate::io::setup::read_setup;
 use anyhow::{Context, bail};
 use std::net::{IpAddr, SocketAddr};
 use std::path::{Path, PathBuf};
@@ -70,14 +84,73 @@ pub struct ServeArgs {
     /// For `igtl:` sources: `Name=tool,...` (default ReceiverToTransmitter=receiver).
     #[arg(long)]
     pub igtl_map: Option<String>,
+    /// Optical tracker for the stale-calibration alarm: ndi:PORT or
+    /// `igtl:HOST[:PORT]` (as for `emcal record`), or replay:FILE.csv (its
+    /// stylus and generator rows; the same file as `--magnetic` replays both
+    /// in one stream, in step). Needs --setup.
+    #[arg(long)]
+    pub optical: Option<String>,
+    /// Passive tool definition for an NDI optical tracker, `[stylus=|generator=]FILE`.
+    #[arg(long = "rom", value_name = "FILE")]
+    pub roms: Vec<String>,
+    /// Set-up JSON the model was calibrated with (the two fixed transforms), for --optical.
+    #[arg(long)]
+    pub setup: Option<PathBuf>,
+    /// DEVICE_NAME of the alarm's STATUS messages (ASCII, at most 20 characters).
+    #[arg(long, default_value = "CalibrationAlarm")]
+    pub alarm_name: String,
+}
+
+/// STATUS code of a stale calibration ("configuration error" in OpenIGTLink).
+pub const STATUS_STALE: u16 = 10;
+
+/// The alarm's state as the STATUS message `serve` sends.
+pub fn alarm_message(device_name: &str, a: &AlarmStatus) -> NamedStatus {
+    let code = if a.state == AlarmState::Stale {
+        STATUS_STALE
+    } else {
+        STATUS_OK
+    };
+    let um = a.residual_mm * 1000.0;
+    NamedStatus {
+        device_name: device_name.to_string(),
+        t_s: a.t_s,
+        status: Status {
+            code,
+            subcode: if um.is_finite() { um.round() as i64 } else { 0 },
+            error_name: a.state.as_str().into(),
+            message: a.describe(),
+        },
+        metadata: vec![
+            ("CalibrationStatus".into(), a.state.as_str().into()),
+            ("residual_mm".into(), format!("{:.3}", a.residual_mm)),
+            ("expected_mm".into(), format!("{:.3}", a.expected_mm)),
+        ],
+    }
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
-    let model = load_model(&args.model)?.model;
+    let file = load_model(&args.model)?;
+    let model = file.model;
     if !(args.replay_speed.is_finite() && args.replay_speed >= 0.0) {
         bail!("--replay-speed must be >= 0");
     }
-    let tracker = open_source(&args)?;
+    if args.alarm_name.is_empty() || args.alarm_name.len() > 20 || !args.alarm_name.is_ascii() {
+        bail!("--alarm-name must be 1 to 20 ASCII characters");
+    }
+    let mut watch = match (&args.optical, &args.setup) {
+        (Some(_), Some(path)) => Some(CalibrationWatch::new(read_setup(path)?, &file.report)),
+        (Some(_), None) => {
+            bail!("--optical needs --setup (the fixed transforms the model was calibrated with)")
+        }
+        (None, Some(_)) => bail!("--setup is for the alarm's --optical tracker, but no --optical was given"),
+        (None, None) => None,
+    };
+    let roms = load_roms(&args.roms).map_err(|e| anyhow::anyhow!("--rom {e}"))?;
+    if !roms.is_empty() && args.optical.is_none() {
+        bail!("--rom is for the optical tracker, but no --optical device was given");
+    }
+    let (tracker, optical) = open_sources(&args, &roms)?;
     let options = ServerOptions {
         bind: SocketAddr::new(args.bind, args.port),
         device_name: args.device_name.clone(),
@@ -113,44 +186,84 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             args.wait_clients
         );
     }
-    let handle = spawn_stream(tracker, 64, Arc::new(|| {}));
+    // both trackers' events in one channel, tagged by role
+    let (tx, events) = std::sync::mpsc::channel::<(Device, DeviceEvent)>();
+    for (device, t) in
+        std::iter::once((Device::Magnetic, tracker)).chain(optical.map(|t| (Device::Optical, t)))
+    {
+        let handle = spawn_stream(t, 64, Arc::new(|| {}));
+        let tx = tx.clone();
+        std::thread::spawn(move || {
+            while let Ok(ev) = handle.events.recv() {
+                if tx.send((device, ev)).is_err() {
+                    break;
+                }
+            }
+        });
+    }
+    drop(tx);
     let mut served = 0u64;
     let mut outside = 0u64;
-    while let Ok(ev) = handle.events.recv() {
+    while let Ok((device, ev)) = events.recv() {
         match ev {
             DeviceEvent::Samples(samples) => {
-                for s in samples.iter().filter(|s| s.tool == Tool::Receiver) {
-                    let pose = if s.valid {
-                        let c = model.correct(&s.tool_in_device);
-                        outside += u64::from(!c.inside);
-                        CorrectedPose {
-                            t_s: s.t_host_s,
-                            valid: true,
-                            receiver_in_transmitter: c.receiver_in_transmitter,
-                            inside: c.inside,
-                        }
-                    } else {
-                        CorrectedPose {
-                            t_s: s.t_host_s,
-                            valid: false,
-                            receiver_in_transmitter: s.tool_in_device,
-                            inside: false,
-                        }
-                    };
-                    server.publish(&pose);
-                    served += 1;
+                if device == Device::Magnetic {
+                    for s in samples.iter().filter(|s| s.tool == Tool::Receiver) {
+                        let pose = if s.valid {
+                            let c = model.correct(&s.tool_in_device);
+                            outside += u64::from(!c.inside);
+                            CorrectedPose {
+                                t_s: s.t_host_s,
+                                valid: true,
+                                receiver_in_transmitter: c.receiver_in_transmitter,
+                                inside: c.inside,
+                                expected_error_mm: c.expected_error_mm,
+                            }
+                        } else {
+                            CorrectedPose {
+                                t_s: s.t_host_s,
+                                valid: false,
+                                receiver_in_transmitter: s.tool_in_device,
+                                inside: false,
+                                expected_error_mm: f64::NAN,
+                            }
+                        };
+                        server.publish(&pose);
+                        served += 1;
+                    }
+                }
+                if let Some(w) = watch.as_mut() {
+                    for event in w.push(&samples, &model).into_iter().filter_map(|p| p.event) {
+                        eprintln!("emcal serve: {}", event.status.describe());
+                        server.publish_status(&alarm_message(&args.alarm_name, &event.status));
+                    }
                 }
             }
             DeviceEvent::Warning(w) => eprintln!("emcal serve: {w}"),
             DeviceEvent::Status(_) => {}
             DeviceEvent::Closed(why) => {
-                eprintln!(
-                    "emcal serve: source stopped: {}",
-                    why.unwrap_or_else(|| "closed".into())
-                );
+                let why = why.unwrap_or_else(|| "closed".into());
+                if device == Device::Optical {
+                    eprintln!("emcal serve: optical tracker stopped ({why}); the calibration alarm is off");
+                    continue;
+                }
+                eprintln!("emcal serve: source stopped: {why}");
                 break;
             }
         }
+    }
+    if let Some(w) = &watch {
+        let s = w.alarm().summary();
+        eprintln!(
+            "emcal serve: calibration alarm: {} at the end, raised {} time(s), stale {:.1} s of {:.1} s watched \
+             ({} pairs, {} held out as gross EM failures)",
+            s.state.as_str(),
+            s.raised,
+            s.stale_s,
+            s.watched_s,
+            s.pairs,
+            s.gross_pairs
+        );
     }
     let flushed = server.flush(Duration::from_secs(5));
     eprintln!(
@@ -164,12 +277,45 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The magnetic source and the optical one, if any.
+type Sources = (Box<dyn Tracker>, Option<Box<dyn Tracker>>);
+
+/// The magnetic source and the optical one (if any); a replay of the same
+/// file for both is one source carrying both.
+fn open_sources(args: &ServeArgs, roms: &[(Tool, Vec<u8>)]) -> anyhow::Result<Sources> {
+    let magnetic = args.magnetic.trim();
+    let Some(optical) = args.optical.as_deref().map(str::trim) else {
+        return Ok((open_source(args)?, None));
+    };
+    if let Some(path) = optical.strip_prefix("replay:") {
+        if magnetic == optical {
+            let both = ReplayReceiver::open(
+                Path::new(path),
+                args.replay_speed,
+                &[Tool::Receiver, Tool::Stylus, Tool::Generator],
+            )?;
+            return Ok((Box::new(both), None));
+        }
+        let o = ReplayReceiver::open(
+            Path::new(path),
+            args.replay_speed,
+            &[Tool::Stylus, Tool::Generator],
+        )?;
+        return Ok((open_source(args)?, Some(Box::new(o))));
+    }
+    let spec = parse_spec(optical)?;
+    let o = open_tracker(&spec, Device::Optical, roms)
+        .with_context(|| format!("cannot start the optical tracker {optical}"))?;
+    Ok((open_source(args)?, Some(o)))
+}
+
 fn open_source(args: &ServeArgs) -> anyhow::Result<Box<dyn Tracker>> {
     let spec = args.magnetic.trim();
     if let Some(path) = spec.strip_prefix("replay:") {
         return Ok(Box::new(ReplayReceiver::open(
             Path::new(path),
             args.replay_speed,
+            &[Tool::Receiver],
         )?));
     }
     if let Some(addr) = spec.strip_prefix("igtl:") {
@@ -188,7 +334,7 @@ fn open_source(args: &ServeArgs) -> anyhow::Result<Box<dyn Tracker>> {
     bail!("unknown --magnetic source '{spec}' (replay:FILE.csv, sim or igtl:HOST[:PORT])")
 }
 
-/// The receiver rows of a recording CSV, paced by their time stamps.
+/// The rows of some tools of a recording CSV, paced by their time stamps.
 struct ReplayReceiver {
     path: PathBuf,
     samples: std::collections::VecDeque<Sample>,
@@ -199,15 +345,16 @@ struct ReplayReceiver {
 }
 
 impl ReplayReceiver {
-    fn open(path: &Path, speed: f64) -> anyhow::Result<Self> {
+    fn open(path: &Path, speed: f64, tools: &[Tool]) -> anyhow::Result<Self> {
         let recording = read_recording(path)?;
         let samples: std::collections::VecDeque<Sample> = recording
             .samples
             .into_iter()
-            .filter(|s| s.tool == Tool::Receiver)
+            .filter(|s| tools.contains(&s.tool))
             .collect();
         if samples.is_empty() {
-            bail!("{}: no magnetic receiver rows to replay", path.display());
+            let what: Vec<&str> = tools.iter().map(|t| t.as_str()).collect();
+            bail!("{}: no {} rows to replay", path.display(), what.join("/"));
         }
         Ok(ReplayReceiver {
             path: path.to_path_buf(),

@@ -1,12 +1,13 @@
 //! `emcal simulate`: run the simulated hybrid rig and write what a real
 //! session would leave behind: two calibration sweeps (`V.csv`, `W.csv`),
-//! a metal-free and an in-place latency recording, the setup as the user
-//! calibrated it, and the static truth grid for `emcal evaluate`.
+//! a metal-free and an in-place latency recording, the rig step's turns
+//! near the transmitter (`rig.csv`, for `emcal rig`), the setup as the user
+//! calibrated it, and the static truth grid and true set-up for `emcal evaluate`.
 
 use crate::cli::progress;
 use crate::core::pose::Pose;
 use crate::core::sample::Recording;
-use crate::devices::sim::{FieldKind, LatencyKind, Pattern, Rig, SimOptions, SweepStyle};
+use crate::devices::sim::{FieldKind, LatencyKind, Pattern, Rig, RigTurns, SimOptions, SweepStyle};
 use crate::io::pose_csv::{PoseRow, write_poses};
 use crate::io::recording::write_recording;
 use crate::io::setup::write_setup;
@@ -56,6 +57,16 @@ pub struct SimulateArgs {
     /// Spacing of the truth grid nodes (mm).
     #[arg(long, default_value_t = 20.0)]
     pub grid_spacing_mm: f64,
+    /// The rig step's turns in `rig.csv`: `all` (about x, y and z in
+    /// turn) or `one` (about z only: too poor to pin the transforms).
+    #[arg(
+        long,
+        value_enum,
+        ignore_case = true,
+        default_value = "all",
+        hide_possible_values = true
+    )]
+    pub rig_turns: RigTurns,
 }
 
 /// A seed for part `k` of a simulation seeded `seed`.
@@ -104,7 +115,7 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
         metal: args.field.metal(),
         ..SimOptions::default()
     };
-    let pb = progress::bar(6, "simulating");
+    let pb = progress::bar(7, "simulating");
     let rig = Rig::new(&options);
     let write = |name: &str, rec: &Recording| -> anyhow::Result<()> {
         let p = out.join(name);
@@ -130,6 +141,12 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
     pb.inc(1);
     let li = rig.latency_recording(LatencyKind::InPlace, sub_seed(args.seed, 4), after(&lf, 5.0));
     write("latency_in_place.csv", &li)?;
+    pb.inc(1);
+    let turns = rig.rig_recording(args.rig_turns, sub_seed(args.seed, 5), after(&li, 5.0));
+    write("rig.csv", &turns)?;
+    let true_setup = truth_dir.join("setup_true.json");
+    write_setup(&true_setup, &rig.true_setup())
+        .with_context(|| format!("cannot write {}", true_setup.display()))?;
     pb.inc(1);
     let grid = rig.truth_grid(args.grid_spacing_mm);
     write_grid(&truth_dir, &grid.measured, &grid.truth)?;

@@ -53,6 +53,9 @@ pub struct CalibrationOptions {
     /// degrees when each sweep is sparse (a few rows); the pooled estimate
     /// judges models close to the final one. Default false (the paper's).
     pub pool_two_sweeps: bool,
+    /// Gate spikes against neighbours in time (default true; off for
+    /// pairs that are no time series, [`fit_paired`]).
+    pub spike_gate: bool,
 }
 
 impl Default for CalibrationOptions {
@@ -66,6 +69,7 @@ impl Default for CalibrationOptions {
             region: RegionOptions::default(),
             splines: true,
             pool_two_sweeps: false,
+            spike_gate: true,
         }
     }
 }
@@ -193,19 +197,6 @@ fn fixed_latency_report(latency_ms: f64, pairs: usize, speed_mm_s: f64) -> Laten
         points: pairs,
         speed_mm_s,
         ..LatencyReport::fixed(latency_ms)
-    }
-}
-
-/// The default target volume: the paper's size centred on the centroid of
-/// the given positions (the calibration uses the rod's true, optical ones).
-pub fn default_volume(points_mm: &[[f64; 3]]) -> TargetVolume {
-    let n = points_mm.len().max(1) as f64;
-    let c = points_mm
-        .iter()
-        .fold([0.0; 3], |acc, p| [acc[0] + p[0], acc[1] + p[1], acc[2] + p[2]]);
-    TargetVolume {
-        centre_mm: c.map(|v| v / n),
-        size_mm: TargetVolume::DEFAULT_SIZE_MM,
     }
 }
 
@@ -449,7 +440,7 @@ pub fn fit_pairs(
     invalid: usize,
     options: &CalibrationOptions,
 ) -> Result<Calibration, CalibrationError> {
-    let (mut per_sweep, mut rejected) = robust::clean(per_sweep);
+    let (mut per_sweep, mut rejected) = robust::clean(per_sweep, options.spike_gate);
     let all: Vec<Pair> = per_sweep.iter().flatten().copied().collect();
     check_coverage(&all.iter().map(measured_position).collect::<Vec<_>>())?;
     // where the rod truly went (optical), for the volume and its coverage
@@ -462,7 +453,9 @@ pub fn fit_pairs(
             })
             .collect()
     };
-    let volume = options.volume.unwrap_or_else(|| default_volume(&true_of(&all)));
+    let volume = options
+        .volume
+        .unwrap_or_else(|| TargetVolume::paper_size_around(&true_of(&all)));
     let mut fitted = fit_once(&per_sweep, volume, options)?;
     // third gate: far outside the first fit's own residual scale
     let residual_of = |model: &DistortionModel, p: &Pair| {
@@ -507,9 +500,13 @@ pub fn fit_pairs(
     let all: Vec<Pair> = per_sweep.iter().flatten().copied().collect();
     let points: Vec<[f64; 3]> = all.iter().map(measured_position).collect();
     let true_points = true_of(&all);
-    if latency_report.method == LatencyMethod::Fixed {
-        latency_report.points = all.len();
-        latency_report.speed_mm_s = median_speed_mm_s(&all);
+    match latency_report.method {
+        LatencyMethod::Fixed => {
+            latency_report.points = all.len();
+            latency_report.speed_mm_s = median_speed_mm_s(&all);
+        }
+        LatencyMethod::Paired => latency_report.points = all.len(),
+        _ => {}
     }
     let mut cv = selection.report.clone();
     // the expected-error map, from the held-out errors inside their
@@ -635,7 +632,7 @@ pub fn fit_pairs(
     }
     if all.len() < FEW_PAIRS {
         warnings.push(format!(
-            "few points: {} calibration pairs; a longer sweep gives a more reliable model",
+            "few points: {} calibration pairs; a longer sweep (or more pairs) gives a more reliable model",
             all.len()
         ));
     }
@@ -667,6 +664,57 @@ pub fn fit_pairs(
         report,
         residuals,
     })
+}
+
+/// The target volume of pairs without a given one: the bounding box of
+/// the reference positions, each side at least [`MIN_SPREAD_MM`] (a
+/// planar grid still has a thickness).
+pub fn reference_volume(per_set: &[Vec<Pair>]) -> Option<TargetVolume> {
+    let points: Vec<[f64; 3]> = per_set
+        .iter()
+        .flatten()
+        .map(|p| {
+            let v = p.truth.translation.vector;
+            [v.x, v.y, v.z]
+        })
+        .collect();
+    let (lo, hi) = crate::core::coverage::bounding_box(&points)?;
+    Some(TargetVolume {
+        centre_mm: std::array::from_fn(|a| 0.5 * (lo[a] + hi[a])),
+        size_mm: std::array::from_fn(|a| (hi[a] - lo[a]).max(MIN_SPREAD_MM)),
+    })
+}
+
+/// The fit from pairs a reference has already paired (a robot, a phantom
+/// grid, a measuring arm): no latency, no set-up. The same candidates,
+/// cross-validation, gates and report as [`calibrate`]: one set is
+/// cross-validated by spatial K-fold, two by the paper's 2-fold scheme.
+/// The spike gate is off (the rows are no time series; each pair's
+/// `t_s` is its row number); the non-physical and residual gates apply.
+/// Every pair is a deliberate measurement, so one in a voxel samples it
+/// (`region.min_count` 1: a grid has one point per voxel, and the sweeps'
+/// rule of two would leave it no region at all).
+/// Without `options.volume`, the target volume is [`reference_volume`].
+pub fn fit_paired(
+    per_set: Vec<Vec<Pair>>,
+    options: &CalibrationOptions,
+) -> Result<Calibration, CalibrationError> {
+    if per_set.is_empty() || per_set.len() > 2 {
+        return Err(CalibrationError::Invalid(format!(
+            "a paired fit takes one or two sets of pairs, got {}",
+            per_set.len()
+        )));
+    }
+    let options = CalibrationOptions {
+        spike_gate: false,
+        volume: options.volume.or_else(|| reference_volume(&per_set)),
+        region: RegionOptions {
+            min_count: 1,
+            ..options.region
+        },
+        ..options.clone()
+    };
+    fit_pairs(per_set, LatencyReport::paired(), 0, 0, &options)
 }
 
 /// A quick accuracy estimate during a sweep (for the wizard's live display).

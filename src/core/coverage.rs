@@ -16,6 +16,33 @@ pub struct TargetVolume {
 impl TargetVolume {
     /// The paper's volume: 200 x 200 x 20 mm.
     pub const DEFAULT_SIZE_MM: [f64; 3] = [200.0, 200.0, 20.0];
+    /// Where the volume sits before any data say better: 200 mm in front of
+    /// the transmitter, along its z axis (mm).
+    pub const NOMINAL_CENTRE_MM: [f64; 3] = [0.0, 0.0, 200.0];
+
+    /// The paper's volume centred at `centre_mm`.
+    pub fn paper_size_at(centre_mm: [f64; 3]) -> Self {
+        Self {
+            centre_mm,
+            size_mm: Self::DEFAULT_SIZE_MM,
+        }
+    }
+
+    /// The paper's volume centred on the centroid of the finite points, or
+    /// at [`Self::NOMINAL_CENTRE_MM`] with none.
+    pub fn paper_size_around(points_mm: &[[f64; 3]]) -> Self {
+        let (sum, n) = points_mm
+            .iter()
+            .filter(|p| p.iter().all(|v| v.is_finite()))
+            .fold(([0.0; 3], 0usize), |(s, n), p| {
+                ([s[0] + p[0], s[1] + p[1], s[2] + p[2]], n + 1)
+            });
+        if n == 0 {
+            Self::paper_size_at(Self::NOMINAL_CENTRE_MM)
+        } else {
+            Self::paper_size_at(sum.map(|v| v / n as f64))
+        }
+    }
 }
 
 /// Voxel occupancy counts of a target volume, updated sample by sample

@@ -4,11 +4,16 @@
 //! no thread outlives a call: the only threads are the latency search's
 //! two scoped ones (`temporal::search`), joined before it returns.
 
+pub mod alarm;
 pub mod basis;
 pub mod calibration;
 pub mod clock;
 pub mod coverage;
+pub mod displacement;
+pub mod distortion;
+pub mod handeye;
 pub mod hybrid;
+pub mod live_pairs;
 pub mod model;
 pub mod pose;
 pub mod robust;

@@ -656,12 +656,16 @@ impl DistortionModel {
 
     /// `(e_p, q_e)` at a measured position, without the limiter. Shares one
     /// pass over the monomials when both fields are polynomials with the
-    /// same normalisation.
+    /// same normalisation, one cell lookup when both are splines baked on
+    /// the same grid.
     #[inline]
     pub fn predict(&self, p_mm: [f64; 3]) -> ([f64; 3], [f64; 3]) {
-        let (VectorField::Polynomial(pf), VectorField::Polynomial(of)) = (&self.position, &self.orientation)
-        else {
-            return (self.position.eval(p_mm), self.orientation.eval(p_mm));
+        let (pf, of) = match (&self.position, &self.orientation) {
+            (VectorField::Polynomial(pf), VectorField::Polynomial(of)) => (pf, of),
+            (VectorField::Spline(ps), VectorField::Spline(os)) => {
+                return SplineField::eval_pair(ps, os, p_mm);
+            }
+            _ => return (self.position.eval(p_mm), self.orientation.eval(p_mm)),
         };
         if pf.normalisation != of.normalisation {
             return (pf.eval(p_mm), of.eval(p_mm));

@@ -64,7 +64,8 @@ pub fn physical(pair: &Pair) -> bool {
         && (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt() <= MAX_ERROR_MM
 }
 
-fn median(v: &mut [f64]) -> f64 {
+/// Median of a slice (reorders it); NaN when empty.
+pub(crate) fn median(v: &mut [f64]) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }
@@ -134,7 +135,8 @@ pub fn residual_outliers(residuals_mm: &[f64]) -> Vec<bool> {
 }
 
 /// The first two gates on every sweep: the kept pairs and what was removed.
-pub fn clean(per_sweep: Vec<Vec<Pair>>) -> (Vec<Vec<Pair>>, Rejections) {
+/// `spike_gate` false skips the second (pairs that are no time series).
+pub fn clean(per_sweep: Vec<Vec<Pair>>, spike_gate: bool) -> (Vec<Vec<Pair>>, Rejections) {
     let mut rej = Rejections::default();
     let out = per_sweep
         .into_iter()
@@ -142,7 +144,11 @@ pub fn clean(per_sweep: Vec<Vec<Pair>>) -> (Vec<Vec<Pair>>, Rejections) {
             let before = sweep.len();
             let sweep: Vec<Pair> = sweep.into_iter().filter(physical).collect();
             rej.non_physical += before - sweep.len();
-            let bad = spikes(&sweep);
+            let bad = if spike_gate {
+                spikes(&sweep)
+            } else {
+                vec![false; sweep.len()]
+            };
             rej.spikes += bad.iter().filter(|b| **b).count();
             sweep
                 .into_iter()
@@ -193,7 +199,7 @@ mod tests {
     fn non_physical_pairs_and_residual_outliers_are_rejected() {
         let mut s = sweep(50);
         s[3].measured.translation.vector.x = 1.8e19;
-        let (kept, rej) = clean(vec![s]);
+        let (kept, rej) = clean(vec![s], true);
         assert_eq!((kept[0].len(), rej.non_physical), (49, 1));
         let mut r = vec![0.5; 100];
         r[7] = 9.0;

@@ -592,7 +592,8 @@ pub fn fit_candidate(
 /// (polynomials of every degree the folds support, then the splines),
 /// chosen independently. `sweeps` holds one or two sets of pairs
 /// (non-finite pairs removed by the caller); `normalisation` is shared by
-/// all polynomial fits.
+/// all polynomial fits. Phases: folds and their scored masks, every
+/// candidate's held-out errors, the CV table, the pick, the held-out points.
 pub fn select(
     sweeps: &[&[Pair]],
     normalisation: &Normalisation,
@@ -601,105 +602,20 @@ pub fn select(
     let folds = Folds::of(sweeps, options.k_folds)?;
     let total = folds.total();
     let (scored, fallback_folds) = scored_masks(&folds, &options.held_out_region);
-    let min_train = (0..folds.len())
-        .map(|f| total - folds.points[f].len())
-        .min()
-        .unwrap_or(0);
-    let enough = |terms: usize| min_train as f64 >= options.min_points_per_term * terms as f64;
-    let max_degree = options.max_degree.min(MAX_DEGREE);
-    let degrees: Vec<u32> = (0..=max_degree).filter(|&d| enough(n_terms(d))).collect();
-    let mut skipped: Vec<FieldFamily> = (0..=max_degree)
-        .filter(|d| !degrees.contains(d))
-        .map(|degree| FieldFamily::Polynomial { degree })
-        .collect();
-    let (mut errors, failed) = polynomial_errors(&folds, normalisation, &degrees);
-    skipped.extend(
-        failed
-            .into_iter()
-            .map(|degree| FieldFamily::Polynomial { degree }),
-    );
-    // splines on the tail of the best polynomial (by position CV), so
-    // heavy smoothing tends to it and light smoothing adds what it misses
-    let tail_degree = errors
+    let tried = candidate_errors(&folds, normalisation, options);
+    let notes = selection_notes(&tried, fallback_folds, options.min_points_per_term);
+    let sums: Vec<FoldSums> = tried.errors.iter().map(|c| fold_sums(c, &scored)).collect();
+    let scheme = folds.scheme;
+    let rows: Vec<CvRow> = tried
+        .errors
         .iter()
-        .map(|c| (c.candidate.degree().unwrap_or(0), mean_position_error(c)))
-        .min_by(|a, b| a.1.total_cmp(&b.1))
-        .map_or(1, |(d, _)| d.clamp(1, crate::core::spline::MAX_TAIL_DEGREE));
-    let mut spacings = options.spline_spacings_mm.clone();
-    spacings.sort_by(|a, b| b.total_cmp(a));
-    for spacing in spacings {
-        let centres = crate::core::spline::centres_of(&folds.all_points(), spacing).map_or(0, |c| c.len());
-        if centres == 0 || !enough(centres + n_terms(tail_degree)) {
-            continue;
-        }
-        let mut smoothings = options.spline_smoothings.clone();
-        smoothings.sort_by(|a, b| b.total_cmp(a));
-        errors.extend(spline_errors(
-            &folds,
-            spacing,
-            &smoothings,
-            tail_degree,
-            normalisation,
-        ));
-    }
-    let mut notes = vec![];
-    if !skipped.is_empty() {
-        let names: Vec<String> = skipped.iter().map(FieldFamily::label).collect();
-        notes.push(format!(
-            "not tried: {} (a training fold has fewer than {} points per term; {min_train} points)",
-            names.join(", "),
-            options.min_points_per_term
-        ));
-    }
-    if fallback_folds > 0 {
-        notes.push(format!(
-            "{fallback_folds} cross-validation fold(s) had too few held-out points inside the region of \
-             their training points and were scored on all of them (extrapolation included)"
-        ));
-    }
-    for c in errors.iter().filter(|c| c.rank_deficient) {
-        notes.push(format!(
-            "{}: the training points do not determine every term (too flat or too thin a sweep)",
-            c.candidate.label()
-        ));
-    }
-    let summed: Vec<(Vec<HeldOut>, Vec<HeldOut>)> = errors
-        .iter()
-        .map(|c| {
-            let mut all = vec![HeldOut::default(); folds.len()];
-            let mut sc = vec![HeldOut::default(); folds.len()];
-            for (f, errs) in c.per_fold.iter().enumerate() {
-                for (i, (de, dq)) in errs.iter().enumerate() {
-                    all[f].add(*de, *dq);
-                    if scored[f].get(i).copied().unwrap_or(true) {
-                        sc[f].add(*de, *dq);
-                    }
-                }
-            }
-            (all, sc)
-        })
-        .collect();
-    let average = |hs: &[HeldOut], value: &dyn Fn(&HeldOut) -> f64| -> f64 {
-        match folds.scheme {
-            // (eps + eps') / 2
-            CvScheme::TwoFold => {
-                hs.iter().map(|h| value(h) / h.points.max(1) as f64).sum::<f64>() / hs.len() as f64
-            }
-            // pooled mean over every held-out point
-            CvScheme::KFold { .. } => {
-                hs.iter().map(value).sum::<f64>() / hs.iter().map(|h| h.points).sum::<usize>().max(1) as f64
-            }
-        }
-    };
-    let rows: Vec<CvRow> = errors
-        .iter()
-        .zip(&summed)
-        .map(|(c, (all, sc))| CvRow {
+        .zip(&sums)
+        .map(|(c, s)| CvRow {
             candidate: c.candidate,
-            position_mm: average(sc, &|h| h.position_mm),
-            orientation_deg: average(sc, &|h| h.orientation_deg),
-            all_position_mm: average(all, &|h| h.position_mm),
-            all_orientation_deg: average(all, &|h| h.orientation_deg),
+            position_mm: s.average_scored(scheme, |h| h.position_mm),
+            orientation_deg: s.average_scored(scheme, |h| h.orientation_deg),
+            all_position_mm: s.average_all(scheme, |h| h.position_mm),
+            all_orientation_deg: s.average_all(scheme, |h| h.orientation_deg),
         })
         .collect();
     if rows.is_empty() {
@@ -712,11 +628,184 @@ pub fn select(
         r.orientation_deg
     });
     let (noise_mm, noise_deg) = pair_noise_rms(sweeps).unwrap_or((0.0, 0.0));
-    let (_, pos_scored) = &summed[pos];
-    let (_, ori_scored) = &summed[ori];
-    let held_out: Vec<HeldOutPoint> = (0..folds.len())
+    let held_out = held_out_points(&folds, &tried.errors[pos], &scored);
+    let scored_points: usize = sums[pos].scored.iter().map(|h| h.points).sum();
+    Ok(Selection {
+        report: CvReport {
+            scheme,
+            chosen_position: rows[pos].candidate,
+            chosen_orientation: rows[ori].candidate,
+            reason: format!("{pos_why} {ori_why}"),
+            estimated_accuracy_mm: noise_corrected(
+                rows[pos].position_mm,
+                sums[pos].average_scored(scheme, |h| h.position_sq),
+                noise_mm,
+            ),
+            estimated_accuracy_deg: noise_corrected(
+                rows[ori].orientation_deg,
+                sums[ori].average_scored(scheme, |h| h.orientation_sq),
+                noise_deg,
+            ),
+            eq18_position_mm: rows[pos].all_position_mm,
+            eq18_orientation_deg: rows[ori].all_orientation_deg,
+            noise_position_rms_mm: noise_mm,
+            noise_orientation_rms_deg: noise_deg,
+            held_out_inside_fraction: scored_points as f64 / total.max(1) as f64,
+            rows,
+        },
+        held_out,
+        skipped: tried.skipped,
+        notes,
+    })
+}
+
+/// Every candidate the folds support, with its held-out errors, and the
+/// ones not tried.
+struct TriedCandidates {
+    errors: Vec<CandidateErrors>,
+    skipped: Vec<FieldFamily>,
+    /// Points in the smallest training fold.
+    min_train: usize,
+}
+
+/// Held-out errors of the polynomials of every degree the smallest
+/// training fold supports, then of the splines on the tail of the best
+/// polynomial (by position CV), so heavy smoothing tends to it and light
+/// smoothing adds what it misses.
+fn candidate_errors(
+    folds: &Folds,
+    normalisation: &Normalisation,
+    options: &SelectionOptions,
+) -> TriedCandidates {
+    let total = folds.total();
+    let min_train = (0..folds.len())
+        .map(|f| total - folds.points[f].len())
+        .min()
+        .unwrap_or(0);
+    let enough = |terms: usize| min_train as f64 >= options.min_points_per_term * terms as f64;
+    let max_degree = options.max_degree.min(MAX_DEGREE);
+    let degrees: Vec<u32> = (0..=max_degree).filter(|&d| enough(n_terms(d))).collect();
+    let mut skipped: Vec<FieldFamily> = (0..=max_degree)
+        .filter(|d| !degrees.contains(d))
+        .map(|degree| FieldFamily::Polynomial { degree })
+        .collect();
+    let (mut errors, failed) = polynomial_errors(folds, normalisation, &degrees);
+    skipped.extend(
+        failed
+            .into_iter()
+            .map(|degree| FieldFamily::Polynomial { degree }),
+    );
+    let tail_degree = errors
+        .iter()
+        .map(|c| (c.candidate.degree().unwrap_or(0), mean_position_error(c)))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map_or(1, |(d, _)| d.clamp(1, crate::core::spline::MAX_TAIL_DEGREE));
+    let mut spacings = options.spline_spacings_mm.clone();
+    spacings.sort_by(|a, b| b.total_cmp(a));
+    let mut smoothings = options.spline_smoothings.clone();
+    smoothings.sort_by(|a, b| b.total_cmp(a));
+    for spacing in spacings {
+        let centres = crate::core::spline::centres_of(&folds.all_points(), spacing).map_or(0, |c| c.len());
+        if centres == 0 || !enough(centres + n_terms(tail_degree)) {
+            continue;
+        }
+        errors.extend(spline_errors(
+            folds,
+            spacing,
+            &smoothings,
+            tail_degree,
+            normalisation,
+        ));
+    }
+    TriedCandidates {
+        errors,
+        skipped,
+        min_train,
+    }
+}
+
+/// What the operator should know about the selection, in words.
+fn selection_notes(tried: &TriedCandidates, fallback_folds: usize, min_points_per_term: f64) -> Vec<String> {
+    let mut notes = vec![];
+    if !tried.skipped.is_empty() {
+        let names: Vec<String> = tried.skipped.iter().map(FieldFamily::label).collect();
+        notes.push(format!(
+            "not tried: {} (a training fold has fewer than {} points per term; {} points)",
+            names.join(", "),
+            min_points_per_term,
+            tried.min_train
+        ));
+    }
+    if fallback_folds > 0 {
+        notes.push(format!(
+            "{fallback_folds} cross-validation fold(s) had too few held-out points inside the region of \
+             their training points and were scored on all of them (extrapolation included)"
+        ));
+    }
+    for c in tried.errors.iter().filter(|c| c.rank_deficient) {
+        notes.push(format!(
+            "{}: the training points do not determine every term (too flat or too thin a sweep)",
+            c.candidate.label()
+        ));
+    }
+    notes
+}
+
+/// One candidate's held-out errors summed per fold: over every held-out
+/// point, and over the scored (inside) ones.
+struct FoldSums {
+    all: Vec<HeldOut>,
+    scored: Vec<HeldOut>,
+}
+
+fn fold_sums(c: &CandidateErrors, scored: &[Vec<bool>]) -> FoldSums {
+    let mut all = vec![HeldOut::default(); c.per_fold.len()];
+    let mut sc = vec![HeldOut::default(); c.per_fold.len()];
+    for (f, errs) in c.per_fold.iter().enumerate() {
+        for (i, (de, dq)) in errs.iter().enumerate() {
+            all[f].add(*de, *dq);
+            if scored.get(f).and_then(|m| m.get(i)).copied().unwrap_or(true) {
+                sc[f].add(*de, *dq);
+            }
+        }
+    }
+    FoldSums { all, scored: sc }
+}
+
+impl FoldSums {
+    fn average_scored(&self, scheme: CvScheme, value: impl Fn(&HeldOut) -> f64) -> f64 {
+        cv_average(scheme, &self.scored, value)
+    }
+
+    fn average_all(&self, scheme: CvScheme, value: impl Fn(&HeldOut) -> f64) -> f64 {
+        cv_average(scheme, &self.all, value)
+    }
+}
+
+/// The CV error of per-fold sums: the mean of the folds' means for 2-fold
+/// (the paper's (eps + eps') / 2), the pooled mean over every held-out
+/// point for K-fold.
+fn cv_average(scheme: CvScheme, folds: &[HeldOut], value: impl Fn(&HeldOut) -> f64) -> f64 {
+    match scheme {
+        CvScheme::TwoFold => {
+            folds
+                .iter()
+                .map(|h| value(h) / h.points.max(1) as f64)
+                .sum::<f64>()
+                / folds.len() as f64
+        }
+        CvScheme::KFold { .. } => {
+            folds.iter().map(value).sum::<f64>() / folds.iter().map(|h| h.points).sum::<usize>().max(1) as f64
+        }
+    }
+}
+
+/// The chosen position candidate's held-out points, each with its error,
+/// whether CV scored it, and its distance to the nearest training point.
+fn held_out_points(folds: &Folds, chosen: &CandidateErrors, scored: &[Vec<bool>]) -> Vec<HeldOutPoint> {
+    (0..folds.len())
         .flat_map(|f| {
-            let errs = &errors[pos].per_fold[f];
+            let errs = &chosen.per_fold[f];
             let scored = &scored[f];
             let distances = crate::core::coverage::nearest_distances_mm(
                 &folds.training_points(f),
@@ -736,35 +825,7 @@ pub fn select(
                 })
                 .collect::<Vec<_>>()
         })
-        .collect();
-    let scored_points: usize = pos_scored.iter().map(|h| h.points).sum();
-    Ok(Selection {
-        report: CvReport {
-            scheme: folds.scheme,
-            chosen_position: rows[pos].candidate,
-            chosen_orientation: rows[ori].candidate,
-            reason: format!("{pos_why} {ori_why}"),
-            estimated_accuracy_mm: noise_corrected(
-                rows[pos].position_mm,
-                average(pos_scored, &|h| h.position_sq),
-                noise_mm,
-            ),
-            estimated_accuracy_deg: noise_corrected(
-                rows[ori].orientation_deg,
-                average(ori_scored, &|h| h.orientation_sq),
-                noise_deg,
-            ),
-            eq18_position_mm: rows[pos].all_position_mm,
-            eq18_orientation_deg: rows[ori].all_orientation_deg,
-            noise_position_rms_mm: noise_mm,
-            noise_orientation_rms_deg: noise_deg,
-            held_out_inside_fraction: scored_points as f64 / total.max(1) as f64,
-            rows,
-        },
-        held_out,
-        skipped,
-        notes,
-    })
+        .collect()
 }
 
 /// The simplest row within `tolerance` of the best score (rows are in

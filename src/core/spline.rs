@@ -351,13 +351,98 @@ impl TryFrom<SplineData> for SplineField {
     }
 }
 
-/// A field sampled on a regular grid (x fastest).
+/// A field sampled on a regular grid (x fastest, `[x, y, z]` interleaved
+/// per node, so a cell's corners are four runs of two adjacent nodes).
 #[derive(Debug, Clone, PartialEq, Default)]
 struct Bake {
     origin_mm: [f64; 3],
     step_mm: f64,
+    /// `1 / step_mm`: exact, the step being a power of two (see
+    /// [`BAKE_STEP_MM`]), so multiplying is dividing, bit for bit.
+    inv_step: f64,
     dims: [usize; 3],
+    /// `dims - 1` as floats (the last node's coordinate per axis).
+    last: [f64; 3],
+    /// Offsets from a cell's first node of its four runs of two corners
+    /// (x, x + 1), in the order of the weights' bits (x = 1, y = 2, z = 4).
+    runs: [usize; 4],
     values: Vec<[f64; 3]>,
+}
+
+/// Where a point falls in a bake: its cell's first node and the weights of
+/// the cell's eight corners.
+struct Cell {
+    base: usize,
+    weights: [f64; 8],
+}
+
+impl Bake {
+    fn new(origin_mm: [f64; 3], step_mm: f64, dims: [usize; 3], values: Vec<[f64; 3]>) -> Self {
+        let (nx, nxy) = (dims[0], dims[0] * dims[1]);
+        Self {
+            origin_mm,
+            step_mm,
+            inv_step: 1.0 / step_mm,
+            dims,
+            last: dims.map(|n| n.saturating_sub(1) as f64),
+            runs: [0, nx, nxy, nxy + nx],
+            values,
+        }
+    }
+
+    /// Same origin, step and size (then cells and weights are shared).
+    #[inline]
+    fn same_grid(&self, other: &Self) -> bool {
+        self.origin_mm == other.origin_mm
+            && self.step_mm == other.step_mm
+            && self.dims == other.dims
+            && self.values.len() == other.values.len()
+    }
+
+    /// The cell holding `p_mm` (upper faces belong to the last cell); None
+    /// outside the grid, for non-finite input or an empty bake.
+    #[inline]
+    fn cell(&self, p_mm: [f64; 3]) -> Option<Cell> {
+        if self.values.is_empty() {
+            return None;
+        }
+        let mut k = [0usize; 3];
+        let mut f = [0.0; 3];
+        for a in 0..3 {
+            let x = (p_mm[a] - self.origin_mm[a]) * self.inv_step;
+            // NaN fails too; a valid bake has at least two nodes per axis
+            if !(x >= 0.0 && x <= self.last[a]) {
+                return None;
+            }
+            k[a] = (x as usize).min(self.dims[a] - 2);
+            f[a] = x - k[a] as f64;
+        }
+        let wx = [1.0 - f[0], f[0]];
+        let wy = [1.0 - f[1], f[1]];
+        let wz = [1.0 - f[2], f[2]];
+        let weights = std::array::from_fn(|c| wx[c & 1] * wy[(c >> 1) & 1] * wz[c >> 2]);
+        Some(Cell {
+            base: k[0] + self.dims[0] * k[1] + self.dims[0] * self.dims[1] * k[2],
+            weights,
+        })
+    }
+
+    /// The interpolated value in a cell of this grid.
+    #[inline]
+    fn at(&self, cell: &Cell) -> [f64; 3] {
+        let mut out = [0.0; 3];
+        // corners in weight order, summed from zero (as a plain loop over
+        // the eight would: the same bits)
+        for (w, off) in cell.weights.chunks_exact(2).zip(self.runs) {
+            let run = &self.values[cell.base + off..][..2];
+            for (w, v) in w.iter().zip(run) {
+                out[0] += w * v[0];
+                out[1] += w * v[1];
+                out[2] += w * v[2];
+            }
+        }
+        out
+    }
 }
 
 impl SplineField {
@@ -402,37 +487,24 @@ impl SplineField {
     /// domain, the exact sum outside. Does not allocate.
     #[inline]
     pub fn eval(&self, p_mm: [f64; 3]) -> [f64; 3] {
-        let b = &*self.bake;
-        if b.values.is_empty() {
-            return self.eval_exact(p_mm);
+        match self.bake.cell(p_mm) {
+            Some(cell) => self.bake.at(&cell),
+            None => self.eval_exact(p_mm),
         }
-        let mut i = [0usize; 3];
-        let mut f = [0.0; 3];
-        for a in 0..3 {
-            let x = (p_mm[a] - b.origin_mm[a]) / b.step_mm;
-            if !(x >= 0.0 && x <= (b.dims[a] - 1) as f64) {
-                return self.eval_exact(p_mm);
-            }
-            let k = (x as usize).min(b.dims[a] - 2);
-            i[a] = k;
-            f[a] = x - k as f64;
-        }
-        let (nx, nxy) = (b.dims[0], b.dims[0] * b.dims[1]);
-        let base = i[0] + nx * i[1] + nxy * i[2];
-        let mut out = [0.0; 3];
-        for (corner, off) in [0, 1, nx, nx + 1, nxy, nxy + 1, nxy + nx, nxy + nx + 1]
-            .iter()
-            .enumerate()
+    }
+
+    /// Two fields at one point (e.g. a model's position and orientation
+    /// fields): when both are baked on the same grid, the cell and its
+    /// weights are found once. Each value is bit for bit what
+    /// [`Self::eval`] gives.
+    #[inline]
+    pub fn eval_pair(a: &Self, b: &Self, p_mm: [f64; 3]) -> ([f64; 3], [f64; 3]) {
+        if a.bake.same_grid(&b.bake)
+            && let Some(cell) = a.bake.cell(p_mm)
         {
-            let w = (if corner & 1 == 1 { f[0] } else { 1.0 - f[0] })
-                * (if corner & 2 == 2 { f[1] } else { 1.0 - f[1] })
-                * (if corner & 4 == 4 { f[2] } else { 1.0 - f[2] });
-            let v = b.values[base + off];
-            out[0] += w * v[0];
-            out[1] += w * v[1];
-            out[2] += w * v[2];
+            return (a.bake.at(&cell), b.bake.at(&cell));
         }
-        out
+        (a.eval(p_mm), b.eval(p_mm))
     }
 
     fn make_bake(&self) -> Bake {
@@ -447,22 +519,35 @@ impl SplineField {
                 _ => step *= 2.0,
             }
         };
-        let mut values = Vec::with_capacity(dims[0] * dims[1] * dims[2]);
-        for z in 0..dims[2] {
-            for y in 0..dims[1] {
-                for x in 0..dims[0] {
-                    let idx = [x, y, z];
-                    let p = std::array::from_fn(|a| d.domain_min_mm[a] + idx[a] as f64 * step);
-                    values.push(self.eval_exact(p));
-                }
+        // every node on its own, so the grid's rows are shared out among
+        // the cores (a bake is ~10^5 exact sums: a noticeable pause when a
+        // model is loaded to correct a file)
+        let mut values = vec![[0.0; 3]; dims[0] * dims[1] * dims[2]];
+        let rows = dims[1] * dims[2];
+        let threads = std::thread::available_parallelism()
+            .map_or(1, |n| n.get())
+            .clamp(1, 16);
+        let rows_per_part = rows.div_ceil(threads).max(1);
+        let bake_rows = |first_row: usize, part: &mut [[f64; 3]]| {
+            for (k, v) in part.iter_mut().enumerate() {
+                let (x, row) = (k % dims[0], first_row + k / dims[0]);
+                let idx = [x, row % dims[1], row / dims[1]];
+                let p = std::array::from_fn(|a| d.domain_min_mm[a] + idx[a] as f64 * step);
+                *v = self.eval_exact(p);
             }
-        }
-        Bake {
-            origin_mm: d.domain_min_mm,
-            step_mm: step,
-            dims,
-            values,
-        }
+        };
+        let bake_rows = &bake_rows;
+        std::thread::scope(|s| {
+            let mut parts = values.chunks_mut(rows_per_part * dims[0]).enumerate();
+            let first = parts.next();
+            for (i, part) in parts {
+                s.spawn(move || bake_rows(i * rows_per_part, part));
+            }
+            if let Some((_, part)) = first {
+                bake_rows(0, part);
+            }
+        });
+        Bake::new(d.domain_min_mm, step, dims, values)
     }
 }
 
@@ -584,6 +669,85 @@ mod tests {
         // outside the baked domain: the exact sum
         let far = [400.0, 0.0, 200.0];
         assert_eq!(f.eval(far), f.eval_exact(far));
+    }
+
+    /// Trilinear interpolation written out plainly (divide by the step,
+    /// weight each corner by its three factors, add in corner order): what
+    /// the bake's lookup must give, bit for bit.
+    fn plain_trilinear(b: &Bake, p: [f64; 3]) -> Option<[f64; 3]> {
+        let mut i = [0usize; 3];
+        let mut f = [0.0; 3];
+        for a in 0..3 {
+            let x = (p[a] - b.origin_mm[a]) / b.step_mm;
+            if !(x >= 0.0 && x <= (b.dims[a] - 1) as f64) {
+                return None;
+            }
+            i[a] = (x as usize).min(b.dims[a] - 2);
+            f[a] = x - i[a] as f64;
+        }
+        let (nx, nxy) = (b.dims[0], b.dims[0] * b.dims[1]);
+        let base = i[0] + nx * i[1] + nxy * i[2];
+        let mut out = [0.0; 3];
+        for (corner, off) in [0, 1, nx, nx + 1, nxy, nxy + 1, nxy + nx, nxy + nx + 1]
+            .iter()
+            .enumerate()
+        {
+            let w = (if corner & 1 == 1 { f[0] } else { 1.0 - f[0] })
+                * (if corner & 2 == 2 { f[1] } else { 1.0 - f[1] })
+                * (if corner & 4 == 4 { f[2] } else { 1.0 - f[2] });
+            let v = b.values[base + off];
+            for a in 0..3 {
+                out[a] += w * v[a];
+            }
+        }
+        Some(out)
+    }
+
+    #[test]
+    fn the_bake_lookup_is_plain_trilinear_interpolation_bit_for_bit() {
+        let pts = slab_points();
+        let vals: Vec<[f64; 3]> = pts.iter().map(|p| bump(*p)).collect();
+        let f = fit_field(&pts, &vals, 20.0, 1e-6, 1).unwrap();
+        let g = fit_field(
+            &pts,
+            &vals.iter().map(|v| [v[2], v[0], -v[1]]).collect::<Vec<_>>(),
+            20.0,
+            1e-6,
+            1,
+        )
+        .unwrap();
+        // the rows were baked on several threads: each node is its exact sum
+        let b = &*f.bake;
+        for (k, v) in b.values.iter().enumerate().step_by(97) {
+            let idx = [
+                k % b.dims[0],
+                (k / b.dims[0]) % b.dims[1],
+                k / (b.dims[0] * b.dims[1]),
+            ];
+            let p = std::array::from_fn(|a| b.origin_mm[a] + idx[a] as f64 * b.step_mm);
+            assert_eq!(*v, f.eval_exact(p), "node {k}");
+        }
+        let mut inside = 0;
+        for i in 0..20_000 {
+            let t = i as f64 * 0.61;
+            // across the domain, its faces and edges, and beyond it
+            let p = [
+                -130.0 + (t * 1.7) % 260.0,
+                -125.0 + (t * 2.3) % 250.0,
+                165.0 + (t * 0.37) % 70.0,
+            ];
+            let p = if i % 50 == 0 { b.origin_mm } else { p };
+            match plain_trilinear(b, p) {
+                Some(want) => {
+                    inside += 1;
+                    assert_eq!(f.eval(p), want, "{p:?}");
+                    let (a, c) = SplineField::eval_pair(&f, &g, p);
+                    assert_eq!((a, c), (want, plain_trilinear(&g.bake, p).unwrap()), "{p:?}");
+                }
+                None => assert_eq!(f.eval(p), f.eval_exact(p), "{p:?}"),
+            }
+        }
+        assert!(inside > 10_000, "{inside}");
     }
 
     #[test]

@@ -1,8 +1,11 @@
-//! File formats: recording CSV, setup JSON, pose CSV, model and report JSON,
-//! PLUS sequence files; and the atomic write every user file goes through.
+//! File formats: recording CSV, setup JSON, pose CSV, pairs CSV, model and
+//! report JSON, PLUS sequence files, displacement fields for 3D Slicer;
+//! and the atomic write every user file goes through.
 
+pub mod displacement_field;
 pub mod model;
 pub mod numtext;
+pub mod pairs_csv;
 pub mod plus;
 pub mod pose_csv;
 pub mod recording;
@@ -103,6 +106,93 @@ impl<R: std::io::Read> LineReader<R> {
             } else {
                 self.end += n;
             }
+        }
+    }
+}
+
+impl<R> LineReader<R> {
+    /// The input and the bytes read from it but not yet handed out.
+    pub fn into_parts(self) -> (R, Vec<u8>) {
+        let mut buf = self.buf;
+        buf.truncate(self.end);
+        buf.drain(..self.start);
+        (self.input, buf)
+    }
+}
+
+/// Reads a text input in blocks of whole lines (each ends at a line break,
+/// but the last, which ends where the input does), for parsing blocks on
+/// several threads. Reads go straight into the caller's buffer; only the
+/// partial line at a block's end is copied, to start the next block.
+pub struct BlockReader<R> {
+    input: R,
+    carry: Vec<u8>,
+    eof: bool,
+}
+
+impl<R: std::io::Read> BlockReader<R> {
+    /// Blocks of `input`, starting with the bytes `pending` (e.g. the rest
+    /// of a [`LineReader`]'s buffer after a header).
+    pub fn new(input: R, pending: Vec<u8>) -> Self {
+        Self {
+            input,
+            carry: pending,
+            eof: false,
+        }
+    }
+
+    /// Fill the start of `block` with whole lines: at least `target` bytes
+    /// where the input holds that much more, fewer at its end; returns
+    /// their length (0: the input is exhausted). `block` is scratch space
+    /// beyond that (grown when needed, never cleared: reused buffers cost
+    /// nothing). On an error (a read failed, or a line is longer than
+    /// [`MAX_LINE_BYTES`]: `InvalidData`), the length of the complete lines
+    /// before the failing one comes with it, and the reader ends.
+    pub fn next_block(
+        &mut self,
+        block: &mut Vec<u8>,
+        target: usize,
+    ) -> Result<usize, (usize, std::io::Error)> {
+        let target = target.max(1);
+        let mut filled = self.carry.len();
+        if block.len() < filled {
+            block.resize(filled, 0);
+        }
+        block[..filled].copy_from_slice(&self.carry);
+        self.carry.clear();
+        loop {
+            if self.eof {
+                return Ok(filled);
+            }
+            let line_end = memchr::memrchr(b'\n', &block[..filled]).map_or(0, |k| k + 1);
+            if filled >= target && line_end > 0 {
+                self.carry.extend_from_slice(&block[line_end..filled]);
+                return Ok(line_end);
+            }
+            if filled - line_end > MAX_LINE_BYTES {
+                self.eof = true;
+                let e = std::io::Error::new(
+                    std::io::ErrorKind::InvalidData,
+                    format!("line longer than {MAX_LINE_BYTES} bytes"),
+                );
+                return Err((line_end, e));
+            }
+            let want = filled + target.max(64 * 1024);
+            if block.len() < want {
+                block.resize(want, 0);
+            }
+            let n = loop {
+                match self.input.read(&mut block[filled..]) {
+                    Ok(n) => break n,
+                    Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                    Err(e) => {
+                        self.eof = true;
+                        return Err((line_end, e));
+                    }
+                }
+            };
+            filled += n;
+            self.eof = n == 0;
         }
     }
 }

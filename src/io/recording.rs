@@ -21,7 +21,7 @@
 use crate::core::pose::{Pose, PoseError};
 use crate::core::sample::{Device, Recording, Sample, Tool};
 use crate::io::FormatError;
-use crate::io::numtext::{push_f64, push_u64, split_fields};
+use crate::io::numtext::{FieldCursor, plain_line, push_f64, push_u64, split_fields};
 use crate::io::pose_csv::push_pose;
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use std::io::Write;
@@ -44,8 +44,8 @@ pub fn read_recording(path: &Path) -> Result<Recording, FormatError> {
 
 /// Parse recording CSV text; `path` is only used in error messages.
 ///
-/// Large texts are parsed on two threads (each half of the rows, split at a
-/// line break), then the timestamps are checked in file order; if anything
+/// Large texts are parsed on one thread per core (each a part of the rows,
+/// split at line breaks), then the timestamps are checked in file order; if anything
 /// is wrong, the text is parsed again in order, so the error reported is
 /// always the first one in the file, with its line.
 pub fn parse_recording(text: &str, path: &Path) -> Result<Recording, FormatError> {
@@ -56,30 +56,44 @@ pub fn parse_recording(text: &str, path: &Path) -> Result<Recording, FormatError
         // header errors: the sequential parser words them
         _ => return parse_sequential(text, path),
     };
-    if body.len() < PARALLEL_MIN_BYTES {
+    let threads = std::thread::available_parallelism().map_or(2, |n| n.get().clamp(1, 8));
+    if body.len() < PARALLEL_MIN_BYTES || threads < 2 {
         return parse_sequential(text, path);
     }
-    let mid = body.len() / 2;
-    let cut = body.as_bytes()[mid..]
-        .iter()
-        .position(|&b| b == b'\n')
-        .map_or(body.len(), |k| mid + k + 1);
-    let (a, b) = body.split_at(cut);
-    let (ra, rb) = std::thread::scope(|s| {
-        let hb = s.spawn(|| parse_rows_unchecked(b, with_frame));
-        let ra = parse_rows_unchecked(a, with_frame);
-        (ra, hb.join().unwrap_or(None))
-    });
-    match (ra, rb) {
-        (Some(mut sa), Some(sb)) => {
-            sa.extend_from_slice(&sb);
-            if timestamps_monotonic(&sa) {
-                return Ok(Recording { samples: sa });
-            }
-            parse_sequential(text, path)
-        }
-        _ => parse_sequential(text, path),
+    // one part per core, each cut after a line break
+    let mut parts = Vec::with_capacity(threads);
+    let mut rest = body;
+    for k in (1..=threads).rev() {
+        let want = rest.len() / k;
+        let cut = memchr::memchr(b'\n', &rest.as_bytes()[want..]).map_or(rest.len(), |i| want + i + 1);
+        let (part, after) = rest.split_at(cut);
+        parts.push(part);
+        rest = after;
     }
+    let results: Vec<Option<Vec<Sample>>> = std::thread::scope(|s| {
+        let handles: Vec<_> = parts[1..]
+            .iter()
+            .map(|part| s.spawn(move || parse_rows_unchecked(part, with_frame)))
+            .collect();
+        let first = parse_rows_unchecked(parts[0], with_frame);
+        std::iter::once(first)
+            .chain(handles.into_iter().map(|h| h.join().unwrap_or(None)))
+            .collect()
+    });
+    let Some(mut parsed) = results.into_iter().collect::<Option<Vec<_>>>() else {
+        return parse_sequential(text, path);
+    };
+    // the first part grows in place (a large block is remapped, not copied)
+    let mut all = std::mem::take(&mut parsed[0]);
+    all.reserve_exact(parsed[1..].iter().map(Vec::len).sum());
+    for p in &parsed[1..] {
+        all.extend_from_slice(p);
+    }
+    drop(parsed);
+    if timestamps_monotonic(&all) {
+        return Ok(Recording { samples: all });
+    }
+    parse_sequential(text, path)
 }
 
 /// Bodies smaller than this are parsed on one thread.
@@ -113,7 +127,18 @@ fn split_header(text: &str) -> Option<Result<(bool, &str), ()>> {
 /// error (the caller then finds it with [`parse_sequential`]).
 fn parse_rows_unchecked(body: &str, with_frame: bool) -> Option<Vec<Sample>> {
     let mut samples = Vec::with_capacity(body.len() / 70);
-    for line in body.lines() {
+    let bytes = body.as_bytes();
+    let mut start = 0;
+    while start < bytes.len() {
+        let end = memchr::memchr(b'\n', &bytes[start..]).map_or(bytes.len(), |k| start + k);
+        let raw = &bytes[start..end];
+        // (`\n` is a char boundary: these slices are text)
+        let line = &body[start..end];
+        start = end + 1;
+        if let Some(s) = plain_line(raw).and_then(|l| parse_row_fast(l, with_frame)) {
+            samples.push(s);
+            continue;
+        }
         let l = line.trim();
         if l.is_empty() || l.starts_with('#') {
             continue;
@@ -136,6 +161,61 @@ fn timestamps_monotonic(samples: &[Sample]) -> bool {
 
 /// Parse one data row (trimmed, not a comment).
 fn parse_row(l: &str, with_frame: bool) -> Result<Sample, String> {
+    match parse_row_fast(l.as_bytes(), with_frame) {
+        Some(s) => Ok(s),
+        None => parse_row_checked(l, with_frame),
+    }
+}
+
+/// The fast path of [`parse_row`]: a well-formed row read field by field
+/// without splitting the line first, or None for anything unusual (then
+/// [`parse_row_checked`] decides, with its message). Where it gives a
+/// sample, it is the one `parse_row_checked` gives (tested).
+#[inline]
+fn parse_row_fast(l: &[u8], with_frame: bool) -> Option<Sample> {
+    let (device, tool, rest) = if let Some(r) = l.strip_prefix(b"magnetic,receiver,") {
+        (Device::Magnetic, Tool::Receiver, r)
+    } else if let Some(r) = l.strip_prefix(b"optical,stylus,") {
+        (Device::Optical, Tool::Stylus, r)
+    } else if let Some(r) = l.strip_prefix(b"optical,generator,") {
+        (Device::Optical, Tool::Generator, r)
+    } else {
+        return None;
+    };
+    let mut f = FieldCursor::new(rest);
+    let t_host_s = f.number()?;
+    if !t_host_s.is_finite() {
+        return None;
+    }
+    let valid = f.flag()?;
+    let mut v = [0.0; 7];
+    for x in &mut v {
+        *x = f.number()?;
+    }
+    // (invalid rows, non-finite values, quaternions far from unit: the
+    // careful path)
+    let tool_in_device = pose_from_values(&v).ok()?;
+    let frame = if with_frame {
+        match f.text()? {
+            "" => None,
+            s => Some(s.parse::<u64>().ok()?),
+        }
+    } else {
+        None
+    };
+    f.finished().then_some(Sample {
+        device,
+        tool,
+        t_host_s,
+        valid,
+        tool_in_device,
+        frame,
+    })
+}
+
+/// The careful parser of a data row: every field split out and checked,
+/// the first fault named.
+fn parse_row_checked(l: &str, with_frame: bool) -> Result<Sample, String> {
     let n_fields = if with_frame { 12 } else { 11 };
     let mut f = [""; 12];
     let count = split_fields(l, &mut f);
@@ -245,7 +325,7 @@ fn parse_sequential(text: &str, path: &Path) -> Result<Recording, FormatError> {
 
 /// Parse a number; the message names the offending text.
 pub(crate) fn parse_f64(s: &str) -> Result<f64, String> {
-    s.parse::<f64>().map_err(|_| format!("`{s}` is not a number"))
+    crate::io::numtext::parse_f64(s).map_err(|_| format!("`{s}` is not a number"))
 }
 
 /// Parse the `valid` column (`1` / `0`).
@@ -475,6 +555,70 @@ mod tests {
         let q = rec.samples[2].tool_in_device.rotation;
         assert!((q.k - 1.0).abs() < 1e-12 && q.w.abs() < 1e-12);
         assert_eq!(rec.samples[2].frame, None);
+    }
+
+    #[test]
+    fn the_fast_row_parser_gives_the_careful_parsers_sample_or_leaves_the_line_to_it() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(79);
+        let heads = [
+            "magnetic,receiver",
+            "optical,stylus",
+            "optical,generator",
+            "magnetic,stylus",
+            "optical, stylus",
+            "optical,receiver",
+        ];
+        let mut fast_rows = 0;
+        for i in 0..60_000 {
+            let with_frame = i % 2 == 0;
+            // `plain`: a known device and tool, every field as `{}` writes it
+            let h = rng.random_range(0..heads.len());
+            let head = heads[h];
+            let valid = ["1", "0", "1", "7"][rng.random_range(0..4)];
+            let mut plain = h < 3 && valid != "7";
+            let q: [f64; 4] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+            let n = q.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-9);
+            let mut fields = vec![
+                head.to_string(),
+                format!("{}", rng.random_range(0.0..1e5)),
+                valid.to_string(),
+            ];
+            for k in 0..7 {
+                let v = if k < 3 {
+                    rng.random_range(-300.0..300.0)
+                } else {
+                    q[k - 3] / n
+                };
+                let clean = rng.random_bool(0.9);
+                plain &= clean;
+                fields.push(if clean {
+                    format!("{v}")
+                } else {
+                    crate::io::pose_csv::tests::number_text(&mut rng, v)
+                });
+            }
+            if with_frame {
+                let frame = ["", "12", "+3", "-1", "x", "18446744073709551616"][rng.random_range(0..6)];
+                plain &= frame.is_empty() || frame == "12" || frame == "+3";
+                fields.push(frame.to_string());
+            }
+            let mut line = fields.join(",");
+            if rng.random_bool(0.3) {
+                line = crate::io::pose_csv::tests::mutate(&mut rng, &line);
+                plain = false;
+            }
+            let careful = parse_row_checked(&line, with_frame);
+            match parse_row_fast(line.as_bytes(), with_frame) {
+                Some(s) => {
+                    fast_rows += 1;
+                    let careful = careful.unwrap_or_else(|e| panic!("`{line}`: fast {s:?}, careful {e}"));
+                    assert_eq!(format!("{s:?}"), format!("{careful:?}"), "`{line}`");
+                }
+                None => assert!(!plain || careful.is_err(), "`{line}` left to the careful parser"),
+            }
+        }
+        assert!(fast_rows > 5_000, "{fast_rows} on the fast path");
     }
 
     #[test]

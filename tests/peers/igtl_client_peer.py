@@ -7,7 +7,9 @@ every message with pyigtl (header parse, CRC-64 check, unpack).
 
 Prints "CONNECTED", then one JSON line per TRANSFORM:
 {"device", "timestamp", "matrix" (4x4), "metadata", "header_version"},
-a line {"type": ...} for other types, and "DONE" after `--count`
+per STATUS {"device", "timestamp", "code", "subcode", "error_name",
+"message", "metadata", "header_version"}, a line {"type": ...} for
+other types, and "DONE" after `--count`
 transforms or when the server closes.
 """
 import argparse
@@ -18,6 +20,13 @@ import sys
 
 import pyigtl
 from pyigtl.messages import CRC64, MessageBase
+
+
+class RawContent(MessageBase):
+    """A message whose content pyigtl does not decode: kept as bytes."""
+
+    def _unpack_content(self, content):
+        self.content = content
 
 
 def recv_exact(sock, n):
@@ -65,6 +74,20 @@ def main():
             break
         if CRC64(body) != crc:
             print(json.dumps({"error": "bad CRC", "type": fields["message_type"]}), flush=True)
+            continue
+        if fields["message_type"] == "STATUS":
+            # pyigtl has no STATUS class: its header, extended header and
+            # metadata parsing, with the content decoded here from the
+            # OpenIGTLink STATUS layout (uint16 code, int64 subcode,
+            # char[20] error name, NUL-terminated message)
+            msg = RawContent()
+            msg.unpack(fields, body)
+            code, subcode = struct.unpack(">Hq", msg.content[:10])
+            name = msg.content[10:30].split(b"\0", 1)[0].decode()
+            text = msg.content[30:].split(b"\0", 1)[0].decode()
+            print(json.dumps({"type": "STATUS", "device": msg.device_name, "timestamp": msg.timestamp,
+                              "code": code, "subcode": subcode, "error_name": name, "message": text,
+                              "metadata": msg.metadata, "header_version": msg.header_version}), flush=True)
             continue
         msg = MessageBase.create_message(fields["message_type"])
         if msg is None:

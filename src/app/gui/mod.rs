@@ -6,7 +6,10 @@
 //! the display rate while something moves on screen (a capture running,
 //! verify) and once a second otherwise (device status), never continuously.
 
+mod background;
+mod distortion;
 mod results;
+mod rig;
 mod save;
 mod setup;
 mod sweep;
@@ -37,6 +40,13 @@ pub const IDLE_REPAINT_MS: u64 = 3000;
 /// offers its path field).
 pub trait SaveDialog: Send + Sync {
     fn pick(&self, suggested: &Path) -> Option<PathBuf>;
+
+    /// An existing file to open (`what` names it, `extensions` filter it;
+    /// empty = any); `None` when cancelled or there is no dialog (then the
+    /// path fields are the way).
+    fn pick_open(&self, _what: &str, _extensions: &[&str], _start_dir: Option<&Path>) -> Option<PathBuf> {
+        None
+    }
 }
 
 /// The native dialog (rfd over the xdg desktop portal on Linux).
@@ -53,6 +63,17 @@ impl SaveDialog for NativeDialog {
         }
         d.save_file()
     }
+
+    fn pick_open(&self, what: &str, extensions: &[&str], start_dir: Option<&Path>) -> Option<PathBuf> {
+        let mut d = rfd::FileDialog::new().set_title(format!("Open {what}"));
+        if !extensions.is_empty() {
+            d = d.add_filter(what, extensions);
+        }
+        if let Some(dir) = start_dir.filter(|p| p.is_dir()) {
+            d = d.set_directory(dir);
+        }
+        d.pick_file()
+    }
 }
 
 /// No dialog at all (as on a machine without a portal): always `None`.
@@ -64,13 +85,17 @@ impl SaveDialog for NoDialog {
     }
 }
 
-/// Which screen a demo run opens on (`EMCAL_DEMO=sweep|results`), for screenshots.
+/// Which screen a demo run opens on (`EMCAL_DEMO=sweep|rig|results|distortion`), for screenshots.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Demo {
     /// Sweep V running on the simulated rig in real time.
     Sweep,
     /// The whole calibration run through quickly, showing the results.
     Results,
+    /// The rig step's turns running on the simulated rig in real time.
+    Rig,
+    /// As `Results`, scrolled to the distortion picture.
+    Distortion,
 }
 
 /// How the app is started.
@@ -141,8 +166,19 @@ pub struct EmcalApp {
     pub source_error: Option<String>,
     /// The source the session streams from now (None before the first connect).
     pub connected: Option<Source>,
+    /// The simulation the session runs, when it is the simulated rig.
+    pub connected_sim: Option<setup::SimChoice>,
     /// How long device data may wait for a repaint (ms); set every frame.
     repaint_ms: Arc<AtomicU64>,
+    /// A source being prepared off the UI thread (its files read); the
+    /// session keeps its devices until it is ready.
+    loading: Option<(Source, background::Background<Result<Prepared, String>>)>,
+}
+
+/// What a source needs read from files before its devices can start.
+enum Prepared {
+    Replay(Box<crate::core::sample::Recording>),
+    Devices(Vec<(crate::core::sample::Tool, Vec<u8>)>),
 }
 
 impl EmcalApp {
@@ -159,7 +195,9 @@ impl EmcalApp {
             demo_mark: None,
             source_error: None,
             connected: None,
+            connected_sim: None,
             repaint_ms: Arc::new(AtomicU64::new(IDLE_REPAINT_MS)),
+            loading: None,
         }
     }
 
@@ -186,6 +224,11 @@ impl EmcalApp {
         self.save.dialog_open()
     }
 
+    /// The recording path currently in set-up's replay field.
+    pub fn replay_path_field(&self) -> &str {
+        &self.setup.replay_path
+    }
+
     /// The model path currently in the save step's field.
     pub fn save_path(&self) -> &str {
         &self.save.path
@@ -196,10 +239,100 @@ impl EmcalApp {
         self.rig.as_ref()
     }
 
-    /// (Re)connect the devices chosen in set-up.
+    /// The source whose files are being read, and what is being done.
+    pub fn loading(&self) -> Option<(&Source, &str)> {
+        self.loading.as_ref().map(|(s, job)| (s, job.what()))
+    }
+
+    /// (Re)connect the devices chosen in set-up. A source with files to
+    /// read (a recording, tool definitions) is prepared on a worker thread
+    /// first; until it is ready, or if it fails, the session keeps
+    /// streaming from what it had.
     pub(crate) fn connect(&mut self, ctx: &egui::Context, source: Source) {
         self.source_error = None;
-        self.connected = Some(source.clone());
+        let job = match &source {
+            Source::Simulated => {
+                self.loading = None;
+                self.attach(ctx, source, None);
+                return;
+            }
+            Source::Replay(path) => {
+                let path = path.clone();
+                background::Background::spawn(ctx, format!("reading {}", path.display()), move || {
+                    crate::io::recording::read_recording(&path)
+                        .map(|r| Prepared::Replay(Box::new(r)))
+                        .map_err(|e| e.to_string())
+                })
+            }
+            Source::Devices {
+                magnetic,
+                optical,
+                roms,
+            } => {
+                // a typo in a spec is caught at once, before any file or device
+                if let Err(e) = real_trackers(magnetic, optical, vec![]) {
+                    self.source_error = Some(e);
+                    return;
+                }
+                let roms = roms.clone();
+                background::Background::spawn(ctx, "reading the tool definitions", move || {
+                    crate::devices::open::load_roms(&roms).map(Prepared::Devices)
+                })
+            }
+        };
+        match job {
+            Ok(job) => self.loading = Some((source, job)),
+            Err(e) => self.source_error = Some(e),
+        }
+    }
+
+    /// Attach the prepared source once its files are read.
+    fn poll_loading(&mut self, ctx: &egui::Context) {
+        let Some(result) = self.loading.as_ref().and_then(|(_, job)| job.poll()) else {
+            return;
+        };
+        let Some((source, _)) = self.loading.take() else {
+            return;
+        };
+        match result.and_then(|r| r) {
+            Ok(prepared) => self.attach(ctx, source, Some(prepared)),
+            Err(e) => self.source_error = Some(e),
+        }
+    }
+
+    /// Replace the session's devices by those of `source`; a source that
+    /// cannot be opened leaves the session as it was.
+    fn attach(&mut self, ctx: &egui::Context, source: Source, prepared: Option<Prepared>) {
+        let devices: Vec<Box<dyn crate::devices::Tracker>> = match (&source, prepared) {
+            (Source::Replay(path), Some(Prepared::Replay(rec))) => {
+                if let Some(c) = crate::core::sample::receiver_centroid_mm([rec.as_ref()]) {
+                    self.setup.volume_centre_mm = c;
+                }
+                let name = format!(
+                    "Replay of {}",
+                    path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default()
+                );
+                vec![Box::new(crate::devices::replay::Replay::recording(
+                    name,
+                    *rec,
+                    self.config.pacing,
+                ))]
+            }
+            (
+                Source::Devices {
+                    magnetic, optical, ..
+                },
+                Some(Prepared::Devices(roms)),
+            ) => match real_trackers(magnetic, optical, roms) {
+                Ok(t) => t,
+                Err(e) => {
+                    self.source_error = Some(e);
+                    return;
+                }
+            },
+            _ => vec![],
+        };
+        self.connected = Some(source);
         let waker_ctx = ctx.clone();
         let repaint_ms = self.repaint_ms.clone();
         // Device data and finished jobs repaint no sooner than the policy of
@@ -220,50 +353,30 @@ impl EmcalApp {
                 waker,
             ),
         };
-        match source {
-            Source::Simulated => {
-                let opts = crate::app::headless::sim_options(self.config.seed);
-                let rig = Arc::new(Rig::new(&opts));
-                session.add_simulated_rig(
-                    rig.clone(),
-                    self.setup.pattern,
-                    self.setup.speed_mm_s,
-                    self.config.seed,
-                    self.config.pacing,
-                );
-                if self.setup.transforms_untouched {
-                    self.setup.fill_transforms(&rig.nominal_setup());
-                }
-                self.setup.fill_volume(&opts.volume);
-                self.rig = Some(rig);
+        if devices.is_empty() {
+            let sim = self.setup.sim_choice();
+            let mut opts = crate::app::headless::sim_options(self.config.seed);
+            opts.sweep_style = sim.style;
+            opts.metal = sim.field.metal();
+            self.connected_sim = Some(sim);
+            let rig = Arc::new(Rig::new(&opts));
+            session.add_simulated_rig(
+                rig.clone(),
+                sim.pattern,
+                sim.speed_mm_s,
+                self.config.seed,
+                self.config.pacing,
+            );
+            if self.setup.transforms_untouched {
+                self.setup.fill_transforms(&rig.nominal_setup());
             }
-            Source::Replay(path) => match crate::io::recording::read_recording(&path) {
-                Ok(rec) => {
-                    if let Some(c) = setup::receiver_centroid(&rec) {
-                        self.setup.volume_centre_mm = c;
-                    }
-                    let name = format!(
-                        "Replay of {}",
-                        path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default()
-                    );
-                    session.add_device(Box::new(crate::devices::replay::Replay::recording(
-                        name,
-                        rec,
-                        self.config.pacing,
-                    )));
-                    self.rig = None;
-                }
-                Err(e) => self.source_error = Some(e.to_string()),
-            },
-            Source::Devices {
-                magnetic,
-                optical,
-                roms,
-            } => {
-                self.rig = None;
-                if let Err(e) = add_real_devices(&mut session, &magnetic, &optical, &roms) {
-                    self.source_error = Some(e);
-                }
+            self.setup.fill_volume(&opts.volume);
+            self.rig = Some(rig);
+        } else {
+            self.rig = None;
+            self.connected_sim = None;
+            for d in devices {
+                session.add_device(d);
             }
         }
         self.session = Some(session);
@@ -276,6 +389,7 @@ impl EmcalApp {
             style(&ctx, self.dark);
             self.connect(&ctx, Source::Simulated);
         }
+        self.poll_loading(&ctx);
         // Live screens take a bounded share per frame (frames stay short and
         // come often); static screens repaint rarely, so they take all that
         // queued meanwhile (else the device channels fill up and their
@@ -284,7 +398,7 @@ impl EmcalApp {
         if let Some(s) = self.session.as_mut() {
             s.pump(if live { 16 } else { usize::MAX });
         }
-        self.run_demo();
+        self.run_demo(&ctx);
         self.keyboard(&ctx);
         self.save.poll();
         if let Some(s) = self.session.as_ref() {
@@ -302,6 +416,7 @@ impl EmcalApp {
                     let step = self.session.as_ref().map_or(Step::SetUp, |s| s.step());
                     match step {
                         Step::SetUp => setup::show(self, ui),
+                        Step::Rig => rig::show(self, ui),
                         Step::Latency | Step::SweepV | Step::SweepW => sweep::show(self, ui),
                         Step::Compute | Step::Review => results::show(self, ui),
                         Step::Save => save::show(self, ui),
@@ -488,7 +603,7 @@ impl EmcalApp {
         let run = s.wizard.current_capture().map(|c| c.run);
         let pressed = |k: Key| ctx.input_mut(|i| i.consume_key(egui::Modifiers::NONE, k));
         let mut action = None;
-        if matches!(step, Step::Latency | Step::SweepV | Step::SweepW) {
+        if matches!(step, Step::Rig | Step::Latency | Step::SweepV | Step::SweepW) {
             if pressed(Key::Space) {
                 action = match run {
                     Some(RunState::Running) => Some(Action::Pause),
@@ -499,6 +614,7 @@ impl EmcalApp {
             } else if pressed(Key::Enter) {
                 action = match run {
                     Some(RunState::Running | RunState::Paused) => Some(Action::Stop),
+                    Some(RunState::Finished) if step == Step::Rig => self.rig_use(),
                     Some(RunState::Finished) => Some(Action::Continue),
                     _ => None,
                 };
@@ -506,10 +622,12 @@ impl EmcalApp {
                 action = Some(Action::Discard);
             } else if step == Step::Latency && pressed(Key::K) {
                 action = Some(Action::SkipLatency);
+            } else if step == Step::Rig && pressed(Key::K) {
+                action = Some(Action::SkipRig);
             }
         } else if pressed(Key::Enter) {
             action = match step {
-                Step::SetUp => self.setup_continue().then_some(Action::Continue),
+                Step::SetUp => self.setup_continue(ctx).then_some(Action::Continue),
                 Step::Review => Some(Action::Continue),
                 _ => None,
             };
@@ -531,8 +649,16 @@ impl EmcalApp {
     /// Check the set-up before leaving it: the chosen trackers must be the
     /// connected ones (never calibrate on the simulator by mistake), and the
     /// form valid. False (with the reason shown) otherwise.
-    pub(crate) fn setup_continue(&mut self) -> bool {
+    pub(crate) fn setup_continue(&mut self, ctx: &egui::Context) -> bool {
         let chosen = self.form_source();
+        // a changed simulation (pattern, speed, style, metal) is simply
+        // started afresh: set-up holds no data yet
+        if chosen == Source::Simulated
+            && self.connected == Some(Source::Simulated)
+            && self.connected_sim != Some(self.setup.sim_choice())
+        {
+            self.connect(ctx, Source::Simulated);
+        }
         if self.connected.as_ref() != Some(&chosen) {
             let what = match &chosen {
                 Source::Simulated => "the simulated rig".to_string(),
@@ -573,7 +699,7 @@ impl EmcalApp {
     // The nested `if`s stay: as match guards they would let a step fall
     // through to the general arm below.
     #[allow(clippy::collapsible_match)]
-    fn run_demo(&mut self) {
+    fn run_demo(&mut self, ctx: &egui::Context) {
         let Some(demo) = self.config.demo else { return };
         let Some(s) = self.session.as_mut() else { return };
         let finished = s.sim().map_or(0, |o| o.script.progress.finished_segments());
@@ -581,7 +707,8 @@ impl EmcalApp {
         let run = s.wizard.current_capture().map(|c| c.run);
         let has_latency = s.wizard.latency_report.is_some();
         match step {
-            Step::SetUp if self.setup_continue() => self.act(Action::Continue),
+            Step::SetUp if self.setup_continue(ctx) => self.act(Action::Continue),
+            Step::Rig if demo != Demo::Rig => self.act(Action::SkipRig),
             Step::Latency if demo == Demo::Sweep => self.act(Action::SkipLatency),
             Step::SweepV if demo == Demo::Sweep => {
                 let start = run == Some(RunState::Ready);
@@ -589,6 +716,7 @@ impl EmcalApp {
                     self.act(Action::Start);
                 }
             }
+            Step::Rig if run == Some(RunState::Ready) => self.act(Action::Start),
             Step::Latency | Step::SweepV | Step::SweepW => match run {
                 Some(RunState::Ready) | None => {
                     self.demo_mark = Some(finished);
@@ -644,12 +772,17 @@ pub fn run_gui() -> anyhow::Result<()> {
     let mut config = AppConfig::interactive();
     match std::env::var("EMCAL_DEMO").ok().as_deref() {
         Some("sweep") => config.demo = Some(Demo::Sweep),
-        Some("results") => {
-            config.demo = Some(Demo::Results);
+        Some("rig") => config.demo = Some(Demo::Rig),
+        Some(d @ ("results" | "distortion")) => {
+            config.demo = Some(if d == "results" {
+                Demo::Results
+            } else {
+                Demo::Distortion
+            });
             config.pacing = Pacing::AsFastAsPossible;
         }
         Some(other) if !other.is_empty() => {
-            anyhow::bail!("EMCAL_DEMO must be `sweep` or `results`, not `{other}`")
+            anyhow::bail!("EMCAL_DEMO must be `sweep`, `rig`, `results` or `distortion`, not `{other}`")
         }
         _ => {}
     }
@@ -677,30 +810,29 @@ pub fn run_gui() -> anyhow::Result<()> {
 
 /// Add the real trackers of the set-up form; each opens on its own device
 /// thread (`DeferredTracker`), so the window never waits for a port.
-fn add_real_devices(
-    session: &mut Session,
+fn real_trackers(
     magnetic: &str,
     optical: &str,
-    roms: &[String],
-) -> Result<(), String> {
+    roms: Vec<(crate::core::sample::Tool, Vec<u8>)>,
+) -> Result<Vec<Box<dyn crate::devices::Tracker>>, String> {
     use crate::core::sample::Device;
-    use crate::devices::open::{DeferredTracker, load_roms};
+    use crate::devices::open::DeferredTracker;
     let (magnetic, optical) = (magnetic.trim(), optical.trim());
     if magnetic.is_empty() && optical.is_empty() {
         return Err(
             "give a magnetic and an optical tracker, e.g. fob:/dev/ttyUSB0 and ndi:/dev/ttyUSB1".into(),
         );
     }
-    let roms = load_roms(roms)?;
-    let mut trackers = vec![];
+    let mut trackers: Vec<Box<dyn crate::devices::Tracker>> = vec![];
     if !magnetic.is_empty() {
-        trackers.push(DeferredTracker::new(magnetic, Device::Magnetic, vec![]).map_err(|e| e.to_string())?);
+        trackers.push(Box::new(
+            DeferredTracker::new(magnetic, Device::Magnetic, vec![]).map_err(|e| e.to_string())?,
+        ));
     }
     if !optical.is_empty() {
-        trackers.push(DeferredTracker::new(optical, Device::Optical, roms).map_err(|e| e.to_string())?);
+        trackers.push(Box::new(
+            DeferredTracker::new(optical, Device::Optical, roms).map_err(|e| e.to_string())?,
+        ));
     }
-    for t in trackers {
-        session.add_device(Box::new(t));
-    }
-    Ok(())
+    Ok(trackers)
 }

@@ -4,7 +4,8 @@
 //! error, latency used, the cross-validation table and plots (position in
 //! mm and orientation in degrees on their own axes) with the chosen model
 //! marked and why, the residual histogram (outliers counted, not scaling
-//! the bars) and the residual map over the volume.
+//! the bars), the residual map over the volume and the distortion picture
+//! ([`super::distortion`]).
 
 use super::{EmcalApp, widgets};
 use crate::app::wizard::{Action, Step, latency_method_text, no_better_than_uncorrected};
@@ -56,6 +57,19 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
             ui.label(RichText::new("Enter: continue to save").weak());
         });
         show_calibration(ui, cal);
+        ui.add_space(12.0);
+        match &w.distortion {
+            Some(maps) => {
+                let scroll = app.config().demo == Some(super::Demo::Distortion);
+                super::distortion::show(ui, &cal.model, maps, scroll);
+            }
+            None => {
+                ui.horizontal(|ui| {
+                    ui.spinner();
+                    ui.label("Drawing the distortion picture…");
+                });
+            }
+        }
     }
     for a in actions {
         app.act(a);

@@ -2,14 +2,16 @@
 //! recording replayed as if live), load or enter the two fixed transforms,
 //! set the target volume, and see the live status of each device.
 
-use super::{AppConfig, EmcalApp, Source, widgets};
+use super::{AppConfig, EmcalApp, SaveDialog, Source, widgets};
 use crate::app::wizard::Action;
 use crate::core::coverage::TargetVolume;
 use crate::core::hybrid::Setup;
 use crate::core::pose::{Pose, pose_from_parts, pose_to_parts};
-use crate::core::sample::{Device, Recording, Tool};
-use crate::devices::sim::Pattern;
+use crate::core::sample::{Device, Tool};
+use crate::devices::sim::{FieldKind, Pattern, SweepStyle};
 use egui::RichText;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// What the operator has typed on the set-up screen.
 pub struct SetupForm {
@@ -21,6 +23,9 @@ pub struct SetupForm {
     pub rom_files: String,
     pub pattern: Pattern,
     pub speed_mm_s: f64,
+    /// How the simulated operator sweeps, and the simulated metal.
+    pub style: SweepStyle,
+    pub field: FieldKind,
     pub setup_path: String,
     /// `tx, ty, tz, qw, qx, qy, qz` of the transmitter in the generator marker.
     pub transmitter_in_generator_marker: String,
@@ -33,6 +38,45 @@ pub struct SetupForm {
     pub error: Option<String>,
     /// Serial ports found (listed when "Real trackers" is chosen).
     pub ports: Option<Vec<String>>,
+    /// The setup file being read (off the UI thread).
+    loading_setup: Option<super::background::Background<Result<Setup, String>>>,
+    /// A file dialog open for one of the path fields.
+    browsing: Option<(PathField, super::background::Background<Option<PathBuf>>)>,
+}
+
+/// What the simulated rig simulates (set-up's choices).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimChoice {
+    pub pattern: Pattern,
+    pub speed_mm_s: f64,
+    pub style: SweepStyle,
+    pub field: FieldKind,
+}
+
+/// The set-up fields a file dialog can fill.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum PathField {
+    Recording,
+    SetupFile,
+    ToolDefinition,
+}
+
+impl PathField {
+    fn what(self) -> &'static str {
+        match self {
+            PathField::Recording => "recording",
+            PathField::SetupFile => "setup file",
+            PathField::ToolDefinition => "tool definition",
+        }
+    }
+
+    fn extensions(self) -> &'static [&'static str] {
+        match self {
+            PathField::Recording => &["csv"],
+            PathField::SetupFile => &["json"],
+            PathField::ToolDefinition => &["rom"],
+        }
+    }
 }
 
 fn pose_text(p: &Pose) -> String {
@@ -59,23 +103,9 @@ fn parse_pose(what: &str, text: &str) -> Result<Pose, String> {
     pose_from_parts([tx, ty, tz], [qw, qx, qy, qz]).map_err(|e| format!("{what}: {e}"))
 }
 
-/// Centroid of the valid receiver positions of a recording (mm).
-pub fn receiver_centroid(rec: &Recording) -> Option<[f64; 3]> {
-    let mut sum = [0.0; 3];
-    let mut n = 0usize;
-    for s in rec.samples.iter().filter(|s| s.tool == Tool::Receiver && s.valid) {
-        let t = s.tool_in_device.translation.vector;
-        if t.iter().all(|x| x.is_finite()) {
-            sum = [sum[0] + t.x, sum[1] + t.y, sum[2] + t.z];
-            n += 1;
-        }
-    }
-    (n > 0).then(|| sum.map(|s| s / n as f64))
-}
-
 impl SetupForm {
     pub fn new(config: &AppConfig) -> Self {
-        let v = crate::app::wizard::default_volume();
+        let v = TargetVolume::paper_size_at(TargetVolume::NOMINAL_CENTRE_MM);
         Self {
             source: Source::Simulated,
             replay_path: String::new(),
@@ -84,6 +114,8 @@ impl SetupForm {
             rom_files: String::new(),
             pattern: config.pattern,
             speed_mm_s: config.speed_mm_s,
+            style: SweepStyle::default(),
+            field: FieldKind::default(),
             setup_path: String::new(),
             transmitter_in_generator_marker: pose_text(&Pose::identity()),
             receiver_in_stylus_marker: pose_text(&Pose::identity()),
@@ -92,12 +124,110 @@ impl SetupForm {
             volume_size_mm: v.size_mm,
             error: None,
             ports: None,
+            loading_setup: None,
+            browsing: None,
         }
     }
 
     pub fn fill_transforms(&mut self, s: &Setup) {
         self.transmitter_in_generator_marker = pose_text(&s.transmitter_in_generator_marker);
         self.receiver_in_stylus_marker = pose_text(&s.receiver_in_stylus_marker);
+    }
+
+    /// The simulation as chosen on the form.
+    pub fn sim_choice(&self) -> SimChoice {
+        SimChoice {
+            pattern: self.pattern,
+            speed_mm_s: self.speed_mm_s,
+            style: self.style,
+            field: self.field,
+        }
+    }
+
+    /// A "Browse…" button for `field` (a file dialog on a worker thread);
+    /// the picked path lands in the field when the dialog closes.
+    fn browse_button(&mut self, ui: &mut egui::Ui, field: PathField, dialog: &Arc<dyn SaveDialog>) {
+        let open = self.browsing.is_some();
+        if !ui.add_enabled(!open, egui::Button::new("Browse…")).clicked() {
+            return;
+        }
+        let dialog = dialog.clone();
+        let current = match field {
+            PathField::Recording => self.replay_path.clone(),
+            PathField::SetupFile => self.setup_path.clone(),
+            PathField::ToolDefinition => String::new(),
+        };
+        let start = Path::new(current.trim()).parent().map(Path::to_path_buf);
+        let job = super::background::Background::spawn(
+            ui.ctx(),
+            format!("choosing a {}", field.what()),
+            move || dialog.pick_open(field.what(), field.extensions(), start.as_deref()),
+        );
+        match job {
+            Ok(job) => self.browsing = Some((field, job)),
+            Err(e) => self.error = Some(e),
+        }
+    }
+
+    /// Put a picked path into its field (a setup file is read at once).
+    fn poll_browse(&mut self, ctx: &egui::Context) {
+        let Some(result) = self.browsing.as_ref().and_then(|(_, job)| job.poll()) else {
+            return;
+        };
+        let Some((field, _)) = self.browsing.take() else {
+            return;
+        };
+        let Ok(Some(path)) = result else {
+            return;
+        };
+        let text = path.display().to_string();
+        match field {
+            PathField::Recording => {
+                self.replay_path = text;
+                self.source = Source::Replay(path);
+            }
+            PathField::SetupFile => {
+                self.setup_path = text;
+                self.load_setup_file(ctx);
+            }
+            PathField::ToolDefinition => {
+                let rest = self.rom_files.trim();
+                self.rom_files = if rest.is_empty() {
+                    text
+                } else {
+                    format!("{rest}, {text}")
+                };
+            }
+        }
+    }
+
+    /// Read the setup file named in its field, on a worker thread.
+    fn load_setup_file(&mut self, ctx: &egui::Context) {
+        let path = PathBuf::from(self.setup_path.trim());
+        let job =
+            super::background::Background::spawn(ctx, format!("reading {}", path.display()), move || {
+                crate::io::setup::read_setup(&path).map_err(|e| e.to_string())
+            });
+        match job {
+            Ok(job) => self.loading_setup = Some(job),
+            Err(e) => self.error = Some(e),
+        }
+    }
+
+    /// Take the setup file's transforms once it has been read.
+    fn poll_setup_file(&mut self) {
+        let Some(result) = self.loading_setup.as_ref().and_then(|job| job.poll()) else {
+            return;
+        };
+        self.loading_setup = None;
+        match result.and_then(|r| r) {
+            Ok(s) => {
+                self.fill_transforms(&s);
+                self.transforms_untouched = false;
+                self.error = None;
+            }
+            Err(e) => self.error = Some(e),
+        }
     }
 
     pub fn fill_volume(&mut self, v: &TargetVolume) {
@@ -162,10 +292,26 @@ fn real_source(f: &SetupForm) -> Source {
     }
 }
 
+fn style_text(s: SweepStyle) -> &'static str {
+    match s {
+        SweepStyle::Swaying => "free hand, swaying",
+        SweepStyle::Straight => "straight passes",
+    }
+}
+
+fn field_text(k: FieldKind) -> &'static str {
+    match k {
+        FieldKind::Default => "a plate to the side",
+        FieldKind::Harder => "a nearer plate and an object by a corner",
+    }
+}
+
 pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
     ui.heading("Set up the trackers");
     ui.add_space(6.0);
     let ctx = ui.ctx().clone();
+    let dialog = app.config.dialog.clone();
+    app.setup.poll_browse(&ctx);
     let mut connect = None;
     ui.columns(2, |cols| {
         let ui = &mut cols[0];
@@ -222,6 +368,10 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
                 // the examples in full, below the field (a hint inside it is cut off)
                 ui.label(RichText::new(format!("e.g. {hint}")).weak().size(14.0));
             }
+            ui.horizontal(|ui| {
+                ui.label("Add a tool definition file");
+                f.browse_button(ui, PathField::ToolDefinition, &dialog);
+            });
         } else if sim {
             ui.horizontal(|ui| {
                 let l = ui.label("Sweep pattern");
@@ -230,6 +380,30 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
                     .show_ui(ui, |ui| {
                         for p in [Pattern::A, Pattern::B, Pattern::C, Pattern::D, Pattern::E] {
                             ui.selectable_value(&mut f.pattern, p, format!("{p:?}"));
+                        }
+                    })
+                    .response
+                    .labelled_by(l.id);
+            });
+            ui.horizontal(|ui| {
+                let l = ui.label("Sweep style");
+                egui::ComboBox::from_id_salt("style")
+                    .selected_text(style_text(f.style))
+                    .show_ui(ui, |ui| {
+                        for s in [SweepStyle::Swaying, SweepStyle::Straight] {
+                            ui.selectable_value(&mut f.style, s, style_text(s));
+                        }
+                    })
+                    .response
+                    .labelled_by(l.id);
+            });
+            ui.horizontal(|ui| {
+                let l = ui.label("Metal");
+                egui::ComboBox::from_id_salt("field")
+                    .selected_text(field_text(f.field))
+                    .show_ui(ui, |ui| {
+                        for k in [FieldKind::Default, FieldKind::Harder] {
+                            ui.selectable_value(&mut f.field, k, field_text(k));
                         }
                     })
                     .response
@@ -249,10 +423,12 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
                 let l = ui.label("Recording file");
                 ui.add(egui::TextEdit::singleline(&mut f.replay_path).desired_width(320.0))
                     .labelled_by(l.id);
+                f.browse_button(ui, PathField::Recording, &dialog);
             });
         }
         let chosen = form_source(f);
-        let stale = app.connected.as_ref() != Some(&chosen);
+        let sim_changed = chosen == Source::Simulated && app.connected_sim != Some(f.sim_choice());
+        let stale = app.connected.as_ref() != Some(&chosen) || sim_changed;
         ui.horizontal(|ui| {
             let text = RichText::new("Connect").size(if stale { 22.0 } else { 17.0 });
             if ui.button(text).clicked() {
@@ -275,6 +451,12 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
             None => "Not connected".to_string(),
         };
         ui.label(RichText::new(now).size(19.0).strong());
+        if let Some((_, what)) = app.loading() {
+            ui.horizontal(|ui| {
+                ui.spinner();
+                ui.label(format!("{what}…"));
+            });
+        }
         if let Some(e) = &app.source_error {
             ui.label(RichText::new(e).color(widgets::RED));
         }
@@ -327,16 +509,13 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
             let l = ui.label("Setup file");
             ui.add(egui::TextEdit::singleline(&mut f.setup_path).desired_width(260.0))
                 .labelled_by(l.id);
-            if ui.button("Load").clicked() {
-                match crate::io::setup::read_setup(std::path::Path::new(f.setup_path.trim())) {
-                    Ok(s) => {
-                        f.fill_transforms(&s);
-                        f.transforms_untouched = false;
-                        f.error = None;
-                    }
-                    Err(e) => f.error = Some(e.to_string()),
-                }
+            f.poll_setup_file();
+            if f.loading_setup.is_some() {
+                ui.spinner();
+            } else if ui.button("Load").clicked() {
+                f.load_setup_file(&ctx);
             }
+            f.browse_button(ui, PathField::SetupFile, &dialog);
         });
         ui.label(RichText::new("x, y, z (mm), qw, qx, qy, qz").weak());
         let l = ui.label("Transmitter in generator marker");
@@ -386,7 +565,7 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
             ui.label(RichText::new(e).color(widgets::RED));
         }
         ui.add_space(14.0);
-        if ui.button(RichText::new("Continue").size(24.0)).clicked() && app.setup_continue() {
+        if ui.button(RichText::new("Continue").size(24.0)).clicked() && app.setup_continue(&ctx) {
             app.act(Action::Continue);
         }
         ui.label(RichText::new("Enter: continue").weak());

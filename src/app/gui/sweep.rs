@@ -20,7 +20,7 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
     let step = w.step();
     let Some(c) = w.capture_of_step() else { return };
     let title = match c {
-        Capture::Latency => "Latency: quick back-and-forth strokes in place",
+        Capture::Latency | Capture::Rig => "Latency: quick back-and-forth strokes in place",
         Capture::V => "Sweep V: sweep the rod through the whole volume",
         Capture::W => "Sweep V': sweep again, along a different path",
     };
@@ -28,16 +28,7 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
     let mut actions = Vec::new();
     let state = w.current_capture();
     let run = state.map_or(RunState::Ready, |s| s.run);
-    // Device trouble (stopped, reconnecting) first and large: nothing is
-    // recorded meanwhile, and the capture resumes when the device is back.
-    let trouble = w.device_trouble();
-    if !trouble.is_empty() {
-        widgets::alert_frame(ui, true, |ui| {
-            for t in &trouble {
-                ui.label(RichText::new(t).size(26.0).strong().color(widgets::RED));
-            }
-        });
-    }
+    widgets::device_trouble(ui, &w.device_trouble());
     let dropouts = w.dropouts();
     if run == RunState::Running && !dropouts.is_empty() {
         widgets::alert_frame(ui, false, |ui| {
@@ -304,7 +295,7 @@ fn numbers(ui: &mut egui::Ui, w: &Wizard, s: &CaptureState) {
         widgets::big_number(ui, "Points", &format!("{}", s.magnetic_valid), None);
     });
     match s.capture {
-        Capture::Latency => {}
+        Capture::Latency | Capture::Rig => {}
         Capture::V => {
             widgets::big_number(ui, "Estimated accuracy", "after sweep V'", None);
             ui.label(

@@ -1,11 +1,13 @@
 //! Verify step (optional): the corrected EM position of the rod against its
 //! optical position, live, with the current error; points are captured by
 //! themselves when the rod is held still (one per place), listed in a
-//! table, and saved with the model.
+//! table, and saved with the model. The stale-calibration alarm's status
+//! is shown under the numbers.
 
 use super::{EmcalApp, widgets};
 use crate::app::wizard::Action;
 use crate::app::wizard::verify::{MOVE_AWAY_MM, STILL_S};
+use crate::core::alarm::{AlarmState, AlarmStatus};
 use egui::RichText;
 
 pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
@@ -51,6 +53,9 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
             ui.label("inside the calibrated region");
         }
     }
+    if let Some(a) = v.alarm {
+        alarm_line(ui, &a);
+    }
     if !v.points.is_empty() {
         ui.add_space(8.0);
         egui::Grid::new("verify-points")
@@ -89,5 +94,26 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
     }
     for a in actions {
         app.act(a);
+    }
+}
+
+/// The stale-calibration alarm: "calibration holds: residual X mm vs
+/// expected Y mm" in green, or a red banner when it is stale.
+fn alarm_line(ui: &mut egui::Ui, a: &AlarmStatus) {
+    let text = RichText::new(a.describe()).size(20.0);
+    match a.state {
+        AlarmState::Waiting => {
+            ui.label(text);
+        }
+        AlarmState::Holds => {
+            ui.label(text.color(widgets::GREEN));
+        }
+        AlarmState::Stale => widgets::alert_frame(ui, true, |ui| {
+            ui.label(text.strong().color(widgets::RED));
+            ui.label(
+                "The corrected EM positions no longer agree with the optical ones as the model \
+                 promised: something changed (bed, metal, transmitter). Recalibrate.",
+            );
+        }),
     }
 }

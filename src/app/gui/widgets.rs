@@ -18,6 +18,19 @@ pub fn alert_frame(ui: &mut egui::Ui, error: bool, add: impl FnOnce(&mut egui::U
     tinted_frame(ui, if error { RED } else { AMBER }, add);
 }
 
+/// Devices in trouble (stopped, reconnecting), first and large: nothing is
+/// recorded meanwhile, and a capture resumes when the device is back.
+pub fn device_trouble(ui: &mut egui::Ui, trouble: &[String]) {
+    if trouble.is_empty() {
+        return;
+    }
+    alert_frame(ui, true, |ui| {
+        for t in trouble {
+            ui.label(RichText::new(t).size(26.0).strong().color(RED));
+        }
+    });
+}
+
 /// A frame for good news (saved, done).
 pub fn alert_frame_ok(ui: &mut egui::Ui, add: impl FnOnce(&mut egui::Ui)) {
     tinted_frame(ui, GREEN, add);

@@ -1,4 +1,4 @@
-//! UI-agnostic calibration wizard: set-up -> (latency) -> sweep V -> sweep V'
+//! UI-agnostic calibration wizard: set-up -> (rig) -> (latency) -> sweep V -> sweep V'
 //! -> compute -> review -> save (-> verify). Events in ([`Wizard::handle`]),
 //! effects out ([`Effect`]); no egui, no threads, no files. The session turns
 //! effects into work (recording files, the compute thread, saving) and feeds
@@ -15,6 +15,7 @@
 
 pub mod coverage;
 pub mod live;
+pub mod rig;
 pub mod verify;
 
 use crate::core::calibration::{Calibration, CalibrationOptions, FitReport, LatencySource, calibrate};
@@ -26,12 +27,14 @@ use crate::core::temporal::{LatencyMethod, LatencyOptions, LatencyReport, estima
 use crate::devices::DeviceStatus;
 use coverage::{COMBINED_DONE_COVERAGE, Coverage, SWEEP_DONE_COVERAGE};
 use live::{Liveness, SpeedMeter};
+pub use rig::RigJob;
 use std::path::PathBuf;
 pub use verify::{VerifyPoint, VerifyState};
 /// The wizard's steps, in order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Step {
     SetUp,
+    Rig,
     Latency,
     SweepV,
     SweepW,
@@ -42,8 +45,9 @@ pub enum Step {
 }
 
 impl Step {
-    pub const ALL: [Step; 8] = [
+    pub const ALL: [Step; 9] = [
         Step::SetUp,
+        Step::Rig,
         Step::Latency,
         Step::SweepV,
         Step::SweepW,
@@ -55,6 +59,7 @@ impl Step {
     pub fn title(self) -> &'static str {
         match self {
             Step::SetUp => "Set up",
+            Step::Rig => "Rig",
             Step::Latency => "Latency",
             Step::SweepV => "Sweep V",
             Step::SweepW => "Sweep V'",
@@ -69,6 +74,8 @@ impl Step {
 /// What is being recorded.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Capture {
+    /// The rig step's turns near the transmitter.
+    Rig,
     /// The in-place latency strokes.
     Latency,
     /// First calibration sweep.
@@ -81,6 +88,7 @@ impl Capture {
     /// File name of the raw recording of this capture.
     pub fn file_name(self) -> &'static str {
         match self {
+            Capture::Rig => "rig.csv",
             Capture::Latency => "latency.csv",
             Capture::V => "V.csv",
             Capture::W => "W.csv",
@@ -88,6 +96,7 @@ impl Capture {
     }
     pub fn title(self) -> &'static str {
         match self {
+            Capture::Rig => "rig turns",
             Capture::Latency => "latency strokes",
             Capture::V => "sweep V",
             Capture::W => "sweep V'",
@@ -97,6 +106,7 @@ impl Capture {
     /// quick strokes pin the lag to ~0.2 ms under the paper's EM noise.
     pub fn target_s(self) -> f64 {
         match self {
+            Capture::Rig => crate::core::handeye::RIG_TARGET_S,
             Capture::Latency => 15.0,
             Capture::V | Capture::W => 17.5,
         }
@@ -228,6 +238,8 @@ pub struct CaptureState {
     setup: Option<Setup>,
     /// Latest valid pose of the generator's optical marker (camera frame).
     generator_in_camera: Option<crate::core::pose::Pose>,
+    /// Spread of the EM receiver's rotations (the rig step's live guidance).
+    pub rotations: crate::core::handeye::RotationSpread,
 }
 
 impl CaptureState {
@@ -256,6 +268,7 @@ impl CaptureState {
             discarded: 0,
             setup,
             generator_in_camera: None,
+            rotations: Default::default(),
         }
     }
 
@@ -310,6 +323,7 @@ impl CaptureState {
         match (s.device, s.valid) {
             (Device::Magnetic, true) => {
                 self.magnetic_valid += 1;
+                self.rotations.push(&s.tool_in_device.rotation);
                 if self.setup.is_none() {
                     let v = s.tool_in_device.translation.vector;
                     self.track(s.t_host_s, [v.x, v.y, v.z]);
@@ -458,6 +472,10 @@ pub enum Action {
     Continue,
     /// Skip the latency step: the sweeps will estimate it.
     SkipLatency,
+    /// Skip the rig step: keep the transforms of the set-up.
+    SkipRig,
+    /// Take the rig step's transforms as the set-up and go on.
+    UseRigSetup,
     Start,
     Pause,
     Resume,
@@ -505,6 +523,7 @@ pub enum Event {
     },
     User(Action),
     LatencyEstimated(Result<LatencyReport, String>),
+    RigEstimated(Result<Box<crate::core::handeye::RigEstimate>, String>),
     ComputeFinished(Result<Box<Calibration>, String>),
     /// A running estimate of sweep V' came back (`generation` as asked).
     RunningEstimated {
@@ -519,6 +538,8 @@ pub enum Event {
     },
     /// The verified points were written (after the model had been saved).
     VerificationSaved(Result<PathBuf, String>),
+    /// The distortion picture of a result came back.
+    DistortionComputed(Result<std::sync::Arc<crate::core::distortion::DistortionMaps>, String>),
 }
 
 /// What the operator is asked to do, for simulated devices to act out.
@@ -528,6 +549,8 @@ pub enum Cue {
     Idle,
     /// Quick in-place back-and-forth strokes.
     LatencyStrokes,
+    /// The rod turned about several axes near the transmitter.
+    RigTurns,
     /// A calibration sweep.
     Sweep(Capture),
 }
@@ -599,9 +622,14 @@ pub struct SaveJob {
     pub captures: Vec<Capture>,
     /// Verified points (written as `<stem>.verify.csv` when any).
     pub verify_points: Vec<VerifyPoint>,
+    /// The set-up, written as `<stem>.setup.json` when it came from the rig step.
+    pub rig_setup: Option<Setup>,
     /// Replace existing files (the operator said yes); otherwise the save
     /// writes nothing and reports what exists.
     pub overwrite: bool,
+    /// What the HTML report says beyond the calibration (devices, set-up,
+    /// notices, the alarm's section).
+    pub report: crate::app::report::ReportContext,
 }
 
 /// Files written by a save.
@@ -611,6 +639,8 @@ pub struct SavedFiles {
     pub report: PathBuf,
     pub recordings: Vec<PathBuf>,
     pub verification: Option<PathBuf>,
+    /// The HTML report ([`crate::app::report`]).
+    pub html_report: PathBuf,
 }
 
 /// Work the wizard asks its session to do.
@@ -629,7 +659,10 @@ pub enum Effect {
     /// Tell (simulated) operators what to do.
     Cue(Cue),
     EstimateLatency(Box<LatencyJob>),
+    EstimateRig(Box<RigJob>),
     StartCompute(Box<ComputeJob>),
+    /// The distortion picture of a new result, off the UI thread.
+    ComputeDistortion(Box<Calibration>),
     /// A running estimate (a whole fit) off the UI thread.
     EstimateRunning(Box<EstimateJob>),
     Save(Box<SaveJob>),
@@ -637,6 +670,9 @@ pub enum Effect {
     SaveVerification {
         model_path: PathBuf,
         points: Vec<VerifyPoint>,
+        /// The saved calibration and its report context: the HTML report
+        /// is written again with the points.
+        report: Option<Box<(Calibration, crate::app::report::ReportContext)>>,
     },
     /// A new calibration: record into a new session folder.
     NewSession,
@@ -663,6 +699,7 @@ pub struct SaveState {
 #[derive(Debug, Clone, PartialEq)]
 pub enum StepState {
     SetUp,
+    Rig,
     Latency,
     Sweep(Capture),
     Compute(ComputeState),
@@ -675,6 +712,7 @@ impl StepState {
     pub fn step(&self) -> Step {
         match self {
             StepState::SetUp => Step::SetUp,
+            StepState::Rig => Step::Rig,
             StepState::Latency => Step::Latency,
             StepState::Sweep(Capture::W) => Step::SweepW,
             StepState::Sweep(_) => Step::SweepV,
@@ -704,6 +742,11 @@ pub struct Wizard {
     pub setup: Option<Setup>,
     pub volume: TargetVolume,
     pub max_degree: u32,
+    pub rig: Option<CaptureState>,
+    /// The rig step's estimate of the last finished rig capture.
+    pub rig_result: Option<Result<Box<crate::core::handeye::RigEstimate>, String>>,
+    /// The set-up in use came from the rig step (saved next to the model).
+    pub setup_from_rig: bool,
     pub latency: Option<CaptureState>,
     pub latency_report: Option<Result<LatencyReport, String>>,
     pub sweep_v: Option<CaptureState>,
@@ -711,6 +754,9 @@ pub struct Wizard {
     /// Coverage of both sweeps together (the report's definition).
     pub both: Coverage,
     pub calibration: Option<Box<Calibration>>,
+    /// The distortion picture of `calibration`, computed once (off the UI
+    /// thread) when it arrives; None until then.
+    pub distortion: Option<std::sync::Arc<crate::core::distortion::DistortionMaps>>,
     /// The last successful save of the current calibration.
     pub saved: Option<SavedFiles>,
     pub verify: VerifyState,
@@ -724,17 +770,9 @@ pub struct Wizard {
     generation: u64,
 }
 
-/// The default target volume when nothing better is known (mm).
-pub fn default_volume() -> TargetVolume {
-    TargetVolume {
-        centre_mm: [0.0, 0.0, 200.0],
-        size_mm: TargetVolume::DEFAULT_SIZE_MM,
-    }
-}
-
 impl Default for Wizard {
     fn default() -> Self {
-        Self::new(default_volume())
+        Self::new(TargetVolume::paper_size_at(TargetVolume::NOMINAL_CENTRE_MM))
     }
 }
 
@@ -745,6 +783,7 @@ pub fn latency_method_text(m: LatencyMethod) -> &'static str {
         LatencyMethod::InPlace => "in-place strokes",
         LatencyMethod::FromSweep => "from the sweeps",
         LatencyMethod::Fixed => "given",
+        LatencyMethod::Paired => "none (poses given paired)",
     }
 }
 
@@ -756,12 +795,16 @@ impl Wizard {
             setup: None,
             volume,
             max_degree: CalibrationOptions::default().max_degree,
+            rig: None,
+            rig_result: None,
+            setup_from_rig: false,
             latency: None,
             latency_report: None,
             sweep_v: None,
             sweep_w: None,
             both: Coverage::empty(&grid),
             calibration: None,
+            distortion: None,
             saved: None,
             verify: VerifyState::default(),
             devices: Vec::new(),
@@ -833,6 +876,7 @@ impl Wizard {
     /// Which capture the current step records.
     pub fn capture_of_step(&self) -> Option<Capture> {
         match self.state {
+            StepState::Rig => Some(Capture::Rig),
             StepState::Latency => Some(Capture::Latency),
             StepState::Sweep(c) => Some(c),
             _ => None,
@@ -841,6 +885,7 @@ impl Wizard {
 
     pub fn capture(&self, c: Capture) -> Option<&CaptureState> {
         match c {
+            Capture::Rig => self.rig.as_ref(),
             Capture::Latency => self.latency.as_ref(),
             Capture::V => self.sweep_v.as_ref(),
             Capture::W => self.sweep_w.as_ref(),
@@ -849,6 +894,7 @@ impl Wizard {
 
     fn capture_mut(&mut self, c: Capture) -> &mut Option<CaptureState> {
         match c {
+            Capture::Rig => &mut self.rig,
             Capture::Latency => &mut self.latency,
             Capture::V => &mut self.sweep_v,
             Capture::W => &mut self.sweep_w,
@@ -906,7 +952,7 @@ impl Wizard {
         let s = self.capture(c)?;
         let pct = |f: f64| format!("{:.0}%", 100.0 * f);
         match c {
-            Capture::Latency => None,
+            Capture::Rig | Capture::Latency => None,
             Capture::V => {
                 let ok = s.coverage_fraction() >= SWEEP_DONE_COVERAGE;
                 Some(DoneCue {
@@ -984,7 +1030,7 @@ impl Wizard {
     /// Whether a step has what it needs to be shown.
     pub fn reachable(&self, step: Step) -> bool {
         match step {
-            Step::SetUp => true,
+            Step::SetUp | Step::Rig => true,
             Step::Latency | Step::SweepV => self.setup.is_some(),
             Step::SweepW => self.setup.is_some() && self.finished(Capture::V),
             Step::Compute => self.setup.is_some() && self.finished(Capture::V) && self.finished(Capture::W),
@@ -1021,6 +1067,10 @@ impl Wizard {
         };
         self.state = match to {
             Step::SetUp => StepState::SetUp,
+            Step::Rig => {
+                ensure(&mut self.rig, Capture::Rig);
+                StepState::Rig
+            }
             Step::Latency => {
                 ensure(&mut self.latency, Capture::Latency);
                 StepState::Latency
@@ -1086,12 +1136,15 @@ impl Wizard {
                 }
                 self.latency_report = Some(r);
             }
+            Event::RigEstimated(r) => self.on_rig_estimated(r),
             Event::ComputeFinished(r) => {
                 if !self.computing() {
                     return fx; // a result nobody waits for any more
                 }
                 match r {
                     Ok(c) => {
+                        self.distortion = None;
+                        fx.push(Effect::ComputeDistortion(c.clone()));
                         self.calibration = Some(c);
                         self.saved = None;
                         self.verify = VerifyState::default();
@@ -1100,6 +1153,11 @@ impl Wizard {
                     Err(e) => self.state = StepState::Compute(ComputeState::Failed(e)),
                 }
             }
+            Event::DistortionComputed(r) => match r {
+                Ok(maps) if self.model().is_some_and(|m| maps.is_of(m)) => self.distortion = Some(maps),
+                Ok(_) => {} // of an earlier result
+                Err(e) => self.notice(Level::Warning, format!("No distortion picture: {e}")),
+            },
             Event::RunningEstimated { generation, result } => {
                 self.estimate_in_flight = false;
                 if generation == self.generation
@@ -1206,6 +1264,10 @@ impl Wizard {
             state.push(s);
         }
         fx.push(Effect::Record { capture: c, samples });
+        if c == Capture::Rig {
+            self.rig_maybe_stop(fx);
+            return;
+        }
         let Some(t) = state.last_t_s else { return };
         if c == Capture::Latency {
             // The strokes stop by themselves once long enough.
@@ -1264,7 +1326,10 @@ impl Wizard {
             return;
         }
         match a {
-            Action::SetSetup(s) => self.setup = Some(s),
+            Action::SetSetup(s) => {
+                self.setup_from_rig = self.is_rig_setup(&s);
+                self.setup = Some(s);
+            }
             Action::SetVolume(v) => {
                 self.volume = v;
                 // A capture not yet started picks the new volume up.
@@ -1297,6 +1362,8 @@ impl Wizard {
                     self.transition(Step::SweepV, fx);
                 }
             }
+            Action::SkipRig => self.skip_rig(fx),
+            Action::UseRigSetup => self.use_rig_setup(fx),
             Action::Start => self.on_start(fx),
             Action::Pause => {
                 if let Some(c) = self.capture_of_step()
@@ -1336,6 +1403,10 @@ impl Wizard {
                         fx.push(Effect::SaveVerification {
                             model_path: saved.model.clone(),
                             points: self.verify.points.clone(),
+                            report: self
+                                .calibration
+                                .as_ref()
+                                .map(|c| Box::new(((**c).clone(), self.report_context()))),
                         });
                     }
                     self.transition(Step::Save, fx);
@@ -1347,6 +1418,7 @@ impl Wizard {
                 }
                 let order = [
                     Step::SetUp,
+                    Step::Rig,
                     Step::Latency,
                     Step::SweepV,
                     Step::SweepW,
@@ -1395,6 +1467,9 @@ impl Wizard {
                 if c == Capture::Latency {
                     self.latency_report = None;
                 }
+                if c == Capture::Rig {
+                    self.rig_result = None;
+                }
                 if c == Capture::W {
                     self.generation += 1;
                 }
@@ -1435,6 +1510,8 @@ impl Wizard {
         {
             fx.push(Effect::Cue(Cue::Idle));
         }
+        self.rig = None;
+        self.rig_result = None;
         self.latency = None;
         self.latency_report = None;
         self.sweep_v = None;
@@ -1478,12 +1555,17 @@ impl Wizard {
         if self.latency.as_ref().is_some_and(|l| l.run == RunState::Finished) {
             captures.insert(0, Capture::Latency);
         }
+        if self.setup_from_rig && self.finished(Capture::Rig) {
+            captures.insert(0, Capture::Rig);
+        }
         let job = SaveJob {
             model_path,
             calibration: cal.clone(),
             captures,
             verify_points: self.verify.points.clone(),
+            rig_setup: self.setup.filter(|_| self.setup_from_rig),
             overwrite,
+            report: self.report_context(),
         };
         if let StepState::Save(s) = &mut self.state {
             s.saving = true;
@@ -1494,13 +1576,9 @@ impl Wizard {
 
     fn on_continue(&mut self, fx: &mut Vec<Effect>) {
         match self.step() {
-            Step::SetUp => {
-                if self.setup.is_none() {
-                    self.notice(Level::Error, "Enter or load the two fixed transforms first");
-                    return;
-                }
-                self.transition(Step::Latency, fx);
-            }
+            // the rig step measures the transforms: the set-up need not have them
+            Step::SetUp => self.transition(Step::Rig, fx),
+            Step::Rig => self.rig_continue(fx),
             Step::Latency => {
                 if !self.finished(Capture::Latency) {
                     self.notice(
@@ -1586,6 +1664,10 @@ impl Wizard {
                 }
             }
             Capture::V | Capture::W => self.after_sweep(c, fx),
+            Capture::Rig => {
+                self.rig_result = None;
+                fx.push(Effect::EstimateRig(Box::new(RigJob::new(recording))));
+            }
         }
     }
 
@@ -1630,6 +1712,7 @@ impl Wizard {
 fn cue_for(c: Capture) -> Cue {
     match c {
         Capture::Latency => Cue::LatencyStrokes,
+        Capture::Rig => Cue::RigTurns,
         c => Cue::Sweep(c),
     }
 }

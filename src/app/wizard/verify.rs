@@ -2,11 +2,13 @@
 //! against its optical truth, live, and points captured automatically when
 //! the rod is held still (static detection on the optical positions), each
 //! the mean over its still window. The points are kept, shown as a table and
-//! saved with the model (`<stem>.verify.csv`).
+//! saved with the model (`<stem>.verify.csv`). Meanwhile the
+//! stale-calibration alarm (`core::alarm`) watches the same pairs.
 
+use crate::core::alarm::{AlarmStatus, AlarmSummary, CalibrationWatch};
 use crate::core::calibration::Calibration;
-use crate::core::hybrid::{OpticalStreams, Setup};
-use crate::core::sample::{Device, Recording, Sample, Tool};
+use crate::core::hybrid::Setup;
+use crate::core::sample::Sample;
 use std::collections::VecDeque;
 use std::path::Path;
 
@@ -47,9 +49,10 @@ struct Reading {
 /// Live verification state.
 #[derive(Debug, Clone, Default)]
 pub struct VerifyState {
-    window: Recording,
-    pending: VecDeque<Sample>,
+    watch: Option<CalibrationWatch>,
     recent: VecDeque<Reading>,
+    /// The stale-calibration alarm's latest status (None before any sample).
+    pub alarm: Option<AlarmStatus>,
     /// Latest corrected receiver position (mm, transmitter frame).
     pub corrected_mm: Option<[f64; 3]>,
     /// Latest optical truth of the receiver (mm, transmitter frame).
@@ -97,48 +100,25 @@ impl VerifyState {
     }
 
     /// Feed samples; corrects each EM sample once the optical data around it
-    /// have arrived. Returns true when a point was captured.
+    /// have arrived (`core::live_pairs`) and watches the calibration
+    /// (`core::alarm`). Returns true when a point was captured.
     pub fn push(&mut self, samples: &[Sample], cal: &Calibration, setup: &Setup) -> bool {
-        let clock = cal.report.latency.clock();
-        for s in samples {
-            match s.device {
-                Device::Optical => self.window.samples.push(s.clone()),
-                Device::Magnetic if s.valid => self.pending.push_back(s.clone()),
-                Device::Magnetic => {}
-            }
-        }
-        let latest_optical = self
-            .window
-            .samples
-            .iter()
-            .filter(|s| s.tool == Tool::Stylus)
-            .map(|s| s.t_host_s)
-            .fold(f64::NEG_INFINITY, f64::max);
-        // Keep the last 2 s of optical data.
-        self.window.samples.retain(|s| latest_optical - s.t_host_s <= 2.0);
-        let Ok(optical) = OpticalStreams::from_recording(&self.window) else {
-            return false;
-        };
+        let watch = self
+            .watch
+            .get_or_insert_with(|| CalibrationWatch::new(*setup, &cal.report));
+        let watched = watch.push(samples, &cal.model);
+        self.alarm = Some(watch.alarm().status());
         let mut captured = false;
-        while let Some(m) = self.pending.front() {
-            let t_o = clock.magnetic_to_optical_s(m.t_host_s);
-            if t_o > latest_optical {
-                break; // wait for the optical data that brackets it
-            }
-            let Some(m) = self.pending.pop_front() else { break };
-            let Some(truth) = optical.receiver_in_transmitter_at(setup, t_o, 0.1) else {
-                continue;
-            };
-            let corr = cal.model.correct(&m.tool_in_device);
-            let c = corr.receiver_in_transmitter.translation.vector;
-            let o = truth.translation.vector;
-            let meas = m.tool_in_device.translation.vector;
+        for w in watched {
+            let c = w.correction.receiver_in_transmitter.translation.vector;
+            let o = w.pair.truth.translation.vector;
+            let meas = w.pair.measured.translation.vector;
             let r = Reading {
-                t_s: m.t_host_s,
+                t_s: w.pair.t_s,
                 optical: [o.x, o.y, o.z],
                 corrected: [c.x, c.y, c.z],
                 measured: [meas.x, meas.y, meas.z],
-                inside: corr.inside,
+                inside: w.correction.inside,
             };
             if !(r.optical.iter().chain(&r.corrected).all(|v| v.is_finite())) {
                 continue;
@@ -159,10 +139,12 @@ impl VerifyState {
             }
             captured |= self.detect_still();
         }
-        if self.pending.len() > 1000 {
-            self.pending.clear();
-        }
         captured
+    }
+
+    /// What the stale-calibration alarm saw since verification (re)started.
+    pub fn alarm_summary(&self) -> Option<AlarmSummary> {
+        self.watch.as_ref().map(|w| w.alarm().summary().clone())
     }
 
     /// Static detection over the recent readings; captures a point when the

@@ -34,6 +34,8 @@ pub enum LatencyMethod {
     FromSweep,
     /// Given by the user (`--latency-ms`).
     Fixed,
+    /// None: the poses came already paired (`fit --pairs`).
+    Paired,
 }
 
 /// Outcome of temporal calibration, as written into the fit report.
@@ -76,6 +78,15 @@ impl LatencyReport {
             implied_position_error_mm: 0.0,
             points: 0,
             notes: vec!["latency given by the user".into()],
+        }
+    }
+
+    /// Poses paired by the reference itself: no latency to estimate.
+    pub fn paired() -> Self {
+        Self {
+            method: LatencyMethod::Paired,
+            notes: vec!["poses given already paired: no latency estimated".into()],
+            ..Self::fixed(0.0)
         }
     }
 

@@ -13,7 +13,11 @@
 //!   whenever the state changes: code 1 with subcode 1 / error name
 //!   `INSIDE`, code 1 with subcode 0 / `OUTSIDE`, or code 13 ("device not
 //!   ready") / `INVALID` while the EM sample is invalid (no TRANSFORM is sent
-//!   for invalid samples, as PLUS does by default).
+//!   for invalid samples, as PLUS does by default). v3 transforms also carry
+//!   `expected_error_mm` (the model's expected error of the pose) when known.
+//! - [`IgtlServer::publish_status`] sends a STATUS under another device name
+//!   (`serve`'s stale-calibration alarm) to every client, and to clients
+//!   that connect later with their first pose.
 //! - Header version per client is raised from the header of *any* message
 //!   the client sends (as PLUS does), whether emcal decodes its type or not.
 //! - Incoming messages are decoded with a size cap (64 KiB by default); a
@@ -122,6 +126,24 @@ pub struct CorrectedPose {
     pub receiver_in_transmitter: Pose,
     /// The pose lies in the region the model was fitted on.
     pub inside: bool,
+    /// The model's expected position error of this pose (mm; NaN when
+    /// unknown): v3 metadata `expected_error_mm` when finite.
+    pub expected_error_mm: f64,
+}
+
+/// A STATUS message under its own device name (e.g. `serve`'s
+/// stale-calibration alarm): sent to every client when published, and to
+/// a client that connects later with the next pose.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NamedStatus {
+    /// DEVICE_NAME (the first 20 bytes; v3 clients also get the whole name
+    /// as IGTL_DEVICE_NAME).
+    pub device_name: String,
+    /// Time stamp (s, as [`CorrectedPose::t_s`]).
+    pub t_s: f64,
+    pub status: Status,
+    /// v3 metadata (header-version-2 clients only).
+    pub metadata: Vec<(String, String)>,
 }
 
 /// What a client is told about the stream.
@@ -162,6 +184,8 @@ struct Client {
     version: AtomicU8,
     /// Last state announced (0 = none yet).
     state: AtomicU8,
+    /// Generation of the last [`NamedStatus`] it was sent (0 = none).
+    named_seen: AtomicU64,
     closed: AtomicBool,
     sent: AtomicU64,
     dropped: AtomicU64,
@@ -190,6 +214,8 @@ struct Shared {
     /// Notified when clients come and go or a writer goes idle.
     changed: Condvar,
     latest: Mutex<Latest>,
+    /// The latest [`NamedStatus`]: generation, v1 and v2 bytes.
+    named: Mutex<Option<(u64, Bytes, Bytes)>>,
     stop: AtomicBool,
     next_id: AtomicU64,
     started: Instant,
@@ -248,6 +274,7 @@ impl IgtlServer {
             clients: Mutex::new(Vec::new()),
             changed: Condvar::new(),
             latest: Mutex::new(Latest::default()),
+            named: Mutex::new(None),
             stop: AtomicBool::new(false),
             next_id: AtomicU64::new(1),
             started: Instant::now(),
@@ -341,6 +368,12 @@ impl IgtlServer {
                 ("TransformStatus".into(), "OK".into()),
                 ("CorrectionStatus".into(), state_name(state).into()),
             ];
+            if pose.expected_error_mm.is_finite() {
+                v2.metadata.push((
+                    "expected_error_mm".into(),
+                    format!("{:.3}", pose.expected_error_mm),
+                ));
+            }
             if opts.device_name.len() > 20 {
                 v2.metadata
                     .push(("IGTL_DEVICE_NAME".into(), opts.device_name.clone()));
@@ -357,8 +390,12 @@ impl IgtlServer {
             latest.t_s = pose.t_s;
         }
         self.shared.flush_log();
+        let named = lock(&self.shared.named).clone();
         let clients = lock(&self.shared.clients).clone();
         for c in clients {
+            if let Some((generation, n1, n2)) = &named {
+                send_named(&self.shared, &c, *generation, n1, n2);
+            }
             let v2 = c.version.load(Ordering::Relaxed) == 2;
             if c.state.swap(state as u8, Ordering::Relaxed) != state as u8 {
                 let bytes = if v2 { &status.1 } else { &status.0 };
@@ -368,6 +405,48 @@ impl IgtlServer {
                 enqueue(&self.shared, &c, if v2 { b2.clone() } else { b1.clone() });
             }
         }
+    }
+}
+
+impl IgtlServer {
+    /// Send a STATUS under its own device name to every client now (and to
+    /// later clients with their first pose). Never blocks on a client.
+    pub fn publish_status(&self, named: &NamedStatus) {
+        let v1 = Message::v1(
+            header_name(&named.device_name),
+            Timestamp::from_secs_f64(named.t_s),
+            Body::Status(named.status.clone()),
+        );
+        let mut v2 = v1.clone();
+        v2.version = HeaderVersion::V2;
+        v2.metadata = named.metadata.clone();
+        if named.device_name.len() > 20 {
+            v2.metadata
+                .push(("IGTL_DEVICE_NAME".into(), named.device_name.clone()));
+        }
+        let (b1, b2) = (encode(&v1), encode(&v2));
+        let generation = {
+            let mut slot = lock(&self.shared.named);
+            let generation = slot.as_ref().map_or(1, |(g, _, _)| g + 1);
+            *slot = Some((generation, b1.clone(), b2.clone()));
+            generation
+        };
+        let clients = lock(&self.shared.clients).clone();
+        for c in clients {
+            send_named(&self.shared, &c, generation, &b1, &b2);
+        }
+    }
+}
+
+/// Queue the named STATUS of `generation` for `c` unless it already has it.
+fn send_named(shared: &Shared, c: &Client, generation: u64, v1: &Bytes, v2: &Bytes) {
+    if c.named_seen.swap(generation, Ordering::Relaxed) != generation {
+        let bytes = if c.version.load(Ordering::Relaxed) == 2 {
+            v2
+        } else {
+            v1
+        };
+        enqueue(shared, c, bytes.clone());
     }
 }
 
@@ -617,6 +696,7 @@ fn start_client(shared: &Arc<Shared>, stream: TcpStream, peer: SocketAddr) -> st
         ready: Condvar::new(),
         version: AtomicU8::new(version),
         state: AtomicU8::new(0),
+        named_seen: AtomicU64::new(0),
         closed: AtomicBool::new(false),
         sent: AtomicU64::new(0),
         dropped: AtomicU64::new(0),

@@ -178,6 +178,20 @@ impl Field {
         Self { sources }
     }
 
+    /// This field plus a ferromagnetic object at `point_mm`: an induced
+    /// dipole of polarisability `polarisability` (along x, y, z, units of
+    /// (100 mm)^3) in the transmitter's own field, as the lump of
+    /// [`MetalGeometry`].
+    pub fn with_object(mut self, point_mm: [f64; 3], polarisability: [f64; 3]) -> Self {
+        let q = Vector3::from(point_mm) / UNIT_MM;
+        let alpha = Matrix3::from_diagonal(&Vector3::from(polarisability));
+        self.sources.push(Source {
+            position: q,
+            moments: alpha * dipole_matrix(&q),
+        });
+        self
+    }
+
     /// Coupling of the three transmitter dipoles at `u` (scaled units) before
     /// projection on the receiver axes: column j is the total field of dipole j.
     fn field_matrix(&self, u: &Vector3<f64>) -> Matrix3<f64> {

@@ -29,10 +29,12 @@
 mod field;
 mod motion;
 mod reference;
+mod scenario;
 
 pub use field::{Field, FieldKind, MetalGeometry, Solution};
-pub use motion::SweepPath;
+pub use motion::{RigTurns, SweepPath};
 pub use reference::{PositionPair, ReferencePolynomial, paper_method, spearman};
+pub use scenario::{OBJECT_GAP_MM, OBJECT_POLARISABILITY, PLATE_MOVE_MM, TRANSMITTER_SHIFT_MM, WorldChange};
 
 use crate::core::coverage::TargetVolume;
 use crate::core::hybrid::Setup;
@@ -142,6 +144,14 @@ pub struct SimOptions {
     /// [`SweepStyle::Straight`]: amplitude of the hand's slow up-and-down
     /// motion along the passes (mm, 0 for none); 3.
     pub straight_bob_mm: f64,
+    /// Where the rod is turned in the rig step (transmitter frame, mm):
+    /// near the transmitter, where the metal distorts least (the
+    /// distortion grows as the fourth power of the distance: 0.03 mm and
+    /// 0.08 deg at 40 mm, 1.3 mm and 1.4 deg at 100 mm on the default
+    /// field); (0, 0, 30).
+    pub rig_centre_mm: [f64; 3],
+    /// Length of the rig step's turns (s); 20.
+    pub rig_duration_s: f64,
 }
 
 impl Default for SimOptions {
@@ -176,6 +186,8 @@ impl Default for SimOptions {
             sweep_style: SweepStyle::Swaying,
             straight_pass_z_mm: 5.0,
             straight_bob_mm: 3.0,
+            rig_centre_mm: [0.0, 0.0, 30.0],
+            rig_duration_s: 20.0,
         }
     }
 }
@@ -553,6 +565,40 @@ impl Rig {
             t0_s,
             t0_s + duration_s,
             metal,
+        )
+    }
+
+    /// The rig step's recording: the rod turned about the transmitter
+    /// axes near the transmitter (`SimOptions::rig_centre_mm`) for
+    /// `SimOptions::rig_duration_s`, with the metal in place.
+    pub fn rig_recording(&self, turns: RigTurns, seed: u64, t0_s: f64) -> Recording {
+        self.rig_recording_with_truth(turns, seed, t0_s).recording
+    }
+
+    /// [`Rig::rig_recording`] with the ground truth of every magnetic sample.
+    pub fn rig_recording_with_truth(&self, turns: RigTurns, seed: u64, t0_s: f64) -> SimulatedRecording {
+        let o = &self.inner.options;
+        let mut rng = ChaCha8Rng::seed_from_u64(mix(o.seed, seed, TAG_HAND));
+        let tilt_deg = match turns {
+            RigTurns::All => 5.0,
+            RigTurns::One => 2.0,
+        };
+        let hand = Hand::random(&mut rng, self.inner.base_rotation, tilt_deg, tilt_deg, (0.1, 0.3));
+        let motion = motion::turns(
+            &mut rng,
+            Vector3::from(o.rig_centre_mm),
+            turns,
+            t0_s,
+            o.rig_duration_s,
+            hand,
+        );
+        let mut session = self.session(seed, t0_s);
+        self.record(
+            &mut session,
+            &|t| motion.receiver_in_transmitter(t),
+            t0_s,
+            t0_s + o.rig_duration_s,
+            true,
         )
     }
 

@@ -393,6 +393,27 @@ pub(crate) enum Motion {
     },
     /// Held still (clamped rod): no wander, no tremor.
     Still { receiver_in_transmitter: Pose },
+    /// The rig step: the rod turned back and forth about the transmitter
+    /// axes in turn, held by a hand `lever_mm` above the receiver.
+    Turns {
+        centre_mm: Vector3<f64>,
+        /// Per transmitter axis: the turn's harmonic (rad) and the time
+        /// window (start, end in s) it is done in.
+        turns: Vec<(usize, Harmonic, (f64, f64))>,
+        /// From the hand to the receiver, rod upright (mm, transmitter frame).
+        lever_mm: Vector3<f64>,
+        hand: Hand,
+    },
+}
+
+/// A smooth window: 0 outside `(a, b)`, 1 inside but for raised-cosine
+/// ramps of `ramp` s at either end.
+fn window(t: f64, (a, b): (f64, f64), ramp: f64) -> f64 {
+    if t <= a || t >= b {
+        return 0.0;
+    }
+    let edge = ((t - a).min(b - t) / ramp).min(1.0);
+    0.5 - 0.5 * (std::f64::consts::PI * edge).cos()
 }
 
 impl Motion {
@@ -438,6 +459,20 @@ impl Motion {
             Motion::Still {
                 receiver_in_transmitter,
             } => return *receiver_in_transmitter,
+            Motion::Turns {
+                centre_mm,
+                turns,
+                lever_mm,
+                hand,
+            } => {
+                let mut theta = Vector3::zeros();
+                for (axis, h, span) in turns {
+                    theta[*axis] += window(t, *span, 1.5) * h.at(t);
+                }
+                let turn = UnitQuaternion::from_scaled_axis(theta);
+                let grip = centre_mm - lever_mm + hand.offset_mm(t);
+                (grip + turn * lever_mm, turn * hand.rotation(t))
+            }
         };
         Pose::from_parts(Translation3::from(p), q)
     }
@@ -489,6 +524,56 @@ pub(crate) fn varied<R: Rng>(rng: &mut R, centre_mm: Vector3<f64>, size_mm: [f64
         centre_mm,
         axes,
         warp,
+        hand,
+    }
+}
+
+/// Which turns the simulated operator makes in the rig step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, clap::ValueEnum)]
+pub enum RigTurns {
+    /// Back and forth about the transmitter's x, then y, then z axis
+    /// (+-30-40 deg at 0.3-0.5 Hz, overlapping a little), then all three.
+    #[default]
+    All,
+    /// About the z axis only (rolling the rod): too poor to pin the transforms.
+    One,
+}
+
+/// The rig step's turns about `centre_mm` for `duration_s` from `t0_s`.
+pub(crate) fn turns<R: Rng>(
+    rng: &mut R,
+    centre_mm: Vector3<f64>,
+    kind: RigTurns,
+    t0_s: f64,
+    duration_s: f64,
+    hand: Hand,
+) -> Motion {
+    let mut list = Vec::new();
+    let mut turn = |rng: &mut R, axis: usize, span: (f64, f64)| {
+        let h = Harmonic::random(rng, (40f64.to_radians(), 55f64.to_radians()), (0.3, 0.5));
+        list.push((axis, h, span));
+    };
+    match kind {
+        RigTurns::All => {
+            // each axis alone for a quarter of the time, then all together
+            let q = 0.25 * duration_s;
+            let order = match rng.random_range(0..3) {
+                0 => [0, 1, 2],
+                1 => [1, 2, 0],
+                _ => [2, 0, 1],
+            };
+            for (k, &axis) in order.iter().enumerate() {
+                let a = t0_s + k as f64 * q;
+                turn(rng, axis, (a - 0.5, a + q + 0.5));
+                turn(rng, axis, (t0_s + 3.0 * q, t0_s + duration_s + 1.0));
+            }
+        }
+        RigTurns::One => turn(rng, 2, (t0_s - 1.0, t0_s + duration_s + 1.0)),
+    }
+    Motion::Turns {
+        centre_mm,
+        turns: list,
+        lever_mm: Vector3::new(0.0, 0.0, -10.0),
         hand,
     }
 }

@@ -42,6 +42,33 @@ impl Rig {
         [v, w]
     }
 
+    /// Mean position error (mm) over the 10 mm truth grid of emcal's
+    /// default calibration (latency from the sweeps) of the two sweeps of
+    /// `pattern` ([`Rig::sweep_pair`] at 40 mm/s) made with `setup`: how
+    /// much a set-up's errors cost the whole calibration.
+    pub fn calibrated_grid_error_mm(
+        &self,
+        setup: &crate::core::hybrid::Setup,
+        pattern: Pattern,
+        seed: u64,
+    ) -> Result<f64, crate::core::calibration::CalibrationError> {
+        use crate::core::calibration::{CalibrationOptions, LatencySource, calibrate};
+        let [v, w] = self.sweep_pair(pattern, 40.0, seed);
+        let options = CalibrationOptions {
+            volume: Some(self.options().volume),
+            ..CalibrationOptions::default()
+        };
+        let cal = calibrate(
+            &[&v.recording, &w.recording],
+            setup,
+            LatencySource::FromSweeps,
+            &options,
+        )?;
+        Ok(self
+            .truth_grid(10.0)
+            .mean_error_mm(|m| cal.model.correct(m).receiver_in_transmitter))
+    }
+
     /// Hybrid pairs of a simulated recording built with the rig's true
     /// clock (latency and drift) and the user's nominal set-up, as
     /// measured and optical positions. Empty when no pair can be built.
