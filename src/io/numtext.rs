@@ -529,6 +529,12 @@ impl<'a> FieldCursor<'a> {
     }
 }
 
+/// A CSV header line with the spaces around its commas taken out, for
+/// comparing against a format's header constant.
+pub fn compact_header(line: &str) -> String {
+    line.split(',').map(str::trim).collect::<Vec<_>>().join(",")
+}
+
 /// Split a CSV line at commas into `out` (each field trimmed); returns the
 /// number of fields, which may exceed `out.len()` (the extra are not kept).
 /// A byte loop: faster than `str::split` for short fields.

@@ -77,7 +77,7 @@ pub fn read_pairs(path: &Path) -> Result<Vec<Pair>, FormatError> {
             continue;
         }
         if !header_seen {
-            let compact: String = l.split(',').map(str::trim).collect::<Vec<_>>().join(",");
+            let compact = crate::io::numtext::compact_header(l);
             if compact != HEADER {
                 return Err(FormatError::new(
                     path,

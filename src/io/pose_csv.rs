@@ -113,7 +113,7 @@ impl<R: Read> PoseCsvReader<R> {
                 Line::Skip => continue,
                 Line::Text(l) => l,
             };
-            let compact: String = l.split(',').map(str::trim).collect::<Vec<_>>().join(",");
+            let compact = crate::io::numtext::compact_header(l);
             let (with_inside, with_expected) = match compact.as_str() {
                 HEADER => (false, false),
                 HEADER_WITH_INSIDE => (true, false),

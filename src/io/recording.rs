@@ -113,7 +113,7 @@ fn split_header(text: &str) -> Option<Result<(bool, &str), ()>> {
         if l.is_empty() || l.starts_with('#') {
             continue;
         }
-        let compact: String = l.split(',').map(str::trim).collect::<Vec<_>>().join(",");
+        let compact = crate::io::numtext::compact_header(l);
         return Some(match compact.as_str() {
             HEADER => Ok((false, rest)),
             HEADER_WITH_FRAME => Ok((true, rest)),
@@ -276,7 +276,7 @@ fn parse_sequential(text: &str, path: &Path) -> Result<Recording, FormatError> {
         if l.is_empty() || l.starts_with('#') {
             continue;
         }
-        let compact: String = l.split(',').map(str::trim).collect::<Vec<_>>().join(",");
+        let compact = crate::io::numtext::compact_header(l);
         with_frame = match compact.as_str() {
             HEADER => Some(false),
             HEADER_WITH_FRAME => Some(true),
