@@ -14,7 +14,7 @@ use crate::core::robust::{self, Rejections};
 use crate::core::sample::Recording;
 use crate::core::selection::{
     CvReport, HeldOutPoint, SPLINE_SMOOTHINGS, SPLINE_SPACINGS_MM, Selection, SelectionError,
-    SelectionOptions, fit_candidate, select, spatial_folds,
+    SelectionOptions, fit_candidate, pooled_held_out, select, spatial_folds,
 };
 use crate::core::temporal::{self, LatencyMethod, LatencyOptions, LatencyReport};
 use serde::{Deserialize, Serialize};
@@ -275,6 +275,10 @@ pub fn calibrate(
 /// A model fitted on clean pairs, with the selection behind it.
 struct Fitted {
     selection: Selection,
+    /// Schemes of held-out points of the chosen position candidate the
+    /// error map may be built from: the selection's own and, when CV ran
+    /// 2-fold by sweep, spatial K-fold over both sweeps pooled.
+    map_held_out: Vec<Vec<HeldOutPoint>>,
     model: DistortionModel,
     sweeps_pooled: bool,
 }
@@ -326,8 +330,22 @@ fn fit_once(
     let position = fit(&selection.report.chosen_position, 0)?;
     let orientation = fit(&selection.report.chosen_orientation, 3)?;
     let region = SampledRegion::from_points(&points, volume, &options.region);
+    let mut map_held_out = vec![selection.held_out.clone()];
+    if sweeps_for_cv.len() == 2 {
+        let sweeps: Vec<&[Pair]> = per_sweep.iter().map(Vec::as_slice).collect();
+        // a scheme that cannot be run leaves the selection's own
+        if let Ok(pooled) = pooled_held_out(
+            &sweeps,
+            &selection.report.chosen_position,
+            &normalisation,
+            &sel_options,
+        ) {
+            map_held_out.push(pooled);
+        }
+    }
     Ok(Fitted {
         selection,
+        map_held_out,
         model: DistortionModel {
             position,
             orientation,
@@ -494,6 +512,7 @@ pub fn fit_pairs(
     }
     let Fitted {
         selection,
+        map_held_out,
         mut model,
         sweeps_pooled,
     } = fitted;
@@ -512,47 +531,64 @@ pub fn fit_pairs(
     // the expected-error map, from the held-out errors inside their
     // training regions (all of them when too few are): their squared
     // error less the pairs' own noise splits into a local part and one
-    // that grows with the distance to the training data
-    let held: Vec<&HeldOutPoint> = {
-        let scored: Vec<&HeldOutPoint> = selection.held_out.iter().filter(|h| h.scored).collect();
-        if scored.len() >= MIN_PAIRS {
-            scored
-        } else {
-            selection.held_out.iter().collect()
-        }
-    };
+    // that grows with the distance to the training data. Each scheme of
+    // held-out points judges models fitted on less data than the final
+    // one (pessimistic in its own way); the map of the smaller mean is kept
     let noise2 = cv.noise_position_rms_mm.powi(2);
-    let g2 = distance_growth(&held, noise2);
-    let samples: Vec<([f64; 3], f64)> = held
-        .iter()
-        .map(|h| {
-            let model_sq = h.error_mm * h.error_mm - noise2 - g2 * h.distance_mm * h.distance_mm;
-            (h.measured_mm, model_sq)
-        })
-        .collect();
     let slope = correction_slope(&model, &points);
-    model.region.set_error_map(
-        &samples,
-        &points,
-        ERROR_MAP_SIGMA_MM,
-        g2,
-        ERROR_MAP_FLOOR_MM,
-        ERROR_MAP_FACTOR,
-        slope,
-    );
     // the estimate: the error map's mean over the target volume, where
     // the truth grid of the paper's protocol lies
     let lattice: Vec<[f64; 3]> = volume_lattice(&volume)
         .into_iter()
         .map(|t| measured_of(&model, t))
         .collect();
-    let map_values: Vec<f64> = lattice
-        .iter()
-        .map(|m| model.region.expected_error_mm(*m))
-        .filter(|v| v.is_finite())
-        .collect();
-    if !map_values.is_empty() {
-        cv.estimated_accuracy_mm = map_values.iter().sum::<f64>() / map_values.len() as f64;
+    let mut best: Option<(SampledRegion, f64)> = None;
+    for scheme in &map_held_out {
+        let held: Vec<&HeldOutPoint> = {
+            let scored: Vec<&HeldOutPoint> = scheme.iter().filter(|h| h.scored).collect();
+            if scored.len() >= MIN_PAIRS {
+                scored
+            } else {
+                scheme.iter().collect()
+            }
+        };
+        let g2 = distance_growth(&held, noise2);
+        let samples: Vec<([f64; 3], f64)> = held
+            .iter()
+            .map(|h| {
+                let model_sq = h.error_mm * h.error_mm - noise2 - g2 * h.distance_mm * h.distance_mm;
+                (h.measured_mm, model_sq)
+            })
+            .collect();
+        let mut region = model.region.clone();
+        region.set_error_map(
+            &samples,
+            &points,
+            ERROR_MAP_SIGMA_MM,
+            g2,
+            ERROR_MAP_FLOOR_MM,
+            ERROR_MAP_FACTOR,
+            slope,
+        );
+        let map_values: Vec<f64> = lattice
+            .iter()
+            .map(|m| region.expected_error_mm(*m))
+            .filter(|v| v.is_finite())
+            .collect();
+        let mean = if map_values.is_empty() {
+            f64::INFINITY
+        } else {
+            map_values.iter().sum::<f64>() / map_values.len() as f64
+        };
+        if best.as_ref().is_none_or(|(_, b)| mean < *b) {
+            best = Some((region, mean));
+        }
+    }
+    if let Some((region, mean)) = best {
+        model.region = region;
+        if mean.is_finite() {
+            cv.estimated_accuracy_mm = mean;
+        }
     }
     let inside_fraction =
         lattice.iter().filter(|m| model.region.inside(**m)).count() as f64 / lattice.len().max(1) as f64;

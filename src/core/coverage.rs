@@ -447,13 +447,12 @@ impl SampledRegion {
         let thin: [bool; 3] = std::array::from_fn(|a| {
             options.hull && !finite.is_empty() && volume.size_mm[a] <= options.thin_axis_fraction * largest
         });
-        let stretch_mm: [f64; 3] = std::array::from_fn(|a| {
-            if thin[a] {
-                (0.5 * (volume.size_mm[a] - (data_hi[a] - data_lo[a]))).max(0.0)
-            } else {
-                0.0
-            }
-        });
+        // every sampled point stands for the column through the slab's whole
+        // thickness: the data's own height range says nothing of how thick
+        // the sheet of sweeps is at one place (passes at alternating heights
+        // and a warped field spread it without filling it)
+        let stretch_mm: [f64; 3] =
+            std::array::from_fn(|a| if thin[a] { 0.5 * volume.size_mm[a] } else { 0.0 });
         if options.hull {
             for a in 0..3 {
                 let (vlo, vhi) = volume_range(&volume, a);

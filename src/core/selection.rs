@@ -828,6 +828,43 @@ fn held_out_points(folds: &Folds, chosen: &CandidateErrors, scored: &[Vec<bool>]
         .collect()
 }
 
+/// Held-out points of one candidate under spatial K-fold over every sweep
+/// pooled: what the error map of a model fitted on all the sweeps is built
+/// from. The 2-fold scheme judges a model fitted on one sweep only, which
+/// between that sweep's parallel passes can be far worse than the final
+/// model fitted on both crossed sweeps; it still picks the candidate.
+pub fn pooled_held_out(
+    sweeps: &[&[Pair]],
+    candidate: &FieldFamily,
+    normalisation: &Normalisation,
+    options: &SelectionOptions,
+) -> Result<Vec<HeldOutPoint>, SelectionError> {
+    let pooled: Vec<Pair> = sweeps.iter().flat_map(|s| s.iter().copied()).collect();
+    let folds = Folds::of(&[&pooled[..]], options.k_folds)?;
+    let (scored, _) = scored_masks(&folds, &options.held_out_region);
+    let errors = match *candidate {
+        FieldFamily::Polynomial { degree } => polynomial_errors(&folds, normalisation, &[degree]).0,
+        FieldFamily::Spline {
+            centre_spacing_mm,
+            smoothing,
+            tail_degree,
+        } => spline_errors(
+            &folds,
+            centre_spacing_mm,
+            &[smoothing],
+            tail_degree,
+            normalisation,
+        ),
+    };
+    let chosen = errors.first().ok_or_else(|| {
+        SelectionError::TooFewPoints(format!(
+            "{} cannot be fitted on every pooled fold",
+            candidate.label()
+        ))
+    })?;
+    Ok(held_out_points(&folds, chosen, &scored))
+}
+
 /// The simplest row within `tolerance` of the best score (rows are in
 /// order of simplicity), and why, in words.
 fn pick(
