@@ -20,8 +20,10 @@ fn at_sweep_with_points(dir: &std::path::Path) -> Harness<'static, EmcalApp> {
     s.clear_devices();
     s.act(Action::SetSetup(rig.nominal_setup()));
     s.act(Action::Continue);
+    s.act(Action::SkipRig);
     s.act(Action::SkipLatency);
     s.act(Action::Start);
+    assert_eq!(s.wizard.step(), Step::SweepV, "the bench must reach sweep V");
     // 5,000 EM points (plus their optical samples), fed as they would arrive.
     let mut t0 = 0.0;
     let mut seed = 1;
@@ -29,6 +31,7 @@ fn at_sweep_with_points(dir: &std::path::Path) -> Harness<'static, EmcalApp> {
         let rec = rig.sweep(emcal::devices::sim::Pattern::E, 40.0, seed, t0);
         t0 = rec.samples.last().map_or(t0, |x| x.t_host_s) + 0.1;
         seed += 1;
+        assert!(seed < 40, "sweep V does not take the samples fed to it");
         for chunk in rec.samples.chunks(64) {
             s.handle(emcal::app::wizard::Event::Samples(chunk.to_vec()));
         }
