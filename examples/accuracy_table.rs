@@ -75,6 +75,13 @@ struct Args {
     /// Hand speed (mm/s).
     #[arg(long, default_value_t = 40.0)]
     speed: f64,
+    /// Straight style: height of the passes above and below the mid-plane,
+    /// alternating pass by pass (mm; 0 = every pass on the mid-plane).
+    #[arg(long, default_value_t = SimOptions::default().straight_pass_z_mm)]
+    pass_z_mm: f64,
+    /// Straight style: amplitude of the hand's slow up-and-down motion (mm).
+    #[arg(long, default_value_t = SimOptions::default().straight_bob_mm)]
+    bob_mm: f64,
     /// Truth grid spacing (mm).
     #[arg(long, default_value_t = 10.0)]
     grid_spacing_mm: f64,
@@ -138,6 +145,8 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
         seed,
         sweep_style: style,
         metal: field.metal(),
+        straight_pass_z_mm: args.pass_z_mm,
+        straight_bob_mm: args.bob_mm,
         ..SimOptions::default()
     };
     let rig = Rig::new(&options);

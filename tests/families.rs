@@ -21,10 +21,25 @@ struct Case {
 }
 
 fn case(field: FieldKind, style: SweepStyle, pattern: Pattern) -> Case {
+    let d = SimOptions::default();
+    case_at_heights(field, style, pattern, d.straight_pass_z_mm, d.straight_bob_mm)
+}
+
+/// [`case`] with the straight style's pass heights (+-`pass_z_mm` about
+/// the mid-plane, alternating) and slow bob (`bob_mm`) given.
+fn case_at_heights(
+    field: FieldKind,
+    style: SweepStyle,
+    pattern: Pattern,
+    pass_z_mm: f64,
+    bob_mm: f64,
+) -> Case {
     let options = SimOptions {
         seed: 1,
         sweep_style: style,
         metal: field.metal(),
+        straight_pass_z_mm: pass_z_mm,
+        straight_bob_mm: bob_mm,
         ..SimOptions::default()
     };
     let rig = Rig::new(&options);
@@ -153,4 +168,39 @@ fn on_the_default_field_the_candidates_cost_nothing_against_the_polynomials() {
             e.best_poly_mm
         );
     }
+}
+
+#[test]
+fn sweeps_at_one_height_are_warned_of_and_the_warning_is_real() {
+    let thin = |c: &Case| {
+        c.cal
+            .report
+            .warnings
+            .iter()
+            .any(|w| w.contains("span only") && w.contains("z"))
+    };
+    // every straight pass on the mid-plane, the hand bobbing +-1 mm: the
+    // model cannot learn how the field changes through the 20 mm slab
+    let flat = case_at_heights(FieldKind::Default, SweepStyle::Straight, Pattern::D, 0.0, 1.0);
+    assert!(thin(&flat), "{:?}", flat.cal.report.warnings);
+    // and the warning is about something real: the whole-volume error is
+    // well above what the held-out points (all on the plane) promise
+    let estimate = flat.cal.report.cv.estimated_accuracy_mm;
+    assert!(
+        flat.guarded_mm > 2.0 * estimate,
+        "grid {:.2} mm, estimate {estimate:.2} mm",
+        flat.guarded_mm
+    );
+    // passes at two heights, or a hand bobbing through the slab: no warning,
+    // and the grid error is far smaller
+    let two = case(FieldKind::Default, SweepStyle::Straight, Pattern::D);
+    assert!(!thin(&two), "{:?}", two.cal.report.warnings);
+    assert!(
+        two.guarded_mm < 0.5 * flat.guarded_mm,
+        "{:.2} vs {:.2}",
+        two.guarded_mm,
+        flat.guarded_mm
+    );
+    let swaying = case(FieldKind::Default, SweepStyle::Swaying, Pattern::D);
+    assert!(!thin(&swaying), "{:?}", swaying.cal.report.warnings);
 }

@@ -32,8 +32,11 @@
 //! normal one in between for [`AlarmOptions::gross_persist_s`] make the
 //! calibration stale.
 //!
-//! The tolerance, 1.5, is the error map's own accuracy (issue 9 asks its
-//! true / expected ratio to stay <= 1.5 at the 90th percentile); window,
+//! The tolerance, 1.8, is the error map's own accuracy (its true /
+//! expected ratio at the 90th percentile: 1.3-2.2 on the simulator's
+//! pattern D calibrations since the map is built from the less
+//! pessimistic of two held-out schemes; about 1.5 before, when the
+//! tolerance was 1.5, for the same false-alarm and detection rates); window,
 //! CUSUM level and gross gate were chosen on the simulator's scenarios
 //! (`devices::sim::WorldChange`, both sweep styles and both fields; example
 //! `alarm_scenarios`), and the rates are in README ("Stale-calibration
@@ -59,7 +62,9 @@ pub struct AlarmOptions {
     pub noise_rms_mm: f64,
     /// How far past the expected error the mean residual may go before it
     /// counts as evidence (the error map's accuracy: its true / expected
-    /// ratio reaches ~1.5 at its 90th percentile).
+    /// ratio reaches 1.3-2.2 at its 90th percentile on the simulator's
+    /// pattern D calibrations, the map being the less pessimistic of two
+    /// cross-validation schemes).
     pub tolerance: f64,
     /// Smallest expected error used (mm), for a map that promises ~0.
     pub floor_mm: f64,
@@ -91,7 +96,7 @@ impl Default for AlarmOptions {
             window_s: 1.5,
             min_pairs: 12,
             noise_rms_mm: 1.8,
-            tolerance: 1.5,
+            tolerance: 1.8,
             floor_mm: 0.3,
             fallback_expected_mm: 1.0,
             raise_s: 0.25,

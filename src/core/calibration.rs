@@ -672,6 +672,9 @@ pub fn fit_pairs(
             all.len()
         ));
     }
+    if let Some(w) = thin_axis_warning(&true_points, &volume, &options.region) {
+        warnings.push(w);
+    }
     if sweeps_pooled && per_sweep.iter().any(|s| s.len() < MIN_PAIRS) {
         warnings.push("one sweep had too few points; both were pooled and cross-validated by blocks".into());
     }
@@ -699,6 +702,46 @@ pub fn fit_pairs(
         model,
         report,
         residuals,
+    })
+}
+
+/// Share of a thin axis of the target volume the rod's true positions
+/// must span (5th to 95th percentile) for the model's dependence on that
+/// axis to be fitted rather than guessed.
+pub const MIN_THIN_AXIS_SPAN: f64 = 0.5;
+
+/// A warning when the sweeps span too little of a thin axis of the target
+/// volume (e.g. every pass at one height of the 20 mm slab): the guard
+/// counts the whole thickness as covered, but above and below the data
+/// the model extrapolates, and no held-out point (so neither the estimate)
+/// sees it. On the simulator's straight passes all at mid-height the grid
+/// error is 4.3-5.4 mm against 0.8-1.4 mm with passes at +-5 mm, while
+/// the estimate stays 0.6-1.9 mm.
+fn thin_axis_warning(
+    true_points: &[[f64; 3]],
+    volume: &TargetVolume,
+    region: &RegionOptions,
+) -> Option<String> {
+    let largest = volume.size_mm.iter().cloned().fold(0.0, f64::max);
+    let axis = (0..3).find(|&a| {
+        region.thin_axis_fraction > 0.0 && volume.size_mm[a] <= region.thin_axis_fraction * largest
+    })?;
+    let mut v: Vec<f64> = true_points
+        .iter()
+        .map(|p| p[axis])
+        .filter(|x| x.is_finite())
+        .collect();
+    if v.len() < 20 {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let span = v[v.len() * 95 / 100] - v[v.len() * 5 / 100];
+    let thickness = volume.size_mm[axis];
+    (span < MIN_THIN_AXIS_SPAN * thickness).then(|| {
+        format!(
+            "the sweeps span only {span:.1} mm of the volume's {thickness:.0} mm {} (5th-95th percentile): above and below them the model extrapolates and the estimate does not show it; sweep at several heights through the volume",
+            ["x", "y", "z"][axis]
+        )
     })
 }
 
