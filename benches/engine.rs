@@ -274,7 +274,7 @@ fn bench_correct(c: &mut Criterion) {
                 smoothing: 1e-5,
                 tail_degree: 4,
             };
-            emcal::core::selection::fit_candidate(&family, &pts, &vals, first, &norm).unwrap()
+            emcal::core::selection::fit_candidate(&family, &pts, &vals, first, &norm, None).unwrap()
         };
         m.position = fit_spline(0);
         m.orientation = fit_spline(3);

@@ -171,7 +171,7 @@ fn on_the_default_field_the_candidates_cost_nothing_against_the_polynomials() {
 }
 
 #[test]
-fn sweeps_at_one_height_are_warned_of_and_the_warning_is_real() {
+fn sweeps_at_one_height_are_warned_of_fitted_without_height_and_the_warning_is_real() {
     let thin = |c: &Case| {
         c.cal
             .report
@@ -190,6 +190,14 @@ fn sweeps_at_one_height_are_warned_of_and_the_warning_is_real() {
         flat.guarded_mm > 2.0 * estimate,
         "grid {:.2} mm, estimate {estimate:.2} mm",
         flat.guarded_mm
+    );
+    // without a dependence on the height it cannot see, the model still
+    // beats every polynomial fitted freely in x, y and z (the oracle)
+    assert!(
+        flat.guarded_mm < 0.75 * flat.best_poly_mm,
+        "{:.2} mm against the best free polynomial's {:.2}",
+        flat.guarded_mm,
+        flat.best_poly_mm
     );
     // passes at two heights, or a hand bobbing through the slab: no warning,
     // and the grid error is far smaller

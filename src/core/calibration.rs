@@ -7,8 +7,8 @@ use crate::core::basis::Normalisation;
 use crate::core::coverage::{RegionOptions, SampledRegion, TargetVolume};
 use crate::core::hybrid::{HybridOptions, Pair, Setup, build_pairs};
 use crate::core::model::{
-    DistortionModel, FieldFamily, measured_position, orientation_error, pair_targets, position_error,
-    vector_rotation_angle_deg,
+    DistortionModel, FieldFamily, PowerCap, measured_position, orientation_error, pair_targets,
+    position_error, vector_rotation_angle_deg,
 };
 use crate::core::robust::{self, Rejections};
 use crate::core::sample::Recording;
@@ -304,7 +304,11 @@ fn fit_once(
     };
     let normalisation = Normalisation::from_points(&points)
         .ok_or_else(|| CalibrationError::Invalid("no finite measured position".into()))?;
-    let (spline_spacings_mm, spline_smoothings) = if options.splines {
+    // sweeps that span too little of a thin axis say nothing of how the
+    // field changes along it: the polynomials leave that dependence out
+    // and the splines (whose kernels and tail would extrapolate it) sit out
+    let power_cap = thin_axis_cap(&true_of(&all), &volume, &options.region);
+    let (spline_spacings_mm, spline_smoothings) = if options.splines && power_cap.is_none() {
         (SPLINE_SPACINGS_MM.to_vec(), SPLINE_SMOOTHINGS.to_vec())
     } else {
         (vec![], vec![])
@@ -315,6 +319,7 @@ fn fit_once(
         held_out_region: Some((volume, options.region)),
         spline_spacings_mm,
         spline_smoothings,
+        power_cap,
         ..SelectionOptions::default()
     };
     let selection = select(&sweeps_for_cv, &normalisation, &sel_options).map_err(|e| match e {
@@ -323,7 +328,7 @@ fn fit_once(
     })?;
     let targets: Vec<[f64; 6]> = all.iter().map(pair_targets).collect();
     let fit = |c: &FieldFamily, col: usize| {
-        fit_candidate(c, &points, &targets, col, &normalisation).ok_or_else(|| {
+        fit_candidate(c, &points, &targets, col, &normalisation, power_cap).ok_or_else(|| {
             CalibrationError::PoorCoverage(format!("{} points cannot support {}", all.len(), c.label()))
         })
     };
@@ -461,16 +466,6 @@ pub fn fit_pairs(
     let (mut per_sweep, mut rejected) = robust::clean(per_sweep, options.spike_gate);
     let all: Vec<Pair> = per_sweep.iter().flatten().copied().collect();
     check_coverage(&all.iter().map(measured_position).collect::<Vec<_>>())?;
-    // where the rod truly went (optical), for the volume and its coverage
-    let true_of = |pairs: &[Pair]| -> Vec<[f64; 3]> {
-        pairs
-            .iter()
-            .map(|p| {
-                let v = p.truth.translation.vector;
-                [v.x, v.y, v.z]
-            })
-            .collect()
-    };
     let volume = options
         .volume
         .unwrap_or_else(|| TargetVolume::paper_size_around(&true_of(&all)));
@@ -705,23 +700,36 @@ pub fn fit_pairs(
     })
 }
 
+/// Where the rod truly went (optical positions of the pairs, mm).
+fn true_of(pairs: &[Pair]) -> Vec<[f64; 3]> {
+    pairs
+        .iter()
+        .map(|p| {
+            let v = p.truth.translation.vector;
+            [v.x, v.y, v.z]
+        })
+        .collect()
+}
+
 /// Share of a thin axis of the target volume the rod's true positions
 /// must span (5th to 95th percentile) for the model's dependence on that
 /// axis to be fitted rather than guessed.
 pub const MIN_THIN_AXIS_SPAN: f64 = 0.5;
 
-/// A warning when the sweeps span too little of a thin axis of the target
-/// volume (e.g. every pass at one height of the 20 mm slab): the guard
-/// counts the whole thickness as covered, but above and below the data
-/// the model extrapolates, and no held-out point (so neither the estimate)
-/// sees it. On the simulator's straight passes all at mid-height the grid
-/// error is 4.3-5.4 mm against 0.8-1.4 mm with passes at +-5 mm, while
-/// the estimate stays 0.6-1.9 mm.
-fn thin_axis_warning(
+/// Below this share of a thin axis spanned, not even a linear dependence
+/// on it is fitted (power cap 0; between this and [`MIN_THIN_AXIS_SPAN`],
+/// 1).
+pub const MIN_THIN_AXIS_SPAN_LINEAR: f64 = 0.25;
+
+/// The thin axis of the target volume (the rule of
+/// [`RegionOptions::thin_axis_fraction`]), its thickness, and the span
+/// (5th to 95th percentile) of the rod's true positions along it; None
+/// when no axis is thin or there are fewer than 20 finite points.
+fn thin_axis_span(
     true_points: &[[f64; 3]],
     volume: &TargetVolume,
     region: &RegionOptions,
-) -> Option<String> {
+) -> Option<(usize, f64, f64)> {
     let largest = volume.size_mm.iter().cloned().fold(0.0, f64::max);
     let axis = (0..3).find(|&a| {
         region.thin_axis_fraction > 0.0 && volume.size_mm[a] <= region.thin_axis_fraction * largest
@@ -736,10 +744,42 @@ fn thin_axis_warning(
     }
     v.sort_by(f64::total_cmp);
     let span = v[v.len() * 95 / 100] - v[v.len() * 5 / 100];
-    let thickness = volume.size_mm[axis];
+    Some((axis, volume.size_mm[axis], span))
+}
+
+/// The power cap on the thin axis for sweeps that span less than
+/// [`MIN_THIN_AXIS_SPAN`] of it: powers above 1, or above 0 below
+/// [`MIN_THIN_AXIS_SPAN_LINEAR`]. A polynomial fitted on points at nearly
+/// one height has its terms in that coordinate set by the noise, and they
+/// grow without bound away from the data: on the simulator's straight
+/// passes all at mid-height (+-1 mm) the grid error over the 20 mm slab is
+/// 2.7 mm with the cap against 4.3-5.4 mm without.
+fn thin_axis_cap(true_points: &[[f64; 3]], volume: &TargetVolume, region: &RegionOptions) -> PowerCap {
+    let (axis, thickness, span) = thin_axis_span(true_points, volume, region)?;
+    if span < MIN_THIN_AXIS_SPAN_LINEAR * thickness {
+        Some((axis, 0))
+    } else if span < MIN_THIN_AXIS_SPAN * thickness {
+        Some((axis, 1))
+    } else {
+        None
+    }
+}
+
+/// A warning when the sweeps span too little of a thin axis of the target
+/// volume (e.g. every pass at one height of the 20 mm slab): the guard
+/// counts the whole thickness as covered, but above and below the data
+/// the model can only guess how the field changes (it is fitted without
+/// that dependence, [`thin_axis_cap`]), and no held-out point (so neither
+/// the estimate) sees it.
+fn thin_axis_warning(
+    true_points: &[[f64; 3]],
+    volume: &TargetVolume,
+    region: &RegionOptions,
+) -> Option<String> {
+    let (axis, thickness, span) = thin_axis_span(true_points, volume, region)?;
     (span < MIN_THIN_AXIS_SPAN * thickness).then(|| {
         format!(
-            "the sweeps span only {span:.1} mm of the volume's {thickness:.0} mm {} (5th-95th percentile): above and below them the model extrapolates and the estimate does not show it; sweep at several heights through the volume",
+            "the sweeps span only {span:.1} mm of the volume's {thickness:.0} mm {} (5th-95th percentile): above and below them the model cannot tell how the field changes, and the estimate does not show it; sweep at several heights through the volume",
             ["x", "y", "z"][axis]
         )
     })

@@ -296,7 +296,17 @@ pub struct LeastSquares {
     /// Euclidean norm of each column of `A`.
     col_norms: Vec<f64>,
     points: usize,
+    /// Terms of the full basis at `max_degree` that are columns of `A`, in
+    /// order (all of them unless a power cap drops some); solutions carry
+    /// zeros for the others.
+    kept: Vec<usize>,
 }
+
+/// A cap on the power of one coordinate in a polynomial fit: `(axis,
+/// highest power)`. Terms with a higher power of that coordinate are left
+/// out of the fit (their coefficients are 0), e.g. for data that span too
+/// little of an axis to say how the field changes along it.
+pub type PowerCap = Option<(usize, u32)>;
 
 /// Coefficients solved for one degree.
 #[derive(Debug, Clone, PartialEq)]
@@ -319,22 +329,59 @@ impl LeastSquares {
         points_mm: &[[f64; 3]],
         values: &[[f64; C]],
     ) -> Self {
+        Self::new_capped(max_degree, None, normalisation, points_mm, values)
+    }
+
+    /// [`Self::new`] without the terms `cap` excludes.
+    pub fn new_capped<const C: usize>(
+        max_degree: u32,
+        cap: PowerCap,
+        normalisation: &Normalisation,
+        points_mm: &[[f64; 3]],
+        values: &[[f64; C]],
+    ) -> Self {
         let max_degree = max_degree.min(MAX_DEGREE);
         let n = n_terms(max_degree);
+        let kept: Vec<usize> = match cap {
+            Some((axis, power)) if axis < 3 => basis::exponents(max_degree)
+                .iter()
+                .enumerate()
+                .filter(|(_, e)| e[axis] <= power)
+                .map(|(t, _)| t)
+                .collect(),
+            _ => (0..n).collect(),
+        };
+        // full basis index -> column of A
+        let mut column = vec![usize::MAX; n];
+        for (j, &t) in kept.iter().enumerate() {
+            column[t] = j;
+        }
         let m = points_mm.len().min(values.len());
-        let mut a = DMatrix::<f64>::zeros(m, n);
+        let mut a = DMatrix::<f64>::zeros(m, kept.len());
         let mut b = DMatrix::<f64>::zeros(m, C);
         for (i, (p, v)) in points_mm.iter().zip(values).enumerate() {
             let u = normalisation.apply(*p);
-            basis::for_each_monomial(u, max_degree, |t, x| a[(i, t)] = x);
+            basis::for_each_monomial(u, max_degree, |t, x| {
+                if let Some(&j) = column.get(t)
+                    && j != usize::MAX
+                {
+                    a[(i, j)] = x;
+                }
+            });
             for (c, x) in v.iter().enumerate() {
                 b[(i, c)] = *x;
             }
         }
-        Self::factorise(max_degree, a, b, m)
+        Self::factorise(max_degree, a, b, m, kept)
     }
 
-    fn factorise(max_degree: u32, a: DMatrix<f64>, mut b: DMatrix<f64>, points: usize) -> Self {
+    fn factorise(
+        max_degree: u32,
+        a: DMatrix<f64>,
+        mut b: DMatrix<f64>,
+        points: usize,
+        kept: Vec<usize>,
+    ) -> Self {
         let n = a.ncols();
         let col_norms = (0..n).map(|j| a.column(j).norm()).collect();
         let p = a.nrows().min(n);
@@ -345,6 +392,7 @@ impl LeastSquares {
                 qtb: DMatrix::zeros(0, b.ncols()),
                 col_norms,
                 points,
+                kept,
             };
         }
         let qr = a.qr();
@@ -357,6 +405,7 @@ impl LeastSquares {
             qtb,
             col_norms,
             points,
+            kept,
         }
     }
 
@@ -366,7 +415,10 @@ impl LeastSquares {
         let first = parts.first()?;
         let n = first.r.ncols();
         let c = first.qtb.ncols();
-        if parts.iter().any(|s| s.r.ncols() != n || s.qtb.ncols() != c) {
+        if parts
+            .iter()
+            .any(|s| s.r.ncols() != n || s.qtb.ncols() != c || s.kept != first.kept)
+        {
             return None;
         }
         let rows: usize = parts.iter().map(|s| s.r.nrows()).sum();
@@ -380,7 +432,7 @@ impl LeastSquares {
             at += k;
         }
         let points = parts.iter().map(|s| s.points).sum();
-        let mut out = Self::factorise(first.max_degree, a, b, points);
+        let mut out = Self::factorise(first.max_degree, a, b, points, first.kept.clone());
         // column norms of the stacked R's equal those of the original rows
         out.col_norms = (0..n)
             .map(|j| parts.iter().map(|s| s.col_norms[j].powi(2)).sum::<f64>().sqrt())
@@ -403,31 +455,44 @@ impl LeastSquares {
         if degree > self.max_degree {
             return None;
         }
-        let k = n_terms(degree);
+        let terms = n_terms(degree);
+        // the kept columns of this degree (a prefix: the basis is nested)
+        let k = self.kept.iter().take_while(|&&t| t < terms).count();
         if self.points < k || self.r.nrows() < k {
             return None;
         }
         let rk = self.r.view((0, 0), (k, k));
         let bk = self.qtb.rows(0, k);
         let well_posed = (0..k).all(|j| rk[(j, j)].abs() > RANK_TOLERANCE * self.col_norms[j]);
-        if well_posed
+        let (c, rank_deficient) = if well_posed
             && let Some(c) = rk.solve_upper_triangular(&bk)
             && c.iter().all(|v| v.is_finite())
         {
-            return Some(Solution {
-                degree,
-                coefficients: c,
-                rank_deficient: false,
-            });
-        }
-        // minimum-norm solution of the (numerically) rank-deficient system
-        let svd = nalgebra::SVD::try_new(rk.clone_owned(), true, true, 1e-15, 0)?;
-        let smax = svd.singular_values.iter().cloned().fold(0.0, f64::max);
-        let c = svd.solve(&bk, smax * 1e-10).ok()?;
-        c.iter().all(|v| v.is_finite()).then_some(Solution {
+            (c, false)
+        } else {
+            // minimum-norm solution of the (numerically) rank-deficient system
+            let svd = nalgebra::SVD::try_new(rk.clone_owned(), true, true, 1e-15, 0)?;
+            let smax = svd.singular_values.iter().cloned().fold(0.0, f64::max);
+            let c = svd.solve(&bk, smax * 1e-10).ok()?;
+            if !c.iter().all(|v| v.is_finite()) {
+                return None;
+            }
+            (c, true)
+        };
+        // back to the full basis of the degree, 0 for the terms left out
+        let coefficients = if k == terms {
+            c
+        } else {
+            let mut full = DMatrix::zeros(terms, c.ncols());
+            for (j, &t) in self.kept[..k].iter().enumerate() {
+                full.row_mut(t).copy_from(&c.row(j));
+            }
+            full
+        };
+        Some(Solution {
             degree,
-            coefficients: c,
-            rank_deficient: true,
+            coefficients,
+            rank_deficient,
         })
     }
 }
@@ -790,6 +855,61 @@ mod tests {
         assert!((raw.as_polynomial().unwrap().coefficients[idx([1, 0, 0])][0] - 0.01).abs() < 1e-9);
         assert!((raw.as_polynomial().unwrap().coefficients[idx([1, 1, 0])][1] + 0.002).abs() < 1e-9);
         assert!((raw.as_polynomial().unwrap().coefficients[idx([0, 0, 2])][2] - 0.0003).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_power_cap_leaves_its_terms_out_and_fits_the_rest_exactly() {
+        // a field linear in z, sampled at two heights: the cap at 1 keeps
+        // it exactly; the cap at 0 fits the best constant-in-z field
+        let f = |p: [f64; 3]| [1.0 + 0.01 * p[0] - 0.002 * p[0] * p[1], 0.5 * p[2], 0.3];
+        let pts: Vec<[f64; 3]> = (0..200)
+            .map(|i| {
+                let i = i as f64;
+                [
+                    (i * 7.3) % 200.0 - 100.0,
+                    (i * 13.1) % 200.0 - 100.0,
+                    if (i as usize).is_multiple_of(2) {
+                        195.0
+                    } else {
+                        205.0
+                    },
+                ]
+            })
+            .collect();
+        let vals: Vec<[f64; 3]> = pts.iter().map(|p| f(*p)).collect();
+        let norm = Normalisation::from_points(&pts).unwrap();
+        let e = exponents(3);
+        for (cap, exact) in [(1, true), (0, false)] {
+            let sol = LeastSquares::new_capped(3, Some((2, cap)), &norm, &pts, &vals)
+                .solve(3)
+                .unwrap();
+            assert_eq!(sol.coefficients.nrows(), n_terms(3));
+            assert!(!sol.rank_deficient);
+            for (t, x) in e.iter().enumerate() {
+                if x[2] > cap {
+                    assert!(sol.coefficients.row(t).iter().all(|c| *c == 0.0), "term {x:?}");
+                }
+            }
+            let field = VectorField::from_solution(&sol, 0, norm);
+            let p = [30.0, -40.0, 198.0];
+            let (a, b) = (field.eval(p), f(p));
+            if exact {
+                assert!((0..3).all(|c| (a[c] - b[c]).abs() < 1e-9), "{a:?} vs {b:?}");
+            } else {
+                // z is left out: the part linear in z comes out near its
+                // mean over both heights (100), the rest exactly
+                assert!((a[1] - 100.0).abs() < 0.5, "{a:?}");
+                assert!(
+                    (a[0] - b[0]).abs() < 1e-9 && (a[2] - b[2]).abs() < 1e-9,
+                    "{a:?} vs {b:?}"
+                );
+            }
+        }
+        // no cap: the same as `new`
+        assert_eq!(
+            LeastSquares::new_capped(2, None, &norm, &pts, &vals).solve(2),
+            LeastSquares::new(2, &norm, &pts, &vals).solve(2)
+        );
     }
 
     #[test]

@@ -28,7 +28,7 @@ use crate::core::basis::{self, MAX_DEGREE, Normalisation, n_terms};
 use crate::core::coverage::{RegionOptions, SampledRegion, TargetVolume};
 use crate::core::hybrid::Pair;
 use crate::core::model::{
-    FieldFamily, LeastSquares, Solution, VectorField, measured_position, pair_targets,
+    FieldFamily, LeastSquares, PowerCap, Solution, VectorField, measured_position, pair_targets,
     vector_rotation_angle_deg,
 };
 use crate::core::spline::{SplineBasis, SplineScale, SplineSystem};
@@ -187,6 +187,9 @@ pub struct SelectionOptions {
     pub spline_spacings_mm: Vec<f64>,
     /// Relative smoothings of the spline candidates.
     pub spline_smoothings: Vec<f64>,
+    /// A cap on one coordinate's power in every polynomial candidate
+    /// (none by default).
+    pub power_cap: PowerCap,
 }
 
 /// Default centre spacings of the spline candidates (mm).
@@ -211,6 +214,7 @@ impl Default for SelectionOptions {
             held_out_region: None,
             spline_spacings_mm: SPLINE_SPACINGS_MM.to_vec(),
             spline_smoothings: SPLINE_SMOOTHINGS.to_vec(),
+            power_cap: None,
         }
     }
 }
@@ -431,12 +435,21 @@ fn polynomial_errors(
     folds: &Folds,
     normalisation: &Normalisation,
     degrees: &[u32],
+    cap: PowerCap,
 ) -> (Vec<CandidateErrors>, Vec<u32>) {
     let Some(&max_degree) = degrees.iter().max() else {
         return (vec![], vec![]);
     };
     let systems: Vec<LeastSquares> = (0..folds.len())
-        .map(|f| LeastSquares::new(max_degree, normalisation, &folds.points[f], &folds.targets[f]))
+        .map(|f| {
+            LeastSquares::new_capped(
+                max_degree,
+                cap,
+                normalisation,
+                &folds.points[f],
+                &folds.targets[f],
+            )
+        })
         .collect();
     let mut out: Vec<CandidateErrors> = degrees
         .iter()
@@ -557,18 +570,20 @@ fn mean_position_error(c: &CandidateErrors) -> f64 {
 }
 
 /// Fit one candidate on a point set: the three columns `first_col..+3` of
-/// `values` (`[e_p; q_e]` rows). Polynomials use `normalisation`; splines
-/// their own isotropic scale and centres from the points.
+/// `values` (`[e_p; q_e]` rows). Polynomials use `normalisation` (and leave
+/// out the terms `cap` excludes); splines their own isotropic scale and
+/// centres from the points.
 pub fn fit_candidate(
     candidate: &FieldFamily,
     points_mm: &[[f64; 3]],
     values: &[[f64; 6]],
     first_col: usize,
     normalisation: &Normalisation,
+    cap: PowerCap,
 ) -> Option<VectorField> {
     match *candidate {
         FieldFamily::Polynomial { degree } => {
-            let sys = LeastSquares::new(degree, normalisation, points_mm, values);
+            let sys = LeastSquares::new_capped(degree, cap, normalisation, points_mm, values);
             let sol = sys.solve(degree)?;
             Some(VectorField::from_solution(&sol, first_col, *normalisation))
         }
@@ -689,7 +704,7 @@ fn candidate_errors(
         .filter(|d| !degrees.contains(d))
         .map(|degree| FieldFamily::Polynomial { degree })
         .collect();
-    let (mut errors, failed) = polynomial_errors(folds, normalisation, &degrees);
+    let (mut errors, failed) = polynomial_errors(folds, normalisation, &degrees, options.power_cap);
     skipped.extend(
         failed
             .into_iter()
@@ -843,7 +858,9 @@ pub fn pooled_held_out(
     let folds = Folds::of(&[&pooled[..]], options.k_folds)?;
     let (scored, _) = scored_masks(&folds, &options.held_out_region);
     let errors = match *candidate {
-        FieldFamily::Polynomial { degree } => polynomial_errors(&folds, normalisation, &[degree]).0,
+        FieldFamily::Polynomial { degree } => {
+            polynomial_errors(&folds, normalisation, &[degree], options.power_cap).0
+        }
         FieldFamily::Spline {
             centre_spacing_mm,
             smoothing,
