@@ -275,10 +275,13 @@ pub fn calibrate(
 /// A model fitted on clean pairs, with the selection behind it.
 struct Fitted {
     selection: Selection,
-    /// Schemes of held-out points of the chosen position candidate the
-    /// error map may be built from: the selection's own and, when CV ran
-    /// 2-fold by sweep, spatial K-fold over both sweeps pooled.
-    map_held_out: Vec<Vec<HeldOutPoint>>,
+    /// CV ran 2-fold by sweep (so the error map may also come from
+    /// spatial K-fold over both sweeps pooled, [`held_out_schemes`]).
+    cv_by_sweep: bool,
+    /// The polynomials' normalisation and the selection's options, for
+    /// that second scheme.
+    normalisation: Normalisation,
+    sel_options: SelectionOptions,
     model: DistortionModel,
     sweeps_pooled: bool,
 }
@@ -335,22 +338,11 @@ fn fit_once(
     let position = fit(&selection.report.chosen_position, 0)?;
     let orientation = fit(&selection.report.chosen_orientation, 3)?;
     let region = SampledRegion::from_points(&points, volume, &options.region);
-    let mut map_held_out = vec![selection.held_out.clone()];
-    if sweeps_for_cv.len() == 2 {
-        let sweeps: Vec<&[Pair]> = per_sweep.iter().map(Vec::as_slice).collect();
-        // a scheme that cannot be run leaves the selection's own
-        if let Ok(pooled) = pooled_held_out(
-            &sweeps,
-            &selection.report.chosen_position,
-            &normalisation,
-            &sel_options,
-        ) {
-            map_held_out.push(pooled);
-        }
-    }
     Ok(Fitted {
         selection,
-        map_held_out,
+        cv_by_sweep: sweeps_for_cv.len() == 2,
+        normalisation,
+        sel_options,
         model: DistortionModel {
             position,
             orientation,
@@ -505,11 +497,12 @@ pub fn fit_pairs(
         rejected.residual_outliers = n_flagged;
         fitted = fit_once(&per_sweep, volume, options)?;
     }
+    let map_held_out = held_out_schemes(&fitted, &per_sweep);
     let Fitted {
         selection,
-        map_held_out,
         mut model,
         sweeps_pooled,
+        ..
     } = fitted;
     let all: Vec<Pair> = per_sweep.iter().flatten().copied().collect();
     let points: Vec<[f64; 3]> = all.iter().map(measured_position).collect();
@@ -700,6 +693,26 @@ pub fn fit_pairs(
     })
 }
 
+/// Schemes of held-out points of the chosen position candidate the error
+/// map may be built from: the selection's own and, when CV ran 2-fold by
+/// sweep, spatial K-fold over both sweeps pooled (a scheme that cannot be
+/// run leaves the selection's own). Run once, on the final fit.
+fn held_out_schemes(fitted: &Fitted, per_sweep: &[Vec<Pair>]) -> Vec<Vec<HeldOutPoint>> {
+    let mut schemes = vec![fitted.selection.held_out.clone()];
+    if fitted.cv_by_sweep {
+        let sweeps: Vec<&[Pair]> = per_sweep.iter().map(Vec::as_slice).collect();
+        if let Ok(pooled) = pooled_held_out(
+            &sweeps,
+            &fitted.selection.report.chosen_position,
+            &fitted.normalisation,
+            &fitted.sel_options,
+        ) {
+            schemes.push(pooled);
+        }
+    }
+    schemes
+}
+
 /// Where the rod truly went (optical positions of the pairs, mm).
 fn true_of(pairs: &[Pair]) -> Vec<[f64; 3]> {
     pairs
@@ -730,10 +743,8 @@ fn thin_axis_span(
     volume: &TargetVolume,
     region: &RegionOptions,
 ) -> Option<(usize, f64, f64)> {
-    let largest = volume.size_mm.iter().cloned().fold(0.0, f64::max);
-    let axis = (0..3).find(|&a| {
-        region.thin_axis_fraction > 0.0 && volume.size_mm[a] <= region.thin_axis_fraction * largest
-    })?;
+    let thin = volume.thin_axes(region.thin_axis_fraction);
+    let axis = (0..3).find(|&a| thin[a])?;
     let mut v: Vec<f64> = true_points
         .iter()
         .map(|p| p[axis])

@@ -43,6 +43,14 @@ impl TargetVolume {
             Self::paper_size_at(sum.map(|v| v / n as f64))
         }
     }
+
+    /// The axes whose size is at most `fraction` of the largest side (the
+    /// 20 mm of the paper's 200 x 200 x 20 mm slab for 0.25); none for a
+    /// fraction of 0. See [`RegionOptions::thin_axis_fraction`].
+    pub fn thin_axes(&self, fraction: f64) -> [bool; 3] {
+        let largest = self.size_mm.iter().cloned().fold(0.0, f64::max);
+        std::array::from_fn(|a| fraction > 0.0 && self.size_mm[a] <= fraction * largest)
+    }
 }
 
 /// Voxel occupancy counts of a target volume, updated sample by sample
@@ -443,10 +451,8 @@ impl SampledRegion {
             RegionOptions::default().margin_mm
         };
         // thin axes of the target volume: covered through its whole thickness
-        let largest = volume.size_mm.iter().cloned().fold(0.0, f64::max);
-        let thin: [bool; 3] = std::array::from_fn(|a| {
-            options.hull && !finite.is_empty() && volume.size_mm[a] <= options.thin_axis_fraction * largest
-        });
+        let thin_axes = volume.thin_axes(options.thin_axis_fraction);
+        let thin: [bool; 3] = std::array::from_fn(|a| options.hull && !finite.is_empty() && thin_axes[a]);
         // every sampled point stands for the column through the slab's whole
         // thickness: the data's own height range says nothing of how thick
         // the sheet of sweeps is at one place (passes at alternating heights
