@@ -187,8 +187,12 @@ pub fn run(args: CorrectArgs) -> anyhow::Result<()> {
     // the header is checked before the output is touched
     let (blocks, columns, header_lines) = PoseCsvReader::new(pb.wrap_read(file), &args.input)?.into_blocks();
     let workers = std::thread::available_parallelism().map_or(2, |n| n.get().clamp(1, 16));
-    // enough blocks for every worker to hold one while others wait
-    let pool = 2 * workers + 2;
+    // Blocks in flight. The writer takes them in file order, so one worker
+    // descheduled for a time slice (the reader and the writer share the
+    // cores with the workers) holds up every block after its own; the pool
+    // must outlast that (a block takes ~0.7 ms, a slice a few ms): with
+    // 2 * workers + 2 blocks, 2 workers idled 30% of the time (measured).
+    let pool = 4 * workers + 8;
     let mut format_error: Option<FormatError> = None;
     let mut stats = CorrectStats::default();
     let (free_tx, free_rx) = sync_channel::<Job>(pool);

@@ -217,10 +217,89 @@ fn sibling(path: &Path, tag: &str) -> std::io::Result<PathBuf> {
 /// Create `tmp`, let `write` fill it through a large buffer, flush and sync.
 fn write_temp(tmp: &Path, write: impl FnOnce(&mut dyn Write) -> std::io::Result<()>) -> std::io::Result<()> {
     let file = std::fs::File::create(tmp)?;
-    let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
-    write(&mut w)?;
-    let file = w.into_inner().map_err(|e| e.into_error())?;
-    file.sync_all()
+    std::thread::scope(|scope| {
+        let mut w = std::io::BufWriter::with_capacity(1 << 20, SyncingFile::new(file, scope));
+        write(&mut w)?;
+        let file = w.into_inner().map_err(|e| e.into_error())?;
+        file.finish()
+    })
+}
+
+/// Bytes written between two background syncs.
+const SYNC_EVERY_BYTES: u64 = 16 << 20;
+
+/// A file being written whose data a second thread syncs to disk while it
+/// is written, every 16 MB, so that the final sync waits only for the last
+/// part, not for the whole file, and the disk works while the program
+/// still computes. (`emcal correct` with a 150 MB output: the final sync
+/// took 100-140 ms of a 0.6 s run; measured on ext4 in a VM.) Small files
+/// never start the thread.
+struct SyncingFile<'scope> {
+    file: std::fs::File,
+    written: u64,
+    synced_at: u64,
+    scope: &'scope std::thread::Scope<'scope, 'static>,
+    /// Wakes the syncing thread (one pending request at most).
+    wake: Option<std::sync::mpsc::SyncSender<()>>,
+    syncer: Option<std::thread::ScopedJoinHandle<'scope, std::io::Result<()>>>,
+}
+
+impl<'scope> SyncingFile<'scope> {
+    fn new(file: std::fs::File, scope: &'scope std::thread::Scope<'scope, 'static>) -> Self {
+        Self {
+            file,
+            written: 0,
+            synced_at: 0,
+            scope,
+            wake: None,
+            syncer: None,
+        }
+    }
+
+    fn request_sync(&mut self) -> std::io::Result<()> {
+        if self.wake.is_none() {
+            let file = self.file.try_clone()?;
+            let (tx, rx) = std::sync::mpsc::sync_channel::<()>(1);
+            self.syncer = Some(self.scope.spawn(move || {
+                while rx.recv().is_ok() {
+                    file.sync_data()?;
+                }
+                Ok(())
+            }));
+            self.wake = Some(tx);
+        }
+        if let Some(tx) = &self.wake {
+            // (a sync already asked for covers this data too)
+            let _ = tx.try_send(());
+        }
+        self.synced_at = self.written;
+        Ok(())
+    }
+
+    /// Stop the syncing thread and sync the whole file.
+    fn finish(mut self) -> std::io::Result<()> {
+        self.wake = None;
+        if let Some(h) = self.syncer.take() {
+            h.join()
+                .map_err(|_| std::io::Error::other("the syncing thread stopped"))??;
+        }
+        self.file.sync_all()
+    }
+}
+
+impl Write for SyncingFile<'_> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.file.write(buf)?;
+        self.written += n as u64;
+        if self.written - self.synced_at >= SYNC_EVERY_BYTES {
+            self.request_sync()?;
+        }
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
 }
 
 /// Write a file atomically: write a temporary file next to `path`, flush
