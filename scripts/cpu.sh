@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
 # CPU use of the wizard window on static and live screens, measured as a user
 # would run it: the release app in a real X window under Xvfb, rendered in
-# software (no GPU: Mesa's lavapipe/llvmpipe), its own utime+stime read from
-# /proc/<pid>/stat over a fixed wall-clock span. Prints percent of one core.
-# Needs (Debian/Ubuntu): apt-get install -y xvfb mesa-vulkan-drivers
+# software (no GPU: Mesa's llvmpipe through OpenGL, the default renderer;
+# EMCAL_RENDERER=wgpu measures wgpu on Vulkan, Mesa's lavapipe), its own
+# utime+stime read from /proc/<pid>/stat over a fixed wall-clock span.
+# Prints percent of one core.
+# Needs (Debian/Ubuntu): apt-get install -y xvfb (and mesa-vulkan-drivers
+# for EMCAL_RENDERER=wgpu)
 # Usage: scripts/cpu.sh [seconds=20] [runs=3]   (from the repo root)
 # Screens: set-up idle (simulated rig streaming), sweep V running (real time),
 # results idle (EMCAL_DEMO=results), each after a warm-up.

@@ -793,11 +793,21 @@ pub fn run_gui() -> anyhow::Result<()> {
         Some("fullhd") => (1920.0, 1080.0),
         _ => (1280.0, 800.0),
     };
+    // OpenGL by default: in software rendering (no GPU, Mesa's llvmpipe)
+    // a sweep screen costs 29-33% of one core through OpenGL against
+    // 111-119% through wgpu on Vulkan (lavapipe), at the same ~9 frames/s
+    // (measured under Xvfb, 1280 x 800); on a GPU both are cheap.
+    let renderer = match std::env::var("EMCAL_RENDERER").ok().as_deref() {
+        None | Some("" | "glow") => eframe::Renderer::Glow,
+        Some("wgpu") => eframe::Renderer::Wgpu,
+        Some(other) => anyhow::bail!("EMCAL_RENDERER must be `glow` (OpenGL) or `wgpu`, not `{other}`"),
+    };
     let options = eframe::NativeOptions {
         viewport: egui::ViewportBuilder::default()
             .with_inner_size([w, h])
             .with_min_inner_size([1024.0, 700.0])
             .with_title("emcal: EM tracker calibration"),
+        renderer,
         ..Default::default()
     };
     eframe::run_native(
@@ -805,7 +815,13 @@ pub fn run_gui() -> anyhow::Result<()> {
         options,
         Box::new(move |_cc| Ok(Box::new(EmcalApp::new(config)))),
     )
-    .map_err(|e| anyhow::anyhow!("could not open the window: {e}"))
+    .map_err(|e| {
+        let other = match renderer {
+            eframe::Renderer::Glow => "EMCAL_RENDERER=wgpu (Vulkan)",
+            eframe::Renderer::Wgpu => "EMCAL_RENDERER=glow (OpenGL)",
+        };
+        anyhow::anyhow!("could not open the window with {renderer}: {e}; try {other}")
+    })
 }
 
 /// Add the real trackers of the set-up form; each opens on its own device
