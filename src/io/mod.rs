@@ -197,6 +197,42 @@ impl<R: std::io::Read> BlockReader<R> {
     }
 }
 
+/// A whole file's bytes, like `std::fs::read`, but read into memory the
+/// kernel may back with 2 MB pages (Linux, large files): a 36 MB recording
+/// then takes a few dozen page faults instead of 9,000.
+pub fn read_whole(path: &Path) -> std::io::Result<Vec<u8>> {
+    use std::io::Read;
+    let mut file = std::fs::File::open(path)?;
+    let len = file.metadata().map_or(0, |m| m.len()) as usize;
+    let mut bytes = Vec::with_capacity(len + 1);
+    advise_huge_pages(&mut bytes);
+    file.read_to_end(&mut bytes)?;
+    Ok(bytes)
+}
+
+/// Ask for transparent huge pages over a large buffer's (untouched)
+/// capacity; only a hint.
+pub(crate) fn advise_huge_pages(buf: &mut Vec<u8>) {
+    #[cfg(target_os = "linux")]
+    {
+        const HUGE: usize = 2 << 20;
+        let (start, cap) = (buf.as_mut_ptr() as usize, buf.capacity());
+        if cap < 4 * HUGE {
+            return;
+        }
+        let first = start.next_multiple_of(HUGE);
+        let end = (start + cap) / HUGE * HUGE;
+        if end > first {
+            // SAFETY: the range lies inside the Vec's own allocation (page
+            // aligned, within its capacity); madvise changes no contents,
+            // only how the kernel backs the pages.
+            let _ = unsafe { libc::madvise(first as *mut libc::c_void, end - first, libc::MADV_HUGEPAGE) };
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = buf;
+}
+
 /// Hidden temporary name next to `path` (same directory, so the final
 /// rename never crosses file systems): `.NAME.<tag>-<pid>`.
 fn sibling(path: &Path, tag: &str) -> std::io::Result<PathBuf> {

@@ -34,7 +34,11 @@ pub const HEADER_WITH_FRAME: &str = "device,tool,t,valid,x,y,z,qw,qx,qy,qz,frame
 
 /// Read a whole recording CSV (comments `#`, blank lines allowed).
 pub fn read_recording(path: &Path) -> Result<Recording, FormatError> {
-    let bytes = std::fs::read(path).map_err(|e| FormatError::new(path, None, format!("cannot read: {e}")))?;
+    if let Some(r) = read_in_parts(path) {
+        return Ok(r);
+    }
+    let bytes =
+        crate::io::read_whole(path).map_err(|e| FormatError::new(path, None, format!("cannot read: {e}")))?;
     let text = std::str::from_utf8(&bytes).map_err(|e| {
         let line = bytes[..e.valid_up_to()].iter().filter(|&&b| b == b'\n').count() + 1;
         FormatError::new(path, Some(line), "not valid UTF-8 text")
@@ -98,6 +102,112 @@ pub fn parse_recording(text: &str, path: &Path) -> Result<Recording, FormatError
 
 /// Bodies smaller than this are parsed on one thread.
 const PARALLEL_MIN_BYTES: usize = 4 << 20;
+
+/// Bytes read to find the header before a large file is read in parts.
+const HEAD_BYTES: usize = 64 * 1024;
+
+/// A large file read and parsed in parts, one thread per core, each part
+/// read by its own thread (the copy from the page cache and the page
+/// faults, 60% of the time of reading a recording on one thread, run in
+/// parallel too; measured). `None` whenever anything is unusual (a small
+/// file, a read error, a bad header or row, a line longer than a part,
+/// timestamps going backwards): the caller then reads the whole file the
+/// careful way, which words the error.
+fn read_in_parts(path: &Path) -> Option<Recording> {
+    let threads = std::thread::available_parallelism().map_or(2, |n| n.get().clamp(1, 8));
+    read_in_parts_with(path, threads, 2 * PARALLEL_MIN_BYTES)
+}
+
+/// [`read_in_parts`] with `threads` parts, for files of at least `min_len`
+/// bytes (and [`HEAD_BYTES`]).
+#[cfg(unix)]
+fn read_in_parts_with(path: &Path, threads: usize, min_len: usize) -> Option<Recording> {
+    use std::os::unix::fs::FileExt;
+    let file = std::fs::File::open(path).ok()?;
+    let len = usize::try_from(file.metadata().ok()?.len()).ok()?;
+    if threads < 2 || len < min_len.max(HEAD_BYTES) {
+        return None;
+    }
+    // the header, from the first bytes
+    let mut head = vec![0u8; HEAD_BYTES];
+    file.read_exact_at(&mut head, 0).ok()?;
+    let lines_end = memchr::memrchr(b'\n', &head)? + 1;
+    let head = std::str::from_utf8(&head[..lines_end]).ok()?;
+    let text = head.strip_prefix('\u{feff}').unwrap_or(head);
+    let (with_frame, rest) = split_header(text).and_then(Result::ok)?;
+    let body_start = lines_end - rest.len();
+    // parts of the body, each cut anywhere; a part's lines are those that
+    // start in it, so the line across each cut is put together afterwards
+    let cuts: Vec<usize> = (0..=threads)
+        .map(|k| body_start + (len - body_start) * k / threads)
+        .collect();
+    let parts: Vec<Option<Part>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..threads)
+            .map(|k| {
+                let (file, from, to) = (&file, cuts[k], cuts[k + 1]);
+                s.spawn(move || read_part(file, from, to, k == 0, with_frame))
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().ok().flatten()).collect()
+    });
+    let mut parts: Vec<Part> = parts.into_iter().collect::<Option<_>>()?;
+    // the first part's rows grow in place (a large block is remapped, not copied)
+    let mut all = std::mem::take(&mut parts[0].samples);
+    all.reserve_exact(parts[1..].iter().map(|p| p.samples.len() + 1).sum());
+    for k in 0..parts.len() {
+        if k > 0 {
+            all.extend_from_slice(&parts[k].samples);
+        }
+        // the line across the next cut: this part's tail and the next one's head
+        let mut across = parts[k].bytes[parts[k].tail..].to_vec();
+        if let Some(next) = parts.get(k + 1) {
+            across.extend_from_slice(&next.bytes[..next.head]);
+        }
+        let across = std::str::from_utf8(&across).ok()?;
+        all.extend(parse_rows_unchecked(across, with_frame)?);
+    }
+    drop(parts);
+    timestamps_monotonic(&all).then_some(Recording { samples: all })
+}
+
+#[cfg(not(unix))]
+fn read_in_parts_with(_path: &Path, _threads: usize, _min_len: usize) -> Option<Recording> {
+    None
+}
+
+/// One part of a file read by [`read_in_parts`]: its bytes, where its first
+/// whole line starts (`head`, 0 at the start of the body) and its last one
+/// ends (`tail`), and the rows in between.
+struct Part {
+    bytes: Vec<u8>,
+    head: usize,
+    tail: usize,
+    samples: Vec<Sample>,
+}
+
+#[cfg(unix)]
+fn read_part(file: &std::fs::File, from: usize, to: usize, first: bool, with_frame: bool) -> Option<Part> {
+    use std::os::unix::fs::FileExt;
+    let mut bytes = Vec::with_capacity(to - from);
+    crate::io::advise_huge_pages(&mut bytes);
+    bytes.resize(to - from, 0);
+    file.read_exact_at(&mut bytes, from as u64).ok()?;
+    let head = if first {
+        0
+    } else {
+        memchr::memchr(b'\n', &bytes)? + 1
+    };
+    let tail = memchr::memrchr(b'\n', &bytes).map_or(0, |k| k + 1).max(head);
+    // (whole lines: the cuts between them are character boundaries)
+    let text = std::str::from_utf8(&bytes[head..tail]).ok()?;
+    let samples = parse_rows_unchecked(text, with_frame)?;
+    Some(Part {
+        bytes,
+        head,
+        tail,
+        samples,
+    })
+}
 
 /// The header (`with_frame`) and the text after its line; `None` for an
 /// empty file, `Some(Err)` for a bad header.
@@ -555,6 +665,67 @@ mod tests {
         let q = rec.samples[2].tool_in_device.rotation;
         assert!((q.k - 1.0).abs() < 1e-12 && q.w.abs() < 1e-12);
         assert_eq!(rec.samples[2].frame, None);
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_file_read_in_parts_gives_the_careful_parsers_rows_wherever_the_cuts_fall() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        // comments (some with multi-byte characters), blank lines, CRLF
+        // endings, a byte-order mark, rows with and without frames
+        let mut text =
+            String::from("\u{feff}# r\u{e9}sum\u{e9}\ndevice,tool,t,valid,x,y,z,qw,qx,qy,qz,frame\n");
+        let tools = ["magnetic,receiver", "optical,stylus", "optical,generator"];
+        let mut i = 0u64;
+        while text.len() < 300_000 {
+            match rng.random_range(0..20) {
+                0 => text.push_str("# 20 \u{b0}C, \u{3bc}m \u{2014} \u{1f600}\n"),
+                1 => text.push('\n'),
+                _ => {
+                    let (a, end) = (i as f64 * 0.01, if rng.random_bool(0.2) { "\r\n" } else { "\n" });
+                    let frame = if i % 5 == 0 { String::new() } else { i.to_string() };
+                    text.push_str(&format!(
+                        "{},{},{},{},{},{},{},{},{},0,{frame}{end}",
+                        tools[(i % 3) as usize],
+                        100.0 + i as f64 * 0.025,
+                        u8::from(i % 13 != 4),
+                        a.sin() * 100.0,
+                        -a.cos() * 50.0,
+                        1.0 / (1.0 + a),
+                        (a / 2.0).cos(),
+                        (a / 2.0).sin(),
+                        0.0,
+                    ));
+                    i += 1;
+                }
+            }
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("r.csv");
+        std::fs::write(&path, &text).unwrap();
+        let careful = parse_recording(&text, &path).unwrap();
+        assert!(careful.samples.len() > 2000);
+        for threads in 2..=9 {
+            assert_eq!(
+                read_in_parts_with(&path, threads, 0).as_ref(),
+                Some(&careful),
+                "{threads} parts"
+            );
+        }
+        // small files and anything wrong go the careful way
+        assert!(read_in_parts_with(&path, 4, text.len() + 1).is_none());
+        for bad in ["optical,stylus,oops\n", "optical,stylus,0.5,1,0,0,0,1,0,0,0,\n"] {
+            let k = text.len() / 2;
+            let k = k + text[k..].find('\n').unwrap() + 1;
+            let broken = format!("{}{bad}{}", &text[..k], &text[k..]);
+            std::fs::write(&path, &broken).unwrap();
+            assert!(parse_recording(&broken, &path).is_err());
+            for threads in 2..=5 {
+                assert!(read_in_parts_with(&path, threads, 0).is_none(), "{bad} {threads}");
+            }
+            assert!(read_recording(&path).is_err());
+        }
     }
 
     #[test]
