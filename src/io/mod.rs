@@ -203,8 +203,17 @@ impl<R: std::io::Read> BlockReader<R> {
 pub fn read_whole(path: &Path) -> std::io::Result<Vec<u8>> {
     use std::io::Read;
     let mut file = std::fs::File::open(path)?;
-    let len = file.metadata().map_or(0, |m| m.len()) as usize;
-    let mut bytes = Vec::with_capacity(len + 1);
+    let len = file.metadata().map_or(0, |m| m.len());
+    let mut bytes = Vec::new();
+    usize::try_from(len)
+        .ok()
+        .and_then(|n| bytes.try_reserve_exact(n.saturating_add(1)).ok())
+        .ok_or_else(|| {
+            std::io::Error::new(
+                std::io::ErrorKind::OutOfMemory,
+                format!("{len} bytes do not fit in memory"),
+            )
+        })?;
     advise_huge_pages(&mut bytes);
     file.read_to_end(&mut bytes)?;
     Ok(bytes)

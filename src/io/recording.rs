@@ -188,7 +188,8 @@ struct Part {
 #[cfg(unix)]
 fn read_part(file: &std::fs::File, from: usize, to: usize, first: bool, with_frame: bool) -> Option<Part> {
     use std::os::unix::fs::FileExt;
-    let mut bytes = Vec::with_capacity(to - from);
+    let mut bytes = Vec::new();
+    bytes.try_reserve_exact(to - from).ok()?;
     crate::io::advise_huge_pages(&mut bytes);
     bytes.resize(to - from, 0);
     file.read_exact_at(&mut bytes, from as u64).ok()?;
@@ -684,7 +685,11 @@ mod tests {
                 1 => text.push('\n'),
                 _ => {
                     let (a, end) = (i as f64 * 0.01, if rng.random_bool(0.2) { "\r\n" } else { "\n" });
-                    let frame = if i % 5 == 0 { String::new() } else { i.to_string() };
+                    let frame = if i.is_multiple_of(5) {
+                        String::new()
+                    } else {
+                        i.to_string()
+                    };
                     text.push_str(&format!(
                         "{},{},{},{},{},{},{},{},{},0,{frame}{end}",
                         tools[(i % 3) as usize],
