@@ -82,6 +82,20 @@ struct Args {
     /// Straight style: amplitude of the hand's slow up-and-down motion (mm).
     #[arg(long, default_value_t = SimOptions::default().straight_bob_mm)]
     bob_mm: f64,
+    /// Scale of every sensor noise, EM and optical, position and
+    /// orientation (1 = the simulator's defaults).
+    #[arg(long, default_value_t = 1.0)]
+    noise_scale: f64,
+    /// Scale of the errors in the two fixed transforms of the set-up the
+    /// fit is given (1 = the simulator's 0.3 mm and 0.2 deg each).
+    #[arg(long, default_value_t = 1.0)]
+    setup_error_scale: f64,
+    /// EM tracker sample rate (Hz).
+    #[arg(long, default_value_t = SimOptions::default().em_rate_hz)]
+    em_rate_hz: f64,
+    /// Optical tracker sample rate (Hz).
+    #[arg(long, default_value_t = SimOptions::default().optical_rate_hz)]
+    optical_rate_hz: f64,
     /// Truth grid spacing (mm).
     #[arg(long, default_value_t = 10.0)]
     grid_spacing_mm: f64,
@@ -141,13 +155,23 @@ fn name<T: clap::ValueEnum>(v: &T) -> String {
 
 fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, seed: u64) -> Run {
     let t = Instant::now();
+    let d = SimOptions::default();
+    let k = args.noise_scale;
     let options = SimOptions {
         seed,
         sweep_style: style,
         metal: field.metal(),
         straight_pass_z_mm: args.pass_z_mm,
         straight_bob_mm: args.bob_mm,
-        ..SimOptions::default()
+        em_rate_hz: args.em_rate_hz,
+        optical_rate_hz: args.optical_rate_hz,
+        em_position_noise_rms_mm: k * d.em_position_noise_rms_mm,
+        em_orientation_noise_deg: k * d.em_orientation_noise_deg,
+        optical_position_noise_rms_mm: k * d.optical_position_noise_rms_mm,
+        optical_orientation_noise_deg: k * d.optical_orientation_noise_deg,
+        setup_error_mm: args.setup_error_scale * d.setup_error_mm,
+        setup_error_deg: args.setup_error_scale * d.setup_error_deg,
+        ..d
     };
     let rig = Rig::new(&options);
     let grid = rig.truth_grid(args.grid_spacing_mm);
@@ -385,9 +409,15 @@ fn main() -> anyhow::Result<()> {
     let mut out = String::new();
     out.push_str(&format!(
         "Mean position error (mm) over the {} mm truth grid of the whole volume; median (min-max) over \
-         seeds 1-{}; two sweeps at {} mm/s. Best poly / paper: free polynomials, true latency, no guard. \
-         emcal: default pipeline, latency from the sweeps.\n\n",
-        args.grid_spacing_mm, args.seeds, args.speed
+         seeds 1-{}; two sweeps at {} mm/s; noise x{}, set-up error x{}, EM {} Hz, optical {} Hz. Best poly / paper: free \
+         polynomials, true latency, no guard. emcal: default pipeline, latency from the sweeps.\n\n",
+        args.grid_spacing_mm,
+        args.seeds,
+        args.speed,
+        args.noise_scale,
+        args.setup_error_scale,
+        args.em_rate_hz,
+        args.optical_rate_hz
     ));
     out.push_str(
         "| field | style | pattern | uncorrected | best poly | best deg | paper method | paper deg | emcal | \
