@@ -32,7 +32,10 @@ pub const HEADER: &str = "device,tool,t,valid,x,y,z,qw,qx,qy,qz";
 /// The header line of a recording CSV that carries device frame counters.
 pub const HEADER_WITH_FRAME: &str = "device,tool,t,valid,x,y,z,qw,qx,qy,qz,frame";
 
-/// Read a whole recording CSV (comments `#`, blank lines allowed).
+/// Read a whole recording CSV (comments `#`, blank lines allowed). A large
+/// file is read in parts on one thread per core (`read_in_parts`); any
+/// fault sends it through the careful whole-file parse, which names the
+/// first bad line.
 pub fn read_recording(path: &Path) -> Result<Recording, FormatError> {
     if let Some(r) = read_in_parts(path) {
         return Ok(r);
