@@ -5,7 +5,7 @@
 # EMCAL_RENDERER=wgpu measures wgpu on Vulkan, Mesa's lavapipe), its own
 # utime+stime read from /proc/<pid>/stat over a fixed wall-clock span.
 # Prints percent of one core.
-# Needs (Debian/Ubuntu): apt-get install -y xvfb (and mesa-vulkan-drivers
+# Needs (Debian/Ubuntu): apt-get install -y xvfb libgl1-mesa-dri (and mesa-vulkan-drivers
 # for EMCAL_RENDERER=wgpu)
 # Usage: scripts/cpu.sh [seconds=20] [runs=3]   (from the repo root)
 # Screens: set-up idle (simulated rig streaming), sweep V running (real time),

@@ -2,7 +2,7 @@
 # Screenshots of the wizard for the README, taken in a real window under Xvfb,
 # and a page of the HTML report printed by headless Chromium.
 # Installs nothing itself; sessions go to a scratch data directory. Needs (Debian/Ubuntu):
-#   apt-get install -y xvfb imagemagick xdotool mesa-vulkan-drivers chromium poppler-utils
+#   apt-get install -y xvfb imagemagick xdotool libgl1-mesa-dri chromium poppler-utils
 # Usage: scripts/screenshots.sh   (from the repo root; writes docs/screenshots/*.png)
 # EMCAL_DEMO=sweep opens sweep V running on the simulated rig in real time;
 # EMCAL_DEMO=results runs the whole calibration quickly and shows the results;
