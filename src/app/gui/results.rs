@@ -11,7 +11,7 @@ use super::{EmcalApp, widgets};
 use crate::app::wizard::{Action, Step, latency_method_text, no_better_than_uncorrected};
 use crate::core::calibration::Calibration;
 use crate::core::selection::{CvReport, SelectionOptions};
-use egui::{Align2, Color32, FontId, RichText, Sense, StrokeKind, pos2, vec2};
+use egui::{Color32, RichText, Sense, StrokeKind, pos2, vec2};
 use egui_plot::{Bar, BarChart, Corner, Legend, Line, Plot, PlotPoints, Points, VLine};
 
 pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
@@ -407,7 +407,9 @@ fn residual_map(ui: &mut egui::Ui, cal: &Calibration) {
         cal.residuals.len()
     ));
     let fit_w = ui.available_width() as f64;
-    let fit_h = (ui.available_height() - 8.0).clamp(160.0, 420.0) as f64;
+    // at least 300 px (the panel scrolls): on a full screen the space left
+    // under the histogram gave the map a third of the panel's width
+    let fit_h = (ui.available_height() - 28.0).clamp(300.0, 420.0) as f64;
     let px_per_mm = (fit_w / sx).min(fit_h / sy);
     let (w_px, h_px) = ((sx * px_per_mm) as f32, (sy * px_per_mm) as f32);
     let (resp, painter) = ui.allocate_painter(vec2(w_px, h_px), Sense::hover());
@@ -436,13 +438,8 @@ fn residual_map(ui: &mut egui::Ui, cal: &Calibration) {
         );
         painter.circle_filled(p, 2.5, widgets::error_colour(r.after_mm, scale));
     }
-    painter.text(
-        rect.left_bottom() + vec2(4.0, -2.0),
-        Align2::LEFT_BOTTOM,
-        "x to the right, y up",
-        FontId::proportional(13.0),
-        ui.visuals().weak_text_color(),
-    );
+    // (under the map, not over its points)
+    ui.label(RichText::new("x to the right, y up").weak());
 }
 
 #[cfg(test)]
