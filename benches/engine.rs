@@ -8,8 +8,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use criterion::{BatchSize, Criterion, Throughput, criterion_group, criterion_main};
-use emcal::core::calibration::{CalibrationOptions, LatencySource, calibrate, running_estimate};
-use emcal::core::coverage::TargetVolume;
+use emcal::core::calibration::{CalibrationOptions, LatencySource, calibrate};
 use emcal::core::hybrid::{Pair, Setup, build_pairs};
 use emcal::core::pose::{Pose, pose_from_parts};
 use emcal::core::sample::{Device, Recording, Sample, Tool};
@@ -192,14 +191,6 @@ fn bench_fit(c: &mut Criterion) {
     }
     g.bench_function("build_pairs_2x1600", |b| {
         b.iter(|| (pairs(black_box(&v)), pairs(black_box(&w))))
-    });
-    let p = pairs(&record(false, 3000));
-    let vol = TargetVolume {
-        centre_mm: CENTRE,
-        size_mm: TargetVolume::DEFAULT_SIZE_MM,
-    };
-    g.bench_function("running_estimate_3000", |b| {
-        b.iter(|| running_estimate(black_box(&p), &vol).unwrap())
     });
     g.finish();
 }

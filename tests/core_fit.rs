@@ -9,9 +9,7 @@
 //! known latency, small noise, and non-trivial fixed transforms.
 
 use emcal::core::basis::{Normalisation, exponents, n_terms};
-use emcal::core::calibration::{
-    CalibrationError, CalibrationOptions, LatencySource, calibrate, fit_pairs, running_estimate,
-};
+use emcal::core::calibration::{CalibrationError, CalibrationOptions, LatencySource, calibrate, fit_pairs};
 use emcal::core::coverage::{SampledRegion, TargetVolume};
 use emcal::core::hybrid::{Pair, Setup};
 use emcal::core::model::{VectorField, orientation_error, position_error};
@@ -864,36 +862,6 @@ fn too_little_data_is_refused_in_plain_words() {
     );
     let err = calibrate(&[], &setup(), fixed(), &CalibrationOptions::default()).unwrap_err();
     assert!(matches!(err, CalibrationError::Invalid(_)));
-}
-
-#[test]
-fn running_estimate_agrees_with_fresh_data_and_is_cheap() {
-    let field = Field {
-        strength: 1.0,
-        rotation: 1.0,
-    };
-    let pairs = pairs_of(field, 3000, 0.8, 9);
-    assert!(running_estimate(&pairs[..10], &VOLUME).is_none());
-    assert!(running_estimate(&pairs[..200], &VOLUME).is_some());
-    let est = running_estimate(&pairs, &VOLUME).unwrap();
-    assert_eq!(est.points, 3000);
-    // the truth: a model of that degree fitted on these pairs, tested on fresh
-    // noise-free pairs of another path (the estimate is of the systematic error)
-    let cal = fit_pairs(vec![pairs], latency(), 0, 0, &CalibrationOptions::default()).unwrap();
-    let fresh = pairs_of(field, 1000, 0.0, 10);
-    let true_err = fresh
-        .iter()
-        .map(|p| {
-            let c = cal.model.correct(&p.measured);
-            (c.receiver_in_transmitter.translation.vector - p.truth.translation.vector).norm()
-        })
-        .sum::<f64>()
-        / fresh.len() as f64;
-    eprintln!("running estimate {est:?}; true error on fresh data {true_err:.3} mm");
-    assert!(
-        (est.accuracy_mm - true_err).abs() < 0.5 * true_err,
-        "{est:?} vs {true_err}"
-    );
 }
 
 fn coefficients_strategy() -> impl Strategy<Value = (u32, Vec<[f64; 3]>)> {

@@ -14,7 +14,7 @@ use crate::core::robust::{self, Rejections};
 use crate::core::sample::Recording;
 use crate::core::selection::{
     CvReport, HeldOutPoint, SPLINE_SMOOTHINGS, SPLINE_SPACINGS_MM, Selection, SelectionError,
-    SelectionOptions, fit_candidate, pooled_held_out, select, spatial_folds,
+    SelectionOptions, fit_candidate, pooled_held_out, select,
 };
 use crate::core::temporal::{self, LatencyMethod, LatencyOptions, LatencyReport};
 use serde::{Deserialize, Serialize};
@@ -845,54 +845,4 @@ pub fn fit_paired(
         ..options.clone()
     };
     fit_pairs(per_set, LatencyReport::paired(), 0, 0, &options)
-}
-
-/// A quick accuracy estimate during a sweep (for the wizard's live display).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct RunningEstimate {
-    /// Cross-validated mean position error of the best degree (mm).
-    pub accuracy_mm: f64,
-    pub degree: u32,
-    /// Pairs the estimate is based on.
-    pub points: usize,
-}
-
-/// Most pairs the running estimate looks at (evenly thinned beyond that).
-pub const RUNNING_ESTIMATE_MAX_PAIRS: usize = 1500;
-
-/// A cheap K-fold (spatial blocks) estimate of the achievable position
-/// accuracy from the pairs collected so far; None until there are enough
-/// pairs spread over enough space. Thins long sweeps to
-/// [`RUNNING_ESTIMATE_MAX_PAIRS`], so it stays at a few milliseconds.
-pub fn running_estimate(pairs: &[Pair], volume: &TargetVolume) -> Option<RunningEstimate> {
-    let finite: Vec<Pair> = pairs
-        .iter()
-        .filter(|p| finite_pose(&p.measured) && finite_pose(&p.truth))
-        .copied()
-        .collect();
-    let stride = finite.len().div_ceil(RUNNING_ESTIMATE_MAX_PAIRS).max(1);
-    let used: Vec<Pair> = finite.iter().step_by(stride).copied().collect();
-    let points: Vec<[f64; 3]> = used.iter().map(measured_position).collect();
-    check_coverage(&points).ok()?;
-    let (_, k) = spatial_folds(&points, 5);
-    let normalisation =
-        Normalisation::from_points(&points).unwrap_or_else(|| Normalisation::from_volume(volume));
-    let sel = select(
-        &[&used[..]],
-        &normalisation,
-        &SelectionOptions {
-            max_degree: 4,
-            k_folds: k,
-            held_out_region: Some((*volume, RegionOptions::default())),
-            // the live estimate stays cheap: polynomials only
-            spline_spacings_mm: vec![],
-            ..SelectionOptions::default()
-        },
-    )
-    .ok()?;
-    Some(RunningEstimate {
-        accuracy_mm: sel.report.estimated_accuracy_mm,
-        degree: sel.report.chosen_position.degree().unwrap_or(0),
-        points: finite.len(),
-    })
 }
