@@ -90,6 +90,10 @@ struct Args {
     /// fit is given (1 = the simulator's 0.3 mm and 0.2 deg each).
     #[arg(long, default_value_t = 1.0)]
     setup_error_scale: f64,
+    /// Give emcal the simulator's true latency instead of estimating it
+    /// from the sweeps (how much the estimate costs).
+    #[arg(long)]
+    latency_given: bool,
     /// EM tracker sample rate (Hz).
     #[arg(long, default_value_t = SimOptions::default().em_rate_hz)]
     em_rate_hz: f64,
@@ -234,7 +238,11 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
     match calibrate(
         &[&v.recording, &w.recording],
         &rig.nominal_setup(),
-        LatencySource::FromSweeps,
+        if args.latency_given {
+            LatencySource::FixedMs(1000.0 * options.latency_s)
+        } else {
+            LatencySource::FromSweeps
+        },
         &cal_options,
     ) {
         Ok(cal) => {
@@ -410,14 +418,15 @@ fn main() -> anyhow::Result<()> {
     out.push_str(&format!(
         "Mean position error (mm) over the {} mm truth grid of the whole volume; median (min-max) over \
          seeds 1-{}; two sweeps at {} mm/s; noise x{}, set-up error x{}, EM {} Hz, optical {} Hz. Best poly / paper: free \
-         polynomials, true latency, no guard. emcal: default pipeline, latency from the sweeps.\n\n",
+         polynomials, true latency, no guard. emcal: default pipeline, latency {}.\n\n",
         args.grid_spacing_mm,
         args.seeds,
         args.speed,
         args.noise_scale,
         args.setup_error_scale,
         args.em_rate_hz,
-        args.optical_rate_hz
+        args.optical_rate_hz,
+        if args.latency_given { "given (the true one)" } else { "from the sweeps" }
     ));
     out.push_str(
         "| field | style | pattern | uncorrected | best poly | best deg | paper method | paper deg | emcal | \
