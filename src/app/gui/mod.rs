@@ -794,8 +794,8 @@ pub fn run_gui() -> anyhow::Result<()> {
         _ => (1280.0, 800.0),
     };
     // OpenGL by default: in software rendering (no GPU, Mesa's llvmpipe)
-    // a sweep screen costs 29-33% of one core through OpenGL against
-    // 111-119% through wgpu on Vulkan (lavapipe), at the same ~9 frames/s
+    // a sweep screen costs 33-35% of one core through OpenGL against
+    // 120-133% through wgpu on Vulkan (lavapipe), at the same ~9 frames/s
     // (measured under Xvfb, 1280 x 800); on a GPU both are cheap.
     let renderer = match std::env::var("EMCAL_RENDERER").ok().as_deref() {
         None | Some("" | "glow") => eframe::Renderer::Glow,
