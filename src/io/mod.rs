@@ -200,7 +200,7 @@ impl<R: std::io::Read> BlockReader<R> {
 /// A whole file's bytes, like `std::fs::read`, but read into memory the
 /// kernel may back with 2 MB pages (Linux, large files): a 36 MB recording
 /// then takes a few dozen page faults instead of 9,000.
-pub fn read_whole(path: &Path) -> std::io::Result<Vec<u8>> {
+pub(crate) fn read_whole(path: &Path) -> std::io::Result<Vec<u8>> {
     use std::io::Read;
     let mut file = std::fs::File::open(path)?;
     let len = file.metadata().map_or(0, |m| m.len());

@@ -797,11 +797,7 @@ pub fn run_gui() -> anyhow::Result<()> {
     // a sweep screen costs 33-35% of one core through OpenGL against
     // 120-133% through wgpu on Vulkan (lavapipe), at the same ~9 frames/s
     // (measured under Xvfb, 1280 x 800); on a GPU both are cheap.
-    let renderer = match std::env::var("EMCAL_RENDERER").ok().as_deref() {
-        None | Some("" | "glow") => eframe::Renderer::Glow,
-        Some("wgpu") => eframe::Renderer::Wgpu,
-        Some(other) => anyhow::bail!("EMCAL_RENDERER must be `glow` (OpenGL) or `wgpu`, not `{other}`"),
-    };
+    let renderer = renderer_named(std::env::var("EMCAL_RENDERER").ok().as_deref())?;
     let options = eframe::NativeOptions {
         viewport: egui::ViewportBuilder::default()
             .with_inner_size([w, h])
@@ -822,6 +818,15 @@ pub fn run_gui() -> anyhow::Result<()> {
         };
         anyhow::anyhow!("could not open the window with {renderer}: {e}; try {other}")
     })
+}
+
+/// The renderer `EMCAL_RENDERER` names (unset or empty: OpenGL).
+fn renderer_named(name: Option<&str>) -> anyhow::Result<eframe::Renderer> {
+    match name {
+        None | Some("" | "glow") => Ok(eframe::Renderer::Glow),
+        Some("wgpu") => Ok(eframe::Renderer::Wgpu),
+        Some(other) => anyhow::bail!("EMCAL_RENDERER must be `glow` (OpenGL) or `wgpu`, not `{other}`"),
+    }
 }
 
 /// Add the real trackers of the set-up form; each opens on its own device
@@ -851,4 +856,19 @@ fn real_trackers(
         ));
     }
     Ok(trackers)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_renderer_is_opengl_unless_wgpu_is_named_and_anything_else_is_refused() {
+        assert_eq!(renderer_named(None).unwrap(), eframe::Renderer::Glow);
+        assert_eq!(renderer_named(Some("")).unwrap(), eframe::Renderer::Glow);
+        assert_eq!(renderer_named(Some("glow")).unwrap(), eframe::Renderer::Glow);
+        assert_eq!(renderer_named(Some("wgpu")).unwrap(), eframe::Renderer::Wgpu);
+        let e = renderer_named(Some("vulkan")).unwrap_err().to_string();
+        assert!(e.contains("EMCAL_RENDERER") && e.contains("vulkan"), "{e}");
+    }
 }
