@@ -94,6 +94,10 @@ struct Args {
     /// from the sweeps (how much the estimate costs).
     #[arg(long)]
     latency_given: bool,
+    /// Fit every power of the slab's thickness freely, as the paper does
+    /// (emcal's thin-axis rule off; what the rule gains).
+    #[arg(long)]
+    free_thin_axis: bool,
     /// EM tracker sample rate (Hz).
     #[arg(long, default_value_t = SimOptions::default().em_rate_hz)]
     em_rate_hz: f64,
@@ -233,6 +237,7 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
     let cal_options = CalibrationOptions {
         max_degree: args.max_degree,
         pool_two_sweeps: args.pool,
+        thin_axis_rule: !args.free_thin_axis,
         ..CalibrationOptions::default()
     };
     match calibrate(

@@ -212,3 +212,67 @@ fn sweeps_at_one_height_are_warned_of_fitted_without_height_and_the_warning_is_r
     let swaying = case(FieldKind::Default, SweepStyle::Swaying, Pattern::D);
     assert!(!thin(&swaying), "{:?}", swaying.cal.report.warnings);
 }
+
+#[test]
+fn straight_passes_at_a_few_heights_are_fitted_linear_through_the_slab_and_its_faces_gain() {
+    // a careful operator's straight raster: passes at +-5 mm (+-3 mm bob)
+    // span ~80% of the 20 mm slab, each height tied to a place, and the
+    // grid's faces at +-10 mm lie beyond them. Fitted freely in z (the
+    // paper's way), the curvature through the slab is a guess the faces
+    // pay for; linear in z (the thin-axis rule) they gain, and so does
+    // the whole grid. Same sweeps, same truth, the rule on and off.
+    for (field, pattern) in [(FieldKind::Default, Pattern::E), (FieldKind::Harder, Pattern::D)] {
+        let options = SimOptions {
+            seed: 1,
+            sweep_style: SweepStyle::Straight,
+            metal: field.metal(),
+            ..SimOptions::default()
+        };
+        let rig = Rig::new(&options);
+        let grid = rig.truth_grid(10.0);
+        let [v, w] = rig.sweep_pair(pattern, 40.0, 1);
+        let fit = |thin_axis_rule: bool| {
+            calibrate(
+                &[&v.recording, &w.recording],
+                &rig.nominal_setup(),
+                LatencySource::FromSweeps,
+                &CalibrationOptions {
+                    thin_axis_rule,
+                    ..CalibrationOptions::default()
+                },
+            )
+            .unwrap()
+        };
+        let centre_z = options.volume.centre_mm[2];
+        // (whole grid, the two faces) mean error (mm)
+        let errors = |cal: &Calibration| {
+            let (mut all, mut faces, mut n_faces) = (0.0, 0.0, 0.0);
+            for (m, t) in grid.measured.iter().zip(&grid.truth) {
+                let c = cal.model.correct(m).receiver_in_transmitter;
+                let e = (c.translation.vector - t.translation.vector).norm();
+                all += e;
+                if (t.translation.vector.z - centre_z).abs() > 9.0 {
+                    faces += e;
+                    n_faces += 1.0;
+                }
+            }
+            (all / grid.truth.len() as f64, faces / n_faces)
+        };
+        let (ruled, free) = (fit(true), fit(false));
+        let ((all_r, faces_r), (all_f, faces_f)) = (errors(&ruled), errors(&free));
+        eprintln!(
+            "{field:?} straight {pattern:?}: rule {all_r:.3} mm (faces {faces_r:.3}, {}), free {all_f:.3} \
+             (faces {faces_f:.3}, {})",
+            ruled.report.cv.chosen_position.label(),
+            free.report.cv.chosen_position.label()
+        );
+        assert!(
+            faces_r < 0.9 * faces_f,
+            "{field:?} {pattern:?}: faces {faces_r:.3} vs {faces_f:.3} mm"
+        );
+        assert!(
+            all_r < 0.9 * all_f,
+            "{field:?} {pattern:?}: grid {all_r:.3} vs {all_f:.3} mm"
+        );
+    }
+}

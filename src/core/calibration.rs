@@ -56,6 +56,10 @@ pub struct CalibrationOptions {
     /// Gate spikes against neighbours in time (default true; off for
     /// pairs that are no time series, [`fit_paired`]).
     pub spike_gate: bool,
+    /// Fit along a thin axis of the target volume only what the sweeps'
+    /// span of it supports ([`thin_axis_rule`]; default true). False fits
+    /// every power of it freely, as the paper does (for comparison).
+    pub thin_axis_rule: bool,
 }
 
 impl Default for CalibrationOptions {
@@ -70,6 +74,7 @@ impl Default for CalibrationOptions {
             splines: true,
             pool_two_sweeps: false,
             spike_gate: true,
+            thin_axis_rule: true,
         }
     }
 }
@@ -307,11 +312,17 @@ fn fit_once(
     };
     let normalisation = Normalisation::from_points(&points)
         .ok_or_else(|| CalibrationError::Invalid("no finite measured position".into()))?;
-    // sweeps that span too little of a thin axis say nothing of how the
-    // field changes along it: the polynomials leave that dependence out
-    // and the splines (whose kernels and tail would extrapolate it) sit out
-    let power_cap = thin_axis_cap(&true_of(&all), &volume, &options.region);
-    let (spline_spacings_mm, spline_smoothings) = if options.splines && power_cap.is_none() {
+    // sweeps that span too little of a thin axis say little of how the
+    // field changes along it: the polynomials (and the splines' tails)
+    // leave the higher powers of it out, and on the thinnest data the
+    // splines (whose kernels would extrapolate it) sit out
+    let rule = if options.thin_axis_rule {
+        thin_axis_rule(&true_of(&all), &volume, &options.region)
+    } else {
+        ThinAxisRule::FREE
+    };
+    let power_cap = rule.cap;
+    let (spline_spacings_mm, spline_smoothings) = if options.splines && rule.splines {
         (SPLINE_SPACINGS_MM.to_vec(), SPLINE_SMOOTHINGS.to_vec())
     } else {
         (vec![], vec![])
@@ -734,6 +745,13 @@ pub const MIN_THIN_AXIS_SPAN: f64 = 0.5;
 /// 1).
 pub const MIN_THIN_AXIS_SPAN_LINEAR: f64 = 0.25;
 
+/// Below this share of a thin axis spanned, the data do not reach its
+/// faces and the fit is linear along it (polynomials and spline tails;
+/// [`thin_axis_rule`]). Free-hand sweeps that sway through the slab span
+/// 0.97-1.07 of it on the simulator, straight passes at alternating
+/// heights 0.76-0.85.
+pub const MIN_THIN_AXIS_SPAN_CURVED: f64 = 0.9;
+
 /// The thin axis of the target volume (the rule of
 /// [`RegionOptions::thin_axis_fraction`]), its thickness, and the span
 /// (5th to 95th percentile) of the rod's true positions along it; None
@@ -758,29 +776,66 @@ fn thin_axis_span(
     Some((axis, volume.size_mm[axis], span))
 }
 
-/// The power cap on the thin axis for sweeps that span less than
-/// [`MIN_THIN_AXIS_SPAN`] of it: powers above 1, or above 0 below
-/// [`MIN_THIN_AXIS_SPAN_LINEAR`]. A polynomial fitted on points at nearly
-/// one height has its terms in that coordinate set by the noise, and they
-/// grow without bound away from the data: on the simulator's straight
-/// passes all at mid-height (+-1 mm) the grid error over the 20 mm slab is
-/// 2.7 mm with the cap against 4.3-5.4 mm without.
-fn thin_axis_cap(true_points: &[[f64; 3]], volume: &TargetVolume, region: &RegionOptions) -> PowerCap {
-    let (axis, thickness, span) = thin_axis_span(true_points, volume, region)?;
-    if span < MIN_THIN_AXIS_SPAN_LINEAR * thickness {
-        Some((axis, 0))
+/// The power cap on the thin axis, and whether the splines may run, for
+/// sweeps that do not reach the thin axis's faces:
+/// - span below [`MIN_THIN_AXIS_SPAN_LINEAR`]: power 0, no splines;
+/// - below [`MIN_THIN_AXIS_SPAN`]: power 1, no splines. A polynomial fitted
+///   on points at nearly one height has its terms in that coordinate set by
+///   the noise, and they grow without bound away from the data: on the
+///   simulator's straight passes all at mid-height (+-1 mm) the grid error
+///   over the 20 mm slab is 2.7 mm with the cap against 4.3-5.4 mm without;
+/// - below [`MIN_THIN_AXIS_SPAN_CURVED`]: power 1 in the polynomials and
+///   the splines' tails. Passes at a few heights (a careful operator's
+///   straight raster) tie each height to a place, so the curvature along
+///   the axis is confounded with the field across it, and the slab's faces,
+///   beyond the data, are reached by extrapolating it: on the simulator's
+///   straight passes (span 0.76-0.85 of the slab) the error on the faces was
+///   2-3x that on the mid-plane (0.97 against 0.34 mm on pattern C at low
+///   noise). Linear along the axis, the grid error on straight D / E went
+///   from 0.51 / 0.24 to 0.28 / 0.13 mm at low noise and 0.78 / 1.13 to
+///   0.78 / 0.89 mm at the paper's noise (README, "Accuracy").
+fn thin_axis_rule(true_points: &[[f64; 3]], volume: &TargetVolume, region: &RegionOptions) -> ThinAxisRule {
+    let Some((axis, thickness, span)) = thin_axis_span(true_points, volume, region) else {
+        return ThinAxisRule::FREE;
+    };
+    let (cap, splines) = if span < MIN_THIN_AXIS_SPAN_LINEAR * thickness {
+        (0, false)
     } else if span < MIN_THIN_AXIS_SPAN * thickness {
-        Some((axis, 1))
+        (1, false)
+    } else if span < MIN_THIN_AXIS_SPAN_CURVED * thickness {
+        (1, true)
     } else {
-        None
+        return ThinAxisRule::FREE;
+    };
+    ThinAxisRule {
+        cap: Some((axis, cap)),
+        splines,
     }
+}
+
+/// What the sweeps' span of the thin axis allows the fit: [`thin_axis_rule`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct ThinAxisRule {
+    /// The highest power of the thin axis in the polynomials and the
+    /// splines' tails (None: no cap).
+    cap: PowerCap,
+    /// Whether the splines are candidates.
+    splines: bool,
+}
+
+impl ThinAxisRule {
+    /// Every power fitted, the splines among the candidates.
+    const FREE: Self = Self {
+        cap: None,
+        splines: true,
+    };
 }
 
 /// A warning when the sweeps span too little of a thin axis of the target
 /// volume (e.g. every pass at one height of the 20 mm slab): the guard
 /// counts the whole thickness as covered, but above and below the data
 /// the model can only guess how the field changes (it is fitted without
-/// that dependence, [`thin_axis_cap`]), and no held-out point (so neither
+/// that dependence, [`thin_axis_rule`]), and no held-out point (so neither
 /// the estimate) sees it.
 fn thin_axis_warning(
     true_points: &[[f64; 3]],

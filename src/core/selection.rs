@@ -505,6 +505,7 @@ fn spline_errors(
     smoothings: &[f64],
     tail_degree: u32,
     normalisation: &Normalisation,
+    cap: PowerCap,
 ) -> Vec<CandidateErrors> {
     let all = folds.all_points();
     let Some(scale) = SplineScale::from_points(&all) else {
@@ -513,6 +514,7 @@ fn spline_errors(
     let Some(basis) = SplineBasis::new(&all, scale, spacing_mm, tail_degree, *normalisation) else {
         return vec![];
     };
+    let basis = basis.with_tail_cap(cap);
     let systems: Vec<SplineSystem> = (0..folds.len())
         .map(|f| basis.system(&folds.points[f], &folds.targets[f]))
         .collect();
@@ -593,7 +595,8 @@ pub fn fit_candidate(
             tail_degree,
         } => {
             let scale = SplineScale::from_points(points_mm)?;
-            let basis = SplineBasis::new(points_mm, scale, centre_spacing_mm, tail_degree, *normalisation)?;
+            let basis = SplineBasis::new(points_mm, scale, centre_spacing_mm, tail_degree, *normalisation)?
+                .with_tail_cap(cap);
             let sys = basis.system(points_mm, values);
             let coef = basis.solve(&sys, smoothing)?;
             basis
@@ -730,6 +733,7 @@ fn candidate_errors(
             &smoothings,
             tail_degree,
             normalisation,
+            options.power_cap,
         ));
     }
     TriedCandidates {
@@ -871,6 +875,7 @@ pub fn pooled_held_out(
             &[smoothing],
             tail_degree,
             normalisation,
+            options.power_cap,
         ),
     };
     let chosen = errors.first().ok_or_else(|| {

@@ -132,6 +132,9 @@ pub struct SplineBasis {
     pub tail_normalisation: Normalisation,
     /// Centres in spline coordinates.
     centres: Vec<[f64; 3]>,
+    /// Tail terms left out (a power cap on a thin axis, as for the
+    /// polynomials: [`crate::core::model::PowerCap`]); their coefficients are 0.
+    tail_dropped: Vec<bool>,
 }
 
 impl SplineBasis {
@@ -159,7 +162,22 @@ impl SplineBasis {
             tail_degree,
             tail_normalisation,
             centres,
+            tail_dropped: vec![false; n_terms(tail_degree)],
         })
+    }
+
+    /// The same basis with the tail's terms above `cap`'s power of its
+    /// axis left out (coefficients 0), as [`crate::core::model::LeastSquares::new_capped`]
+    /// does for the polynomials.
+    pub fn with_tail_cap(mut self, cap: crate::core::model::PowerCap) -> Self {
+        self.tail_dropped = match cap {
+            Some((axis, power)) if axis < 3 => basis::exponents(self.tail_degree)
+                .iter()
+                .map(|e| e[axis] > power)
+                .collect(),
+            _ => vec![false; self.tail_terms()],
+        };
+        self
     }
 
     pub fn centres(&self) -> usize {
@@ -182,7 +200,14 @@ impl SplineBasis {
             *r = kernel(u, *c);
         }
         let v = self.tail_normalisation.apply(p_mm);
-        basis::for_each_monomial(v, self.tail_degree, |t, x| row[m + t] = x);
+        let dropped = &self.tail_dropped;
+        basis::for_each_monomial(v, self.tail_degree, |t, x| {
+            row[m + t] = if dropped.get(t).copied().unwrap_or(false) {
+                0.0
+            } else {
+                x
+            }
+        });
     }
 
     /// The normal equations of a point set.
@@ -245,6 +270,11 @@ impl SplineBasis {
         let ridge = 1e-12 * (0..n).map(|i| a[(i, i)]).sum::<f64>() / n as f64;
         for i in 0..n {
             a[(i, i)] += ridge;
+        }
+        // a dropped tail term's row and column are 0: a unit diagonal
+        // makes its coefficient exactly 0
+        for (t, _) in self.tail_dropped.iter().enumerate().filter(|(_, d)| **d) {
+            a[(m + t, m + t)] = 1.0;
         }
         let coef = match a.clone().cholesky() {
             Some(ch) => ch.solve(&system.h),
@@ -765,6 +795,47 @@ mod tests {
             (e[0] - (1.0 + 0.02 * 13.0)).abs() < 1e-3 && (e[1] - 0.41).abs() < 1e-3,
             "{e:?}"
         );
+    }
+
+    #[test]
+    fn a_tail_cap_leaves_the_capped_terms_out_and_the_field_linear_along_the_axis() {
+        // a field with a curvature in z (the thin axis): with heavy
+        // smoothing the spline is its tail; capped at z^1, the tail's
+        // terms in z^2 and z^3 are exactly 0 and the field's second
+        // difference along z vanishes, while the free tail follows it
+        let pts = slab_points();
+        let f = |p: [f64; 3]| {
+            [
+                1.0 + 0.02 * p[0] + 0.01 * (p[2] - 200.0).powi(2),
+                0.3 * (p[2] - 200.0),
+                0.5,
+            ]
+        };
+        let vals: Vec<[f64; 3]> = pts.iter().map(|p| f(*p)).collect();
+        let scale = SplineScale::from_points(&pts).unwrap();
+        let norm = Normalisation::from_points(&pts).unwrap();
+        let second_difference = |cap: crate::core::model::PowerCap| {
+            let basis = SplineBasis::new(&pts, scale, 25.0, 3, norm)
+                .unwrap()
+                .with_tail_cap(cap);
+            let coef = basis.solve(&basis.system(&pts, &vals), 1e6).unwrap();
+            let field = basis.field(&coef, 0, 1e6, &pts).unwrap();
+            for (t, e) in basis::exponents(3).iter().enumerate() {
+                if cap.is_some() && e[2] > 1 {
+                    assert_eq!(field.data.tail[t], [0.0; 3], "term {e:?}");
+                }
+            }
+            let at = |z: f64| field.eval_exact([20.0, -30.0, z]);
+            let (lo, mid, hi) = (at(190.0), at(200.0), at(210.0));
+            // the linear part in z is kept either way
+            assert!(((hi[1] - lo[1]) - 6.0).abs() < 0.05, "{lo:?} {hi:?}");
+            hi[0] - 2.0 * mid[0] + lo[0]
+        };
+        // f's second difference over +-10 mm: 2 * 0.01 * 100 = 2
+        let free = second_difference(None);
+        assert!((free - 2.0).abs() < 0.05, "{free}");
+        let capped = second_difference(Some((2, 1)));
+        assert!(capped.abs() < 0.05, "{capped}");
     }
 
     #[test]
