@@ -28,6 +28,7 @@
 use anyhow::Context;
 use clap::Parser;
 use emcal::core::calibration::{CalibrationOptions, LatencySource, calibrate};
+use emcal::core::hybrid::SetupUncertainty;
 use emcal::devices::sim::{
     FieldKind, Pattern, ReferencePolynomial, Rig, SimOptions, SweepStyle, paper_method, spearman,
 };
@@ -98,6 +99,11 @@ struct Args {
     /// (emcal's thin-axis rule off; what the rule gains).
     #[arg(long)]
     free_thin_axis: bool,
+    /// Tell emcal how well the set-up is known, as a rig step would (its
+    /// standard errors = the simulator's set-up error scale), so the
+    /// estimate includes the set-up's share.
+    #[arg(long)]
+    setup_sigma_known: bool,
     /// EM tracker sample rate (Hz).
     #[arg(long, default_value_t = SimOptions::default().em_rate_hz)]
     em_rate_hz: f64,
@@ -238,6 +244,12 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
         max_degree: args.max_degree,
         pool_two_sweeps: args.pool,
         thin_axis_rule: !args.free_thin_axis,
+        setup_uncertainty: args.setup_sigma_known.then_some(SetupUncertainty {
+            transmitter_sigma_mm: options.setup_error_mm,
+            transmitter_sigma_deg: options.setup_error_deg,
+            receiver_sigma_mm: options.setup_error_mm,
+            receiver_sigma_deg: options.setup_error_deg,
+        }),
         ..CalibrationOptions::default()
     };
     match calibrate(

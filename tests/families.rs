@@ -276,3 +276,79 @@ fn straight_passes_at_a_few_heights_are_fitted_linear_through_the_slab_and_its_f
         );
     }
 }
+
+#[test]
+fn a_setup_with_its_uncertainty_makes_the_estimate_include_the_setups_own_error() {
+    // at the independent rig's low noise, most of the true error is the
+    // set-up's own (each fixed transform 0.3 mm and 0.2 deg off), which no
+    // held-out point shows: told how well the set-up is known (as the rig
+    // step says), the estimate and the per-pose expected error include it
+    let d = SimOptions::default();
+    let k = 0.11;
+    let options = SimOptions {
+        seed: 1,
+        sweep_style: SweepStyle::Swaying,
+        em_position_noise_rms_mm: k * d.em_position_noise_rms_mm,
+        em_orientation_noise_deg: k * d.em_orientation_noise_deg,
+        optical_position_noise_rms_mm: k * d.optical_position_noise_rms_mm,
+        optical_orientation_noise_deg: k * d.optical_orientation_noise_deg,
+        ..d
+    };
+    let rig = Rig::new(&options);
+    let grid = rig.truth_grid(10.0);
+    let [v, w] = rig.sweep_pair(Pattern::D, 40.0, 1);
+    let fit = |setup_uncertainty| {
+        calibrate(
+            &[&v.recording, &w.recording],
+            &rig.nominal_setup(),
+            LatencySource::FromSweeps,
+            &CalibrationOptions {
+                setup_uncertainty,
+                ..CalibrationOptions::default()
+            },
+        )
+        .unwrap()
+    };
+    let sigma = emcal::core::hybrid::SetupUncertainty {
+        transmitter_sigma_mm: options.setup_error_mm,
+        transmitter_sigma_deg: options.setup_error_deg,
+        receiver_sigma_mm: options.setup_error_mm,
+        receiver_sigma_deg: options.setup_error_deg,
+    };
+    // (estimate / true grid error, 90th percentile of true / expected per node)
+    let judge = |cal: &Calibration| {
+        let mut ratios: Vec<f64> = grid
+            .measured
+            .iter()
+            .zip(&grid.truth)
+            .map(|(m, t)| {
+                let c = cal.model.correct(m);
+                (c.receiver_in_transmitter.translation.vector - t.translation.vector).norm()
+                    / c.expected_error_mm
+            })
+            .collect();
+        ratios.sort_by(f64::total_cmp);
+        let true_mm = grid.mean_error_mm(|m| cal.model.correct(m).receiver_in_transmitter);
+        (
+            cal.report.cv.estimated_accuracy_mm / true_mm,
+            ratios[ratios.len() * 9 / 10],
+        )
+    };
+    let (without, with) = (fit(None), fit(Some(sigma)));
+    let ((est0, p90_0), (est1, p90_1)) = (judge(&without), judge(&with));
+    eprintln!("estimate / true {est0:.2} -> {est1:.2}; p90 true / expected {p90_0:.2} -> {p90_1:.2}");
+    assert!(
+        est0 < 0.7,
+        "without the set-up's uncertainty the estimate was optimistic: {est0:.2}"
+    );
+    assert!((0.8..2.0).contains(&est1), "{est1:.2}");
+    assert!(p90_0 > 2.0 && p90_1 <= 1.5, "{p90_0:.2} -> {p90_1:.2}");
+    // the model itself is the same; the alarm's share of the map is not changed
+    let m = grid.measured[grid.measured.len() / 2].translation.vector;
+    let p = [m.x, m.y, m.z];
+    assert_eq!(
+        with.model.region.model_error_mm(p),
+        without.model.region.model_error_mm(p)
+    );
+    assert!(with.model.region.setup_error_mm() > 0.3 && without.model.region.setup_error_mm() == 0.0);
+}

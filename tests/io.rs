@@ -909,3 +909,53 @@ fn the_pose_reader_streams_rows_before_the_input_ends() {
     assert!(e.message.contains("link lost"), "{e}");
     assert!(rows.next().is_none());
 }
+
+#[test]
+fn a_setups_uncertainty_round_trips_is_optional_and_bad_sigmas_are_refused_at_their_line() {
+    use emcal::core::hybrid::SetupUncertainty;
+    use emcal::io::setup::{read_setup_with_uncertainty, write_setup_with};
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("setup.json");
+    let u = SetupUncertainty {
+        transmitter_sigma_mm: 0.12,
+        transmitter_sigma_deg: 0.04,
+        receiver_sigma_mm: 0.08,
+        receiver_sigma_deg: 0.03,
+    };
+    write_setup_with(&p, &setup_a(), Some(&u)).unwrap();
+    let (back, back_u) = read_setup_with_uncertainty(&p).unwrap();
+    assert_eq!(back_u, Some(u));
+    assert_eq!(
+        pose_to_parts(&back.receiver_in_stylus_marker),
+        pose_to_parts(&setup_a().receiver_in_stylus_marker)
+    );
+    // the plain reader takes the same file; a file without it has none
+    assert!(read_setup(&p).is_ok());
+    write_setup(&p, &setup_a()).unwrap();
+    assert!(!std::fs::read_to_string(&p).unwrap().contains("uncertainty"));
+    assert_eq!(read_setup_with_uncertainty(&p).unwrap().1, None);
+    // a negative or non-physical sigma, or an unknown key in it, is refused with its line
+    let good_pose = r#"{"translation_mm": [0, 0, 0], "rotation_wxyz": [1, 0, 0, 0]}"#;
+    for (bad, what) in [
+        (
+            r#"{"transmitter_sigma_mm": -0.1, "transmitter_sigma_deg": 0.1, "receiver_sigma_mm": 0.1, "receiver_sigma_deg": 0.1}"#,
+            "sigma",
+        ),
+        (
+            r#"{"transmitter_sigma_mm": 1e9, "transmitter_sigma_deg": 0.1, "receiver_sigma_mm": 0.1, "receiver_sigma_deg": 0.1}"#,
+            "sigma",
+        ),
+        (
+            r#"{"transmitter_sigma_mm": 0.1, "transmitter_sigma_deg": 0.1, "receiver_sigma_mm": 0.1, "receiver_sigma_deg": 0.1, "x": 1}"#,
+            "unknown field",
+        ),
+    ] {
+        let text = format!(
+            "{{\n\"transmitter_in_generator_marker\": {good_pose},\n\"receiver_in_stylus_marker\": {good_pose},\n\"uncertainty\": {bad}\n}}"
+        );
+        let f = write_tmp(dir.path(), "bad.json", &text);
+        let e = read_setup_with_uncertainty(&f).unwrap_err();
+        assert_eq!(e.line, Some(4), "{e}");
+        assert!(e.message.contains(what), "{e}");
+    }
+}

@@ -711,6 +711,7 @@ fn saving_never_replaces_files_without_a_yes_and_removes_stale_companions() {
         captures,
         verify_points: vec![],
         rig_setup: None,
+        rig_setup_uncertainty: None,
         overwrite,
         report: Default::default(),
     };

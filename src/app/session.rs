@@ -609,7 +609,7 @@ pub fn save_outputs(job: &SaveJob, recordings_dir: &Path) -> Result<SaveOutcome,
         recordings.push(dst);
     }
     if let Some(setup) = &job.rig_setup {
-        crate::io::setup::write_setup(&setup_path, setup)
+        crate::io::setup::write_setup_with(&setup_path, setup, job.rig_setup_uncertainty.as_ref())
             .map_err(|e| format!("{}: {e}", setup_path.display()))?;
     }
     let verification = if writes_verify {

@@ -15,7 +15,7 @@ use crate::core::temporal::LatencyMethod;
 use crate::io::model::{ModelFile, model_to_json, report_to_json};
 use crate::io::pairs_csv::read_pairs;
 use crate::io::recording::read_recording;
-use crate::io::setup::read_setup;
+use crate::io::setup::read_setup_with_uncertainty;
 use anyhow::Context;
 use clap::ArgAction;
 use std::path::PathBuf;
@@ -300,7 +300,8 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
         anyhow::bail!("--latency-ms must be a finite number");
     }
     refuse_output_over_input(&args)?;
-    let setup = read_setup(setup_path)?;
+    // (a set-up from `emcal rig` says how well it is known: the estimate includes that)
+    let (setup, setup_uncertainty) = read_setup_with_uncertainty(setup_path)?;
     let sweeps = args
         .recordings
         .iter()
@@ -336,7 +337,10 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
             })
         }
     };
-    let options = options_of(&args, volume);
+    let options = CalibrationOptions {
+        setup_uncertainty,
+        ..options_of(&args, volume)
+    };
     let refs: Vec<&Recording> = sweeps.iter().collect();
     let pb = progress::spinner("fitting");
     let result = calibrate(&refs, &setup, latency, &options);

@@ -10,7 +10,7 @@ use crate::cli::progress;
 use crate::core::clock::ClockCorrection;
 use crate::core::handeye::{RigOptions, estimate_rig, summary};
 use crate::io::recording::read_recording;
-use crate::io::setup::setup_to_json;
+use crate::io::setup::setup_to_json_with;
 use anyhow::Context;
 use std::path::{Path, PathBuf};
 
@@ -94,7 +94,7 @@ pub fn run(args: RigArgs) -> anyhow::Result<()> {
             args.recording.display()
         );
     }
-    let setup_text = setup_to_json(&est.setup);
+    let setup_text = setup_to_json_with(&est.setup, Some(&est.report.uncertainty()));
     let mut files: Vec<(&Path, &[u8])> = vec![(&args.out, setup_text.as_bytes())];
     let report_text;
     if let Some(rp) = &args.report {

@@ -475,9 +475,15 @@ impl CalibrationWatch {
             .map(|pair| {
                 let correction = model.correct(&pair.measured);
                 let d = correction.receiver_in_transmitter.translation.vector - pair.truth.translation.vector;
-                let event = self
-                    .alarm
-                    .push(pair.t_s, [d.x, d.y, d.z], correction.expected_error_mm);
+                // against the optical truth as the set-up gives it: the
+                // set-up's own error is in both sides of the residual
+                let m = pair.measured.translation.vector;
+                let expected = if correction.expected_error_mm.is_finite() {
+                    model.region.model_error_mm([m.x, m.y, m.z])
+                } else {
+                    f64::NAN
+                };
+                let event = self.alarm.push(pair.t_s, [d.x, d.y, d.z], expected);
                 WatchedPair {
                     pair,
                     correction,

@@ -5,7 +5,7 @@
 
 use crate::core::basis::Normalisation;
 use crate::core::coverage::{RegionOptions, SampledRegion, TargetVolume};
-use crate::core::hybrid::{HybridOptions, Pair, Setup, build_pairs};
+use crate::core::hybrid::{HybridOptions, Pair, Setup, SetupUncertainty, build_pairs};
 use crate::core::model::{
     DistortionModel, FieldFamily, PowerCap, measured_position, orientation_error, pair_targets,
     position_error, vector_rotation_angle_deg,
@@ -60,6 +60,11 @@ pub struct CalibrationOptions {
     /// span of it supports ([`thin_axis_rule`]; default true). False fits
     /// every power of it freely, as the paper does (for comparison).
     pub thin_axis_rule: bool,
+    /// How well the set-up's two fixed transforms are known (the rig
+    /// step's standard errors), None when unknown (typed in): its share of
+    /// the error, which no held-out point shows, is added to the
+    /// expected-error map and the estimate.
+    pub setup_uncertainty: Option<SetupUncertainty>,
 }
 
 impl Default for CalibrationOptions {
@@ -75,6 +80,7 @@ impl Default for CalibrationOptions {
             pool_two_sweeps: false,
             spike_gate: true,
             thin_axis_rule: true,
+            setup_uncertainty: None,
         }
     }
 }
@@ -371,6 +377,9 @@ pub const ERROR_MAP_SIGMA_MM: f64 = 25.0;
 pub const ERROR_MAP_FACTOR: f64 = 0.92;
 /// Smallest value of the error map (mm).
 pub const ERROR_MAP_FLOOR_MM: f64 = 0.05;
+/// Mean over RMS of the length of a 3-D isotropic Gaussian error,
+/// `sqrt(8 / (3 pi))`.
+const MEAN_OVER_RMS_3D: f64 = 0.921_317_731_923_561;
 
 /// How fast the squared held-out error grows with the distance to the
 /// training data (mm^2 per mm^2): the least-squares slope of
@@ -587,6 +596,28 @@ pub fn fit_pairs(
         model.region = region;
         if mean.is_finite() {
             cv.estimated_accuracy_mm = mean;
+        }
+    }
+    // the set-up's own error, the same for every pair at a place (so in no
+    // held-out error): its mean over the target volume, in quadrature
+    if let Some(u) = options.setup_uncertainty.filter(SetupUncertainty::is_valid)
+        && model.region.has_error_map()
+    {
+        let lattice_true = volume_lattice(&volume);
+        let rms2 = lattice_true
+            .iter()
+            .map(|p| u.position_rms_mm(*p).powi(2))
+            .sum::<f64>()
+            / lattice_true.len().max(1) as f64;
+        // mean over RMS of a 3-D Gaussian error, sqrt(8 / (3 pi))
+        model.region.set_setup_error(MEAN_OVER_RMS_3D * rms2.sqrt());
+        let values: Vec<f64> = lattice
+            .iter()
+            .map(|m| model.region.expected_error_mm(*m))
+            .filter(|v| v.is_finite())
+            .collect();
+        if !values.is_empty() {
+            cv.estimated_accuracy_mm = values.iter().sum::<f64>() / values.len() as f64;
         }
     }
     let inside_fraction =

@@ -251,6 +251,9 @@ pub struct SampledRegion {
     expected_error_mm: Vec<f32>,
     /// Growth of the expected error per mm beyond the grid.
     error_slope: f64,
+    /// Mean position error the set-up's own uncertainty leaves everywhere
+    /// (mm, 0 when unknown): added in quadrature to the map.
+    setup_error_mm: f64,
     /// Derived, not serialised: for every voxel, the index of the nearest
     /// sampled voxel (empty when none is sampled).
     nearest: Vec<u32>,
@@ -279,6 +282,15 @@ pub struct RegionData {
     /// Growth of the expected error per mm beyond the grid (mm/mm).
     #[serde(default)]
     pub error_slope: f64,
+    /// Mean position error the set-up's uncertainty leaves everywhere (mm),
+    /// added in quadrature to the map; absent (0) when the set-up came
+    /// without one.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub setup_error_mm: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 impl TryFrom<RegionData> for SampledRegion {
@@ -326,6 +338,12 @@ impl TryFrom<RegionData> for SampledRegion {
                 d.error_slope
             ));
         }
+        if !(d.setup_error_mm.is_finite() && (0.0..1e3).contains(&d.setup_error_mm)) {
+            return Err(format!(
+                "setup_error_mm must be finite, >= 0 and < 1000, got {}",
+                d.setup_error_mm
+            ));
+        }
         let mut r = SampledRegion {
             volume: d.volume,
             voxel_mm: d.voxel_mm,
@@ -336,6 +354,7 @@ impl TryFrom<RegionData> for SampledRegion {
             bounds_max_mm: d.bounds_max_mm,
             expected_error_mm: d.expected_error_mm,
             error_slope: d.error_slope,
+            setup_error_mm: d.setup_error_mm,
             nearest: vec![],
         };
         r.nearest = r.nearest_table();
@@ -355,6 +374,7 @@ impl From<SampledRegion> for RegionData {
             bounds_max_mm: r.bounds_max_mm,
             expected_error_mm: r.expected_error_mm,
             error_slope: r.error_slope,
+            setup_error_mm: r.setup_error_mm,
         }
     }
 }
@@ -494,6 +514,7 @@ impl SampledRegion {
             bounds_max_mm: data_hi,
             expected_error_mm: vec![],
             error_slope: 0.0,
+            setup_error_mm: 0.0,
             nearest: vec![],
         };
         let voxel_of_point: Vec<Option<usize>> = finite.iter().map(|p| r.voxel_of(*p)).collect();
@@ -567,6 +588,7 @@ impl SampledRegion {
             bounds_max_mm: hi,
             expected_error_mm: vec![],
             error_slope: 0.0,
+            setup_error_mm: 0.0,
             nearest: vec![],
         };
         r.nearest = r.nearest_table();
@@ -839,11 +861,39 @@ impl SampledRegion {
     }
 
     /// Expected position error of a corrected pose measured at `p_mm`
-    /// (mm): the map's voxel value; beyond the grid, the nearest grid
-    /// voxel's plus the slope times the distance. NaN without a map or for
-    /// non-finite input. Does not allocate.
+    /// (mm), against the true pose: [`Self::model_error_mm`] and the
+    /// set-up's own error ([`Self::set_setup_error`]) in quadrature. NaN
+    /// without a map or for non-finite input. Does not allocate.
     #[inline]
     pub fn expected_error_mm(&self, p_mm: [f64; 3]) -> f64 {
+        let e = self.model_error_mm(p_mm);
+        if self.setup_error_mm > 0.0 {
+            e.hypot(self.setup_error_mm)
+        } else {
+            e
+        }
+    }
+
+    /// The mean position error the set-up's uncertainty leaves everywhere
+    /// (mm; 0 = unknown), which held-out points cannot show, since every
+    /// pair carries it alike. Ignored unless finite and positive.
+    pub fn set_setup_error(&mut self, mm: f64) {
+        self.setup_error_mm = if mm.is_finite() { mm.clamp(0.0, 999.0) } else { 0.0 };
+    }
+
+    /// The set-up's share of [`Self::expected_error_mm`] (mm, 0 = none).
+    pub fn setup_error_mm(&self) -> f64 {
+        self.setup_error_mm
+    }
+
+    /// Expected position error of a corrected pose measured at `p_mm`
+    /// against the optical truth as the set-up gives it (mm): the map's
+    /// voxel value; beyond the grid, the nearest grid voxel's plus the
+    /// slope times the distance. What the stale-calibration alarm compares
+    /// live residuals with (they carry the set-up's error too). NaN without
+    /// a map or for non-finite input. Does not allocate.
+    #[inline]
+    pub fn model_error_mm(&self, p_mm: [f64; 3]) -> f64 {
         if self.expected_error_mm.is_empty() || !p_mm.iter().all(|v| v.is_finite()) {
             return f64::NAN;
         }

@@ -772,6 +772,18 @@ fn block_sigmas(cov: &Option<SMatrix<f64, 13, 13>>, rot: usize, trans: usize) ->
     (sum(trans), sum(rot).to_degrees())
 }
 
+impl RigReport {
+    /// The standard errors of both transforms, for the fit's estimate.
+    pub fn uncertainty(&self) -> crate::core::hybrid::SetupUncertainty {
+        crate::core::hybrid::SetupUncertainty {
+            transmitter_sigma_mm: self.transmitter_sigma_mm,
+            transmitter_sigma_deg: self.transmitter_sigma_deg,
+            receiver_sigma_mm: self.receiver_sigma_mm,
+            receiver_sigma_deg: self.receiver_sigma_deg,
+        }
+    }
+}
+
 /// Estimate both fixed transforms from a rig recording (turns of the rod
 /// near the transmitter).
 pub fn estimate_rig(recording: &Recording, options: &RigOptions) -> Result<RigEstimate, HandEyeError> {

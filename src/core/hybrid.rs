@@ -20,6 +20,53 @@ pub struct Setup {
     pub receiver_in_stylus_marker: Pose,
 }
 
+/// How well the two fixed transforms are known: standard errors (1 sigma,
+/// 3-D totals: translation in mm, rotation angle in degrees), as the rig
+/// step reports them ([`crate::core::handeye::RigReport`]).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SetupUncertainty {
+    pub transmitter_sigma_mm: f64,
+    pub transmitter_sigma_deg: f64,
+    pub receiver_sigma_mm: f64,
+    pub receiver_sigma_deg: f64,
+}
+
+impl SetupUncertainty {
+    /// Largest standard error accepted (mm or deg): beyond, the set-up is
+    /// not calibrated but guessed.
+    pub const MAX_SIGMA: f64 = 100.0;
+
+    /// Every sigma finite, >= 0 and at most [`Self::MAX_SIGMA`].
+    pub fn is_valid(&self) -> bool {
+        [
+            self.transmitter_sigma_mm,
+            self.transmitter_sigma_deg,
+            self.receiver_sigma_mm,
+            self.receiver_sigma_deg,
+        ]
+        .iter()
+        .all(|v| v.is_finite() && (0.0..=Self::MAX_SIGMA).contains(v))
+    }
+
+    /// RMS position error these errors put into the optical truth of a
+    /// receiver at `p_mm` (transmitter frame), the same for every pair
+    /// there, so no held-out point can show it: the transmitter's
+    /// translation, its rotation about the transmitter's origin (lever
+    /// `|p|`; an isotropic rotation error moves a point by 2/3 of its
+    /// variance times `|p|^2`) and the receiver's offset in the stylus
+    /// marker (its rotation moves the receiver's orientation, not its
+    /// position): `sqrt(st^2 + sr^2 + 2/3 (s_theta |p|)^2)`.
+    pub fn position_rms_mm(&self, p_mm: [f64; 3]) -> f64 {
+        let lever2 = p_mm.iter().map(|v| v * v).sum::<f64>();
+        let theta = self.transmitter_sigma_deg.to_radians();
+        (self.transmitter_sigma_mm.powi(2)
+            + self.receiver_sigma_mm.powi(2)
+            + 2.0 / 3.0 * theta * theta * lever2)
+            .sqrt()
+    }
+}
+
 /// One calibration datum, both poses of the receiver in the transmitter frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Pair {

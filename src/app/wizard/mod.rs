@@ -622,8 +622,10 @@ pub struct SaveJob {
     pub captures: Vec<Capture>,
     /// Verified points (written as `<stem>.verify.csv` when any).
     pub verify_points: Vec<VerifyPoint>,
-    /// The set-up, written as `<stem>.setup.json` when it came from the rig step.
+    /// The set-up, written as `<stem>.setup.json` when it came from the rig step,
     pub rig_setup: Option<Setup>,
+    /// with the rig step's standard errors.
+    pub rig_setup_uncertainty: Option<crate::core::hybrid::SetupUncertainty>,
     /// Replace existing files (the operator said yes); otherwise the save
     /// writes nothing and reports what exists.
     pub overwrite: bool,
@@ -1564,6 +1566,7 @@ impl Wizard {
             captures,
             verify_points: self.verify.points.clone(),
             rig_setup: self.setup.filter(|_| self.setup_from_rig),
+            rig_setup_uncertainty: self.rig_uncertainty(),
             overwrite,
             report: self.report_context(),
         };
@@ -1690,9 +1693,18 @@ impl Wizard {
             options: CalibrationOptions {
                 max_degree: self.max_degree,
                 volume: Some(self.volume),
+                setup_uncertainty: self.rig_uncertainty(),
                 ..CalibrationOptions::default()
             },
         })
+    }
+
+    /// The rig step's standard errors, when the set-up in use came from it.
+    fn rig_uncertainty(&self) -> Option<crate::core::hybrid::SetupUncertainty> {
+        match (&self.rig_result, self.setup_from_rig) {
+            (Some(Ok(est)), true) => Some(est.report.uncertainty()),
+            _ => None,
+        }
     }
 
     fn start_compute(&mut self, fx: &mut Vec<Effect>) {
