@@ -1050,3 +1050,38 @@ fn the_results_show_the_distortion_picture_and_hovering_reads_the_models_correct
     click(&mut h, "Orientation correction");
     assert!(shows(&h, "orientation correction (deg)"));
 }
+
+#[test]
+fn a_setup_file_with_its_uncertainty_is_used_while_its_transforms_are_unedited() {
+    let dir = tempfile::tempdir().unwrap();
+    let setup_path = dir.path().join("setup_rig.json");
+    let rig = emcal::devices::sim::Rig::new(&emcal::app::headless::sim_options(2));
+    let u = emcal::core::hybrid::SetupUncertainty {
+        transmitter_sigma_mm: 0.11,
+        transmitter_sigma_deg: 0.05,
+        receiver_sigma_mm: 0.07,
+        receiver_sigma_deg: 0.04,
+    };
+    emcal::io::setup::write_setup_with(&setup_path, &rig.nominal_setup(), Some(&u)).unwrap();
+    let mut h = harness(config(dir.path()));
+    h.step();
+    h.get_by_label("Setup file").focus();
+    h.step();
+    h.get_by_label("Setup file")
+        .type_text(&setup_path.display().to_string());
+    h.step();
+    click(&mut h, "Load");
+    until(&mut h, "the file read", |a| a.setup_form_uncertainty() == Some(u));
+    click(&mut h, "Continue");
+    assert_eq!(step(h.state()), Step::Rig);
+    assert_eq!(h.state().wizard().unwrap().setup_uncertainty, Some(u));
+    // edited, the transforms are no longer the file's: nothing is claimed
+    click(&mut h, "‹ Back");
+    h.get_by_label("Transmitter in generator marker").focus();
+    h.step();
+    h.get_by_label("Transmitter in generator marker").type_text(" ");
+    h.step();
+    click(&mut h, "Continue");
+    assert_eq!(step(h.state()), Step::Rig);
+    assert_eq!(h.state().wizard().unwrap().setup_uncertainty, None);
+}

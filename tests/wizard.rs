@@ -900,3 +900,52 @@ fn a_headless_run_with_the_rig_step_saves_its_transforms_beside_the_model() {
         o.recordings
     );
 }
+
+#[test]
+fn a_setup_files_uncertainty_reaches_the_fit_and_its_estimate() {
+    // a set-up that says how well it is known (as a file from `emcal rig`
+    // does): the compute job carries it, and the fit's estimate includes
+    // the set-up's share; without it, the same sweeps give a smaller one
+    let opts = sim_options(11);
+    let rig = Rig::new(&opts);
+    let u = emcal::core::hybrid::SetupUncertainty {
+        transmitter_sigma_mm: 0.3,
+        transmitter_sigma_deg: 0.2,
+        receiver_sigma_mm: 0.3,
+        receiver_sigma_deg: 0.2,
+    };
+    let v = rig.sweep(Pattern::C, 40.0, 111, 0.0);
+    let t0 = v.samples.last().unwrap().t_host_s + 1.0;
+    let sweep_w = rig.sweep(Pattern::C, 40.0, 112, t0);
+    let fit = |uncertainty: Option<emcal::core::hybrid::SetupUncertainty>| {
+        let mut w = wizard_on(&rig, opts.volume).with_running_estimate(false);
+        act(&mut w, Action::SetSetupUncertainty(uncertainty));
+        let mut est = vec![];
+        act(&mut w, Action::Continue);
+        act(&mut w, Action::SkipRig);
+        act(&mut w, Action::SkipLatency);
+        act(&mut w, Action::Start);
+        feed(&mut w, &v, 64, &mut est);
+        act(&mut w, Action::Stop);
+        act(&mut w, Action::Start);
+        feed(&mut w, &sweep_w, 64, &mut est);
+        let fx = act(&mut w, Action::Stop);
+        let job = fx.iter().find_map(|e| match e {
+            Effect::StartCompute(j) => Some(j.options.setup_uncertainty),
+            _ => None,
+        });
+        assert_eq!(job, Some(uncertainty));
+        run_effects(&mut w, fx, &mut est);
+        let cal = w.calibration.clone().unwrap();
+        (
+            cal.report.cv.estimated_accuracy_mm,
+            cal.model.region.setup_error_mm(),
+        )
+    };
+    let (with_mm, setup_mm) = fit(Some(u));
+    let (without_mm, none_mm) = fit(None);
+    assert_eq!(none_mm, 0.0);
+    // 0.92 * sqrt(0.3^2 + 0.3^2 + 2/3 (0.2 deg * ~200 mm)^2) ~ 0.65 mm
+    assert!((0.5..0.8).contains(&setup_mm), "{setup_mm}");
+    assert!(with_mm > without_mm + 0.1, "{with_mm} vs {without_mm}");
+}

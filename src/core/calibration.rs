@@ -57,7 +57,7 @@ pub struct CalibrationOptions {
     /// pairs that are no time series, [`fit_paired`]).
     pub spike_gate: bool,
     /// Fit along a thin axis of the target volume only what the sweeps'
-    /// span of it supports ([`thin_axis_rule`]; default true). False fits
+    /// span of it supports (the thin-axis rule, [`MIN_THIN_AXIS_SPAN_CURVED`]; default true). False fits
     /// every power of it freely, as the paper does (for comparison).
     pub thin_axis_rule: bool,
     /// How well the set-up's two fixed transforms are known (the rig
@@ -619,6 +619,10 @@ pub fn fit_pairs(
         if !values.is_empty() {
             cv.estimated_accuracy_mm = values.iter().sum::<f64>() / values.len() as f64;
         }
+        cv.reason.push_str(&format!(
+            " The estimate includes the set-up's own error ({:.2} mm over the volume, from its standard errors).",
+            model.region.setup_error_mm()
+        ));
     }
     let inside_fraction =
         lattice.iter().filter(|m| model.region.inside(**m)).count() as f64 / lattice.len().max(1) as f64;
@@ -778,7 +782,7 @@ pub const MIN_THIN_AXIS_SPAN_LINEAR: f64 = 0.25;
 
 /// Below this share of a thin axis spanned, the data do not reach its
 /// faces and the fit is linear along it (polynomials and spline tails;
-/// [`thin_axis_rule`]). Free-hand sweeps that sway through the slab span
+/// `thin_axis_rule`). Free-hand sweeps that sway through the slab span
 /// 0.97-1.07 of it on the simulator, straight passes at alternating
 /// heights 0.76-0.85.
 pub const MIN_THIN_AXIS_SPAN_CURVED: f64 = 0.9;

@@ -224,6 +224,12 @@ impl EmcalApp {
         self.save.dialog_open()
     }
 
+    /// How well the set-up form's transforms are known (a set-up file's
+    /// uncertainty while they are unedited).
+    pub fn setup_form_uncertainty(&self) -> Option<crate::core::hybrid::SetupUncertainty> {
+        self.setup.uncertainty()
+    }
+
     /// The recording path currently in set-up's replay field.
     pub fn replay_path_field(&self) -> &str {
         &self.setup.replay_path
@@ -684,6 +690,7 @@ impl EmcalApp {
         match self.setup.parse() {
             Ok((setup, volume)) => {
                 self.act(Action::SetSetup(setup));
+                self.act(Action::SetSetupUncertainty(self.setup.uncertainty()));
                 self.act(Action::SetVolume(volume));
                 self.setup.error = None;
                 true

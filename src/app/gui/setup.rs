@@ -5,13 +5,17 @@
 use super::{AppConfig, EmcalApp, SaveDialog, Source, widgets};
 use crate::app::wizard::Action;
 use crate::core::coverage::TargetVolume;
-use crate::core::hybrid::Setup;
+use crate::core::hybrid::{Setup, SetupUncertainty};
 use crate::core::pose::{Pose, pose_from_parts, pose_to_parts};
 use crate::core::sample::{Device, Tool};
 use crate::devices::sim::{FieldKind, Pattern, SweepStyle};
 use egui::RichText;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+
+/// What reading a set-up file gives: the transforms and, when the file
+/// has it, how well they are known.
+type SetupFileRead = Result<(Setup, Option<SetupUncertainty>), String>;
 
 /// What the operator has typed on the set-up screen.
 pub struct SetupForm {
@@ -39,7 +43,10 @@ pub struct SetupForm {
     /// Serial ports found (listed when "Real trackers" is chosen).
     pub ports: Option<Vec<String>>,
     /// The setup file being read (off the UI thread).
-    loading_setup: Option<super::background::Background<Result<Setup, String>>>,
+    loading_setup: Option<super::background::Background<SetupFileRead>>,
+    /// The transforms' text as a set-up file filled them in, with how well
+    /// that file said they are known: it holds while the text is unedited.
+    loaded_uncertainty: Option<(String, String, SetupUncertainty)>,
     /// A file dialog open for one of the path fields.
     browsing: Option<(PathField, super::background::Background<Option<PathBuf>>)>,
 }
@@ -125,6 +132,7 @@ impl SetupForm {
             error: None,
             ports: None,
             loading_setup: None,
+            loaded_uncertainty: None,
             browsing: None,
         }
     }
@@ -206,7 +214,7 @@ impl SetupForm {
         let path = PathBuf::from(self.setup_path.trim());
         let job =
             super::background::Background::spawn(ctx, format!("reading {}", path.display()), move || {
-                crate::io::setup::read_setup(&path).map_err(|e| e.to_string())
+                crate::io::setup::read_setup_with_uncertainty(&path).map_err(|e| e.to_string())
             });
         match job {
             Ok(job) => self.loading_setup = Some(job),
@@ -221,13 +229,29 @@ impl SetupForm {
         };
         self.loading_setup = None;
         match result.and_then(|r| r) {
-            Ok(s) => {
+            Ok((s, uncertainty)) => {
                 self.fill_transforms(&s);
+                self.loaded_uncertainty = uncertainty.map(|u| {
+                    (
+                        self.transmitter_in_generator_marker.clone(),
+                        self.receiver_in_stylus_marker.clone(),
+                        u,
+                    )
+                });
                 self.transforms_untouched = false;
                 self.error = None;
             }
             Err(e) => self.error = Some(e),
         }
+    }
+
+    /// How well the transforms on the form are known: what the set-up file
+    /// they came from said, while they are as it filled them in.
+    pub fn uncertainty(&self) -> Option<SetupUncertainty> {
+        self.loaded_uncertainty.as_ref().and_then(|(tx, rx, u)| {
+            (*tx == self.transmitter_in_generator_marker && *rx == self.receiver_in_stylus_marker)
+                .then_some(*u)
+        })
     }
 
     pub fn fill_volume(&mut self, v: &TargetVolume) {
@@ -236,6 +260,7 @@ impl SetupForm {
     }
 
     /// The transforms and volume as typed, or what is wrong with them.
+    /// (How well they are known: [`Self::uncertainty`].)
     pub fn parse(&self) -> Result<(Setup, TargetVolume), String> {
         let setup = Setup {
             transmitter_in_generator_marker: parse_pose(

@@ -466,6 +466,10 @@ impl Confirm {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Action {
     SetSetup(Setup),
+    /// How well the set-up (typed in or from a file) is known: the standard
+    /// errors a set-up file from the rig step carries, None when unknown.
+    /// The rig step's own apply when its transforms are in use.
+    SetSetupUncertainty(Option<crate::core::hybrid::SetupUncertainty>),
     SetVolume(TargetVolume),
     SetMaxDegree(u32),
     /// Next step (set-up -> latency; latency done -> sweep V; results -> save).
@@ -749,6 +753,8 @@ pub struct Wizard {
     pub rig_result: Option<Result<Box<crate::core::handeye::RigEstimate>, String>>,
     /// The set-up in use came from the rig step (saved next to the model).
     pub setup_from_rig: bool,
+    /// How well a set-up not from the rig step is known ([`Action::SetSetupUncertainty`]).
+    pub setup_uncertainty: Option<crate::core::hybrid::SetupUncertainty>,
     pub latency: Option<CaptureState>,
     pub latency_report: Option<Result<LatencyReport, String>>,
     pub sweep_v: Option<CaptureState>,
@@ -800,6 +806,7 @@ impl Wizard {
             rig: None,
             rig_result: None,
             setup_from_rig: false,
+            setup_uncertainty: None,
             latency: None,
             latency_report: None,
             sweep_v: None,
@@ -1332,6 +1339,7 @@ impl Wizard {
                 self.setup_from_rig = self.is_rig_setup(&s);
                 self.setup = Some(s);
             }
+            Action::SetSetupUncertainty(u) => self.setup_uncertainty = u,
             Action::SetVolume(v) => {
                 self.volume = v;
                 // A capture not yet started picks the new volume up.
@@ -1566,7 +1574,7 @@ impl Wizard {
             captures,
             verify_points: self.verify.points.clone(),
             rig_setup: self.setup.filter(|_| self.setup_from_rig),
-            rig_setup_uncertainty: self.rig_uncertainty(),
+            rig_setup_uncertainty: self.rig_uncertainty().filter(|_| self.setup_from_rig),
             overwrite,
             report: self.report_context(),
         };
@@ -1699,11 +1707,13 @@ impl Wizard {
         })
     }
 
-    /// The rig step's standard errors, when the set-up in use came from it.
+    /// How well the set-up in use is known: the rig step's standard errors
+    /// when it came from there, else what the operator's set-up file said.
     fn rig_uncertainty(&self) -> Option<crate::core::hybrid::SetupUncertainty> {
         match (&self.rig_result, self.setup_from_rig) {
             (Some(Ok(est)), true) => Some(est.report.uncertainty()),
-            _ => None,
+            (_, true) => None,
+            (_, false) => self.setup_uncertainty,
         }
     }
 
