@@ -502,9 +502,9 @@ fn after_clicking_a_button_enter_is_the_shortcut_not_that_button() {
     // Space after clicking Pause resumes (the shortcut), once.
     click(&mut h, "Start");
     let w_run = |h: &Harness<'static, EmcalApp>| h.state().wizard().unwrap().capture(Capture::W).unwrap().run;
-    // (while samples stream, egui may discard a frame to lay it out again,
-    // and a click delivered in that pass is lost: up to three tries; what
-    // is under test is the Space that follows)
+    // (once, under the load of a whole CI run, the click did not pause
+    // within two frames while samples streamed; the cause is not known:
+    // up to three tries, since what is under test is the Space that follows)
     for _ in 0..3 {
         if w_run(&h) == RunState::Paused {
             break;
