@@ -584,3 +584,68 @@ fn fit_on_a_rod_held_still_fails_plainly_with_poor_coverage() {
     assert!(!stderr(&o).contains("panicked"));
     assert!(!model.exists());
 }
+
+#[test]
+fn fit_with_a_setup_that_carries_its_uncertainty_includes_it_in_the_estimate() {
+    // the same sweeps fitted twice: with the set-up file `emcal simulate`
+    // wrote, and with that file plus the standard errors a rig step would
+    // add; the second estimate (and every pose's expected error) includes
+    // the set-up's share and the report says so
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("session");
+    let o = emcal(&["simulate", "--pattern", "D", "--seed", "4", "--out", p(&s)]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let plain = s.join("setup.json");
+    let with_sigma = s.join("setup_rig.json");
+    let setup = emcal::io::setup::read_setup(&plain).unwrap();
+    let u = emcal::core::hybrid::SetupUncertainty {
+        transmitter_sigma_mm: 0.3,
+        transmitter_sigma_deg: 0.2,
+        receiver_sigma_mm: 0.3,
+        receiver_sigma_deg: 0.2,
+    };
+    emcal::io::setup::write_setup_with(&with_sigma, &setup, Some(&u)).unwrap();
+    let fit = |setup: &Path, name: &str| {
+        let model = dir.path().join(format!("{name}.json"));
+        let o = emcal(&[
+            "fit",
+            "--setup",
+            p(setup),
+            "--recording",
+            p(&s.join("V.csv")),
+            "--recording",
+            p(&s.join("W.csv")),
+            "--latency-ms",
+            "28",
+            "--out",
+            p(&model),
+        ]);
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        let m = emcal::io::model::load_model(&model).unwrap();
+        let p_mm = [0.0, 0.0, 200.0];
+        (
+            m.report.cv.estimated_accuracy_mm,
+            m.model.region.setup_error_mm(),
+            m.model
+                .correct(&emcal::core::pose::Pose::from_parts(
+                    nalgebra::Translation3::new(p_mm[0], p_mm[1], p_mm[2]),
+                    nalgebra::UnitQuaternion::identity(),
+                ))
+                .expected_error_mm,
+            stderr(&o),
+        )
+    };
+    let (est0, share0, pose0, _) = fit(&plain, "plain");
+    let (est1, share1, pose1, said) = fit(&with_sigma, "sigma");
+    assert_eq!(share0, 0.0);
+    assert!((0.5..0.8).contains(&share1), "{share1}");
+    assert!(
+        (est1 * est1 - (est0 * est0 + share1 * share1)).abs() < 0.35 * est1 * est1,
+        "{est0} {share1} {est1}"
+    );
+    assert!(
+        pose1 > pose0 && ((pose1 * pose1 - pose0 * pose0).sqrt() - share1).abs() < 1e-6,
+        "{pose0} {pose1} {share1}"
+    );
+    assert!(said.contains("set-up's own error"), "{said}");
+}
