@@ -57,8 +57,9 @@ pub struct CalibrationOptions {
     /// pairs that are no time series, [`fit_paired`]).
     pub spike_gate: bool,
     /// Fit along a thin axis of the target volume only what the sweeps'
-    /// span of it supports (the thin-axis rule, [`MIN_THIN_AXIS_SPAN_CURVED`]; default true). False fits
-    /// every power of it freely, as the paper does (for comparison).
+    /// span of it supports (the thin-axis rule, [`MIN_THIN_AXIS_SPAN_CURVED`];
+    /// default true). False fits every power of it freely, as the paper
+    /// does (for comparison).
     pub thin_axis_rule: bool,
     /// How well the set-up's two fixed transforms are known (the rig
     /// step's standard errors), None when unknown (typed in): its share of

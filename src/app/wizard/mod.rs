@@ -1574,7 +1574,7 @@ impl Wizard {
             captures,
             verify_points: self.verify.points.clone(),
             rig_setup: self.setup.filter(|_| self.setup_from_rig),
-            rig_setup_uncertainty: self.rig_uncertainty().filter(|_| self.setup_from_rig),
+            rig_setup_uncertainty: self.setup_uncertainty_in_use().filter(|_| self.setup_from_rig),
             overwrite,
             report: self.report_context(),
         };
@@ -1701,7 +1701,7 @@ impl Wizard {
             options: CalibrationOptions {
                 max_degree: self.max_degree,
                 volume: Some(self.volume),
-                setup_uncertainty: self.rig_uncertainty(),
+                setup_uncertainty: self.setup_uncertainty_in_use(),
                 ..CalibrationOptions::default()
             },
         })
@@ -1709,7 +1709,7 @@ impl Wizard {
 
     /// How well the set-up in use is known: the rig step's standard errors
     /// when it came from there, else what the operator's set-up file said.
-    fn rig_uncertainty(&self) -> Option<crate::core::hybrid::SetupUncertainty> {
+    fn setup_uncertainty_in_use(&self) -> Option<crate::core::hybrid::SetupUncertainty> {
         match (&self.rig_result, self.setup_from_rig) {
             (Some(Ok(est)), true) => Some(est.report.uncertainty()),
             (_, true) => None,
