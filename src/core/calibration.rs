@@ -431,6 +431,17 @@ fn correction_slope(model: &DistortionModel, points: &[[f64; 3]]) -> f64 {
     v[v.len() / 2]
 }
 
+/// Mean of a region's expected-error map over measured positions (its
+/// finite values; None when there are none): the estimate.
+fn map_mean_mm(region: &SampledRegion, measured_mm: &[[f64; 3]]) -> Option<f64> {
+    let (sum, n) = measured_mm
+        .iter()
+        .map(|m| region.expected_error_mm(*m))
+        .filter(|v| v.is_finite())
+        .fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+    (n > 0).then(|| sum / n as f64)
+}
+
 /// Lattice of the target volume (10 mm steps, cell centres), in true coordinates.
 fn volume_lattice(volume: &TargetVolume) -> Vec<[f64; 3]> {
     let steps = volume
@@ -579,16 +590,7 @@ pub fn fit_pairs(
             ERROR_MAP_FACTOR,
             slope,
         );
-        let map_values: Vec<f64> = lattice
-            .iter()
-            .map(|m| region.expected_error_mm(*m))
-            .filter(|v| v.is_finite())
-            .collect();
-        let mean = if map_values.is_empty() {
-            f64::INFINITY
-        } else {
-            map_values.iter().sum::<f64>() / map_values.len() as f64
-        };
+        let mean = map_mean_mm(&region, &lattice).unwrap_or(f64::INFINITY);
         if best.as_ref().is_none_or(|(_, b)| mean < *b) {
             best = Some((region, mean));
         }
@@ -612,13 +614,8 @@ pub fn fit_pairs(
             / lattice_true.len().max(1) as f64;
         // mean over RMS of a 3-D Gaussian error, sqrt(8 / (3 pi))
         model.region.set_setup_error(MEAN_OVER_RMS_3D * rms2.sqrt());
-        let values: Vec<f64> = lattice
-            .iter()
-            .map(|m| model.region.expected_error_mm(*m))
-            .filter(|v| v.is_finite())
-            .collect();
-        if !values.is_empty() {
-            cv.estimated_accuracy_mm = values.iter().sum::<f64>() / values.len() as f64;
+        if let Some(mean) = map_mean_mm(&model.region, &lattice) {
+            cv.estimated_accuracy_mm = mean;
         }
         cv.reason.push_str(&format!(
             " The estimate includes the set-up's own error ({:.2} mm over the volume, from its standard errors).",
