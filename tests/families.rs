@@ -116,6 +116,52 @@ fn straight_passes_100_mm_apart_are_interpolated_not_extrapolated() {
     }
 }
 
+/// How the expected error per corrected pose agrees with the true error
+/// over the truth grid: Spearman's rank correlation and the 90th
+/// percentile of true / expected.
+fn per_pose_agreement(c: &Case) -> (f64, f64) {
+    let (truth, expected): (Vec<f64>, Vec<f64>) = c
+        .grid
+        .measured
+        .iter()
+        .zip(&c.grid.truth)
+        .map(|(m, t)| {
+            let k = c.cal.model.correct(m);
+            (
+                (k.receiver_in_transmitter.translation.vector - t.translation.vector).norm(),
+                k.expected_error_mm,
+            )
+        })
+        .unzip();
+    let rho = spearman(&truth, &expected);
+    let mut ratio: Vec<f64> = truth.iter().zip(&expected).map(|(t, x)| t / x).collect();
+    ratio.sort_by(f64::total_cmp);
+    let p90 = ratio[ratio.len() * 9 / 10];
+    eprintln!("expected error: rank correlation {rho:.2}, 90th percentile of true/expected {p90:.2}");
+    (rho, p90)
+}
+
+#[test]
+fn on_straight_passes_the_expected_error_per_pose_knows_where_the_data_pin_the_field_least() {
+    // small, even errors on the default field: what held-out points show is
+    // mostly noise, and where the error grows (the volume's corners and
+    // faces, the gaps between passes) they do not look; the leverage of
+    // the data's design says where (before it: rank correlation 0.02 and
+    // 0.09, 90th percentile of true / expected 1.84 and 2.63)
+    for pattern in [Pattern::D, Pattern::C] {
+        let c = case(FieldKind::Default, SweepStyle::Straight, pattern);
+        let (rho, p90) = per_pose_agreement(&c);
+        assert!(rho >= 0.4, "{pattern:?}: rank correlation {rho}");
+        assert!(p90 <= 2.2, "{pattern:?}: p90 {p90}");
+        // the map is only reshaped: the estimate stays within 30% of the truth
+        let ratio = c.cal.report.cv.estimated_accuracy_mm / c.guarded_mm;
+        assert!(
+            (0.7..=1.3).contains(&ratio),
+            "{pattern:?}: estimate / true {ratio}"
+        );
+    }
+}
+
 #[test]
 fn splines_beat_the_best_polynomial_near_metal_and_say_where_they_err() {
     let e = case(FieldKind::Harder, SweepStyle::Swaying, Pattern::E);
@@ -127,24 +173,7 @@ fn splines_beat_the_best_polynomial_near_metal_and_say_where_they_err() {
         e.best_poly_mm
     );
     // the expected error per pose ranks the true per-node error
-    let (truth, expected): (Vec<f64>, Vec<f64>) = e
-        .grid
-        .measured
-        .iter()
-        .zip(&e.grid.truth)
-        .map(|(m, t)| {
-            let c = e.cal.model.correct(m);
-            (
-                (c.receiver_in_transmitter.translation.vector - t.translation.vector).norm(),
-                c.expected_error_mm,
-            )
-        })
-        .unzip();
-    let rho = spearman(&truth, &expected);
-    let mut ratio: Vec<f64> = truth.iter().zip(&expected).map(|(t, x)| t / x).collect();
-    ratio.sort_by(f64::total_cmp);
-    let p90 = ratio[ratio.len() * 9 / 10];
-    eprintln!("expected error: rank correlation {rho:.2}, 90th percentile of true/expected {p90:.2}");
+    let (rho, p90) = per_pose_agreement(&e);
     assert!(rho >= 0.4, "rank correlation {rho}");
     assert!(p90 <= 1.6, "p90 {p90}");
     // straight passes near metal: the spline still beats the oracle polynomial

@@ -17,6 +17,7 @@ use crate::core::selection::{
     SelectionOptions, fit_candidate, pooled_held_out, select,
 };
 use crate::core::temporal::{self, LatencyMethod, LatencyOptions, LatencyReport};
+use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 
 /// Where the latency comes from.
@@ -378,6 +379,15 @@ pub const ERROR_MAP_SIGMA_MM: f64 = 25.0;
 pub const ERROR_MAP_FACTOR: f64 = 0.92;
 /// Smallest value of the error map (mm).
 pub const ERROR_MAP_FLOOR_MM: f64 = 0.05;
+/// Degree of the polynomial basis whose leverage shapes the error map
+/// (see [`LeverageShape`]).
+pub const ERROR_MAP_LEVERAGE_DEGREE: u32 = 4;
+/// Power of the relative leverage in the shape: between the standard
+/// error's own (1/2) and its square root (1/4), both of which were better
+/// than no shape on the simulator (README, "Expected error per pose").
+const LEVERAGE_SHAPE_EXPONENT: f64 = 0.375;
+/// Bounds of the leverage shape, relative to its median over the volume.
+const LEVERAGE_SHAPE_RANGE: (f64, f64) = (0.25, 4.0);
 /// Mean over RMS of the length of a 3-D isotropic Gaussian error,
 /// `sqrt(8 / (3 pi))`.
 const MEAN_OVER_RMS_3D: f64 = 0.921_317_731_923_561;
@@ -429,6 +439,109 @@ fn correction_slope(model: &DistortionModel, points: &[[f64; 3]]) -> f64 {
     }
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
+}
+
+/// How weakly the data pin a smooth field at a place, relative to the
+/// target volume's median: `(q(x) / median q)^(3/8)`, bounded by
+/// [`LEVERAGE_SHAPE_RANGE`], where `q(x) = phi(x)^T (Phi^T Phi)^-1 phi(x)`
+/// is the leverage of the data positions' degree-4 monomial design
+/// (normalised to the volume; `sigma^2 q` is the variance a least-squares
+/// fit leaves at `x`). High at the volume's corners, its faces off a thin
+/// slab of passes and in wide gaps between passes, where the held-out
+/// errors (measured at the data) do not look. On the simulator (36
+/// pattern C-E runs, both fields and styles, paper noise) it lifted the
+/// error map's rank correlation with the true per-node error from 0.02-0.41
+/// to 0.09-0.57 on the default field (README, "Expected error per pose").
+struct LeverageShape {
+    normalisation: Normalisation,
+    /// Cholesky factor of the (slightly ridged) information matrix.
+    chol: nalgebra::Cholesky<f64, nalgebra::Dyn>,
+    median_q: f64,
+}
+
+impl LeverageShape {
+    fn new(points_mm: &[[f64; 3]], volume: &TargetVolume, lattice_mm: &[[f64; 3]]) -> Option<Self> {
+        let degree = ERROR_MAP_LEVERAGE_DEGREE;
+        let n = crate::core::basis::n_terms(degree);
+        if points_mm.len() < 2 * n {
+            return None;
+        }
+        let normalisation = Normalisation::from_volume(volume);
+        let mut info = DMatrix::<f64>::zeros(n, n);
+        let mut phi = vec![0.0; n];
+        for p in points_mm {
+            Self::monomials(&normalisation, *p, &mut phi);
+            if !phi.iter().all(|v| v.is_finite()) {
+                continue;
+            }
+            for a in 0..n {
+                for b in a..n {
+                    info[(a, b)] += phi[a] * phi[b];
+                }
+            }
+        }
+        for a in 0..n {
+            for b in 0..a {
+                info[(a, b)] = info[(b, a)];
+            }
+        }
+        let ridge = 1e-6 * info.trace() / n as f64;
+        if !(ridge.is_finite() && ridge > 0.0) {
+            return None;
+        }
+        for a in 0..n {
+            info[(a, a)] += ridge;
+        }
+        let chol = info.cholesky()?;
+        let mut shape = Self {
+            normalisation,
+            chol,
+            median_q: 1.0,
+        };
+        let mut q: Vec<f64> = lattice_mm
+            .iter()
+            .map(|p| shape.leverage(*p))
+            .filter(|v| v.is_finite() && *v > 0.0)
+            .collect();
+        if q.is_empty() {
+            return None;
+        }
+        q.sort_by(f64::total_cmp);
+        shape.median_q = q[q.len() / 2];
+        Some(shape)
+    }
+
+    fn monomials(normalisation: &Normalisation, p_mm: [f64; 3], out: &mut [f64]) {
+        crate::core::basis::for_each_monomial(
+            normalisation.apply(p_mm),
+            ERROR_MAP_LEVERAGE_DEGREE,
+            |t, x| {
+                if let Some(o) = out.get_mut(t) {
+                    *o = x;
+                }
+            },
+        );
+    }
+
+    fn leverage(&self, p_mm: [f64; 3]) -> f64 {
+        let n = self.chol.l_dirty().nrows();
+        let mut phi = DVector::<f64>::zeros(n);
+        Self::monomials(&self.normalisation, p_mm, phi.as_mut_slice());
+        // |L^-1 phi|^2 = phi^T (L L^T)^-1 phi
+        match self.chol.l().solve_lower_triangular(&phi) {
+            Some(v) => v.norm_squared(),
+            None => f64::NAN,
+        }
+    }
+
+    fn at(&self, p_mm: [f64; 3]) -> f64 {
+        let r = (self.leverage(p_mm) / self.median_q).powf(LEVERAGE_SHAPE_EXPONENT);
+        if r.is_finite() {
+            r.clamp(LEVERAGE_SHAPE_RANGE.0, LEVERAGE_SHAPE_RANGE.1)
+        } else {
+            1.0
+        }
+    }
 }
 
 /// Mean of a region's expected-error map over measured positions (its
@@ -562,7 +675,7 @@ pub fn fit_pairs(
         .into_iter()
         .map(|t| measured_of(&model, t))
         .collect();
-    let mut best: Option<(SampledRegion, f64)> = None;
+    let mut best: Option<(SampledRegion, f64, Vec<([f64; 3], f64)>, f64)> = None;
     for scheme in &map_held_out {
         let held: Vec<&HeldOutPoint> = {
             let scored: Vec<&HeldOutPoint> = scheme.iter().filter(|h| h.scored).collect();
@@ -589,16 +702,43 @@ pub fn fit_pairs(
             ERROR_MAP_FLOOR_MM,
             ERROR_MAP_FACTOR,
             slope,
+            None,
         );
         let mean = map_mean_mm(&region, &lattice).unwrap_or(f64::INFINITY);
-        if best.as_ref().is_none_or(|(_, b)| mean < *b) {
-            best = Some((region, mean));
+        if best.as_ref().is_none_or(|(_, b, _, _)| mean < *b) {
+            best = Some((region, mean, samples, g2));
         }
     }
-    if let Some((region, mean)) = best {
+    if let Some((mut region, mean, samples, g2)) = best {
+        // the map's shape between and beyond the data from the leverage,
+        // scaled so that its mean over the volume (the estimate) stays
+        if mean.is_finite()
+            && let Some(shape) = LeverageShape::new(&points, &volume, &lattice)
+        {
+            let mut k = 1.0;
+            for _ in 0..3 {
+                let mut shaped = model.region.clone();
+                let f = |p: [f64; 3]| k * shape.at(p);
+                shaped.set_error_map(
+                    &samples,
+                    &points,
+                    ERROR_MAP_SIGMA_MM,
+                    g2,
+                    ERROR_MAP_FLOOR_MM,
+                    ERROR_MAP_FACTOR,
+                    slope,
+                    Some(&f),
+                );
+                let Some(m) = map_mean_mm(&shaped, &lattice).filter(|m| *m > 0.0) else {
+                    break;
+                };
+                region = shaped;
+                k *= mean / m;
+            }
+        }
         model.region = region;
-        if mean.is_finite() {
-            cv.estimated_accuracy_mm = mean;
+        if let Some(m) = map_mean_mm(&model.region, &lattice) {
+            cv.estimated_accuracy_mm = m;
         }
     }
     // the set-up's own error, the same for every pair at a place (so in no

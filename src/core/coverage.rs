@@ -752,7 +752,10 @@ impl SampledRegion {
     /// weights are too thin, `b2` is the nearest such value. Outside the
     /// region, the nearest inside value plus `slope` (mm per mm) times the
     /// distance to it: the limiter holds the correction there, so the
-    /// error grows as the distortion changes.
+    /// error grows as the distortion changes. `shape`, when given,
+    /// multiplies the inside values (at each voxel centre; a non-finite or
+    /// negative value counts as 1): where the data constrain the model
+    /// less than where its held-out errors were measured.
     #[allow(clippy::too_many_arguments)]
     pub fn set_error_map(
         &mut self,
@@ -763,6 +766,7 @@ impl SampledRegion {
         floor_mm: f64,
         factor: f64,
         slope: f64,
+        shape: Option<&dyn Fn([f64; 3]) -> f64>,
     ) {
         let total = self.occupancy.len();
         if total == 0 || samples.is_empty() {
@@ -800,7 +804,11 @@ impl SampledRegion {
             .map(|i| {
                 let k = nearest_known[i] as usize;
                 let b2 = (sum[k] / count[k]).max(floor_mm * floor_mm);
-                factor * (b2 + g2 * d[i] * d[i]).sqrt()
+                let s = shape
+                    .map(|f| f(centres[i]))
+                    .filter(|v| v.is_finite() && *v >= 0.0)
+                    .unwrap_or(1.0);
+                s * factor * (b2 + g2 * d[i] * d[i]).sqrt()
             })
             .collect();
         let dist_mm = |a: usize, b: usize| -> f64 {
