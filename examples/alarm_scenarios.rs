@@ -51,6 +51,10 @@ struct Args {
     /// Fields to run.
     #[arg(long, value_enum, value_delimiter = ',', default_value = "default,harder")]
     fields: Vec<FieldKind>,
+    /// Put a witness receiver on the table
+    /// (`SimOptions::witness_beside_volume`) and watch it too.
+    #[arg(long)]
+    witness: bool,
     /// Only print how much each change moves the error over the volume.
     #[arg(long)]
     changes: bool,
@@ -92,6 +96,9 @@ fn session(
     let report = &cal.report;
     let mut watch =
         CalibrationWatch::with_options(rig.nominal_setup(), report.latency.clock(), options.clone());
+    if let Some(w) = report.witness {
+        watch = watch.with_witness(w);
+    }
     let mut out = Outcome {
         false_alarm: false,
         delay_s: None,
@@ -124,9 +131,9 @@ fn session(
             if w.pair.t_s < t_change && st.ratio.is_finite() {
                 out.max_ratio_before = out.max_ratio_before.max(st.ratio);
             }
-            if let Some(e) = w.event
-                && e.status.state == AlarmState::Stale
-            {
+        }
+        for e in watch.take_changes() {
+            if e.status.state == AlarmState::Stale {
                 if e.t_s < t_change {
                     out.false_alarm = true;
                 } else if out.delay_s.is_none() {
@@ -177,12 +184,15 @@ fn main() {
         for &field in &args.fields {
             let mut per: Vec<(Option<WorldChange>, usize, usize, Vec<f64>)> = Vec::new();
             for rig_seed in 1..=args.rigs {
-                let options = SimOptions {
+                let mut options = SimOptions {
                     seed: rig_seed,
                     sweep_style: style,
                     metal: field.metal(),
                     ..SimOptions::default()
                 };
+                if args.witness {
+                    options.witness_mm = Some(options.witness_beside_volume());
+                }
                 let rig = Rig::new(&options);
                 let [v, w] = rig.sweep_pair(args.pattern, 40.0, rig_seed);
                 let cal = calibrate(

@@ -614,6 +614,11 @@ fn sample_model() -> (DistortionModel, FitReport) {
         corrected_residual_mean_mm: 0.61,
         better_than_uncorrected: true,
         warnings: vec!["a warning, with \"quotes\"".into()],
+        witness: Some(emcal::core::alarm::WitnessReference {
+            position_mm: [-130.0, -130.0, 150.0],
+            noise_rms_mm: 1.8,
+            readings: 2800,
+        }),
     };
     (model, report)
 }

@@ -57,12 +57,8 @@ pub fn parse_map(s: &str) -> Result<(String, Tool), String> {
     let (name, tool) = s
         .split_once('=')
         .ok_or_else(|| format!("expected NAME=TOOL, got {s:?}"))?;
-    let tool = match tool.trim().to_ascii_lowercase().as_str() {
-        "stylus" => Tool::Stylus,
-        "generator" => Tool::Generator,
-        "receiver" => Tool::Receiver,
-        other => return Err(format!("unknown tool {other:?} (stylus, generator or receiver)")),
-    };
+    let tool =
+        Tool::parse(tool).ok_or_else(|| format!("unknown tool {:?} ({})", tool.trim(), Tool::NAMES))?;
     let name = name.trim();
     if name.is_empty() || name.contains(char::is_whitespace) {
         return Err(format!("bad transform name {name:?}"));

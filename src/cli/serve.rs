@@ -25,9 +25,17 @@
 //! (configuration error) `STALE` when it does not, the subcode the windowed
 //! residual in micrometres, the message "STALE calibration: residual X mm
 //! vs expected Y mm", and v3 metadata `CalibrationStatus`, `residual_mm`,
-//! `expected_mm`. Every v3 TRANSFORM carries `expected_error_mm`.
+//! `expected_mm`, `CalibrationSource` (`rod` or `witness`). Every v3
+//! TRANSFORM carries `expected_error_mm`. When the model's calibration
+//! recorded a witness receiver (a second EM tool fixed to the table:
+//! `witness` rows of the replay, or `WitnessToTransmitter` from an `igtl:`
+//! source), its readings are watched against that reference too, with or
+//! without `--optical` ("STALE calibration: the witness moved X mm vs Y mm
+//! expected").
 
-use crate::core::alarm::{AlarmState, AlarmStatus, CalibrationWatch};
+use crate::core::alarm::{AlarmState, AlarmStatus, CalibrationWatch, WitnessReference};
+use crate::core::hybrid::Setup;
+use crate::core::pose::Pose;
 use crate::core::sample::{Device, Sample, Tool};
 use crate::devices::igtl::client::{IgtlOptions, IgtlTracker, parse_tool_map};
 use crate::devices::igtl::codec::{STATUS_OK, Status};
@@ -125,6 +133,7 @@ pub fn alarm_message(device_name: &str, a: &AlarmStatus) -> NamedStatus {
             ("CalibrationStatus".into(), a.state.as_str().into()),
             ("residual_mm".into(), format!("{:.3}", a.residual_mm)),
             ("expected_mm".into(), format!("{:.3}", a.expected_mm)),
+            ("CalibrationSource".into(), a.source.as_str().into()),
         ],
     }
 }
@@ -138,14 +147,30 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     if args.alarm_name.is_empty() || args.alarm_name.len() > 20 || !args.alarm_name.is_ascii() {
         bail!("--alarm-name must be 1 to 20 ASCII characters");
     }
+    let witness = file.report.witness.filter(WitnessReference::is_valid);
     let mut watch = match (&args.optical, &args.setup) {
         (Some(_), Some(path)) => Some(CalibrationWatch::new(read_setup(path)?, &file.report)),
         (Some(_), None) => {
             bail!("--optical needs --setup (the fixed transforms the model was calibrated with)")
         }
         (None, Some(_)) => bail!("--setup is for the alarm's --optical tracker, but no --optical was given"),
+        // the witness alone: no optical samples, so no pairs; the set-up is unused
+        (None, None) if witness.is_some() => Some(CalibrationWatch::new(
+            Setup {
+                transmitter_in_generator_marker: Pose::identity(),
+                receiver_in_stylus_marker: Pose::identity(),
+            },
+            &file.report,
+        )),
         (None, None) => None,
     };
+    if let Some(w) = witness {
+        eprintln!(
+            "emcal serve: watching the witness receiver against its reading at calibration \
+             ({:.1}, {:.1}, {:.1}) mm",
+            w.position_mm[0], w.position_mm[1], w.position_mm[2]
+        );
+    }
     let roms = load_roms(&args.roms).map_err(|e| anyhow::anyhow!("--rom {e}"))?;
     if !roms.is_empty() && args.optical.is_none() {
         bail!("--rom is for the optical tracker, but no --optical device was given");
@@ -233,7 +258,8 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
                     }
                 }
                 if let Some(w) = watch.as_mut() {
-                    for event in w.push(&samples, &model).into_iter().filter_map(|p| p.event) {
+                    w.push(&samples, &model);
+                    for event in w.take_changes() {
                         eprintln!("emcal serve: {}", event.status.describe());
                         server.publish_status(&alarm_message(&args.alarm_name, &event.status));
                     }
@@ -264,6 +290,19 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             s.pairs,
             s.gross_pairs
         );
+        if let Some((_, a)) = w.witness() {
+            let s = a.summary();
+            eprintln!(
+                "emcal serve: witness: {} at the end, raised {} time(s), stale {:.1} s of {:.1} s watched \
+                 ({} readings, largest offset {:.2}x the allowance)",
+                s.state.as_str(),
+                s.raised,
+                s.stale_s,
+                s.watched_s,
+                s.pairs,
+                s.max_ratio
+            );
+        }
     }
     let flushed = server.flush(Duration::from_secs(5));
     eprintln!(
@@ -292,7 +331,7 @@ fn open_sources(args: &ServeArgs, roms: &[(Tool, Vec<u8>)]) -> anyhow::Result<So
             let both = ReplayReceiver::open(
                 Path::new(path),
                 args.replay_speed,
-                &[Tool::Receiver, Tool::Stylus, Tool::Generator],
+                &[Tool::Receiver, Tool::Witness, Tool::Stylus, Tool::Generator],
             )?;
             return Ok((Box::new(both), None));
         }
@@ -315,14 +354,17 @@ fn open_source(args: &ServeArgs) -> anyhow::Result<Box<dyn Tracker>> {
         return Ok(Box::new(ReplayReceiver::open(
             Path::new(path),
             args.replay_speed,
-            &[Tool::Receiver],
+            &[Tool::Receiver, Tool::Witness],
         )?));
     }
     if let Some(addr) = spec.strip_prefix("igtl:") {
         let options = IgtlOptions {
             tools: match &args.igtl_map {
                 Some(m) => parse_tool_map(m).map_err(anyhow::Error::msg)?,
-                None => vec![("ReceiverToTransmitter".into(), Tool::Receiver)],
+                None => vec![
+                    ("ReceiverToTransmitter".into(), Tool::Receiver),
+                    ("WitnessToTransmitter".into(), Tool::Witness),
+                ],
             },
             ..IgtlOptions::default()
         };

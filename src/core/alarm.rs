@@ -34,13 +34,16 @@
 //!
 //! The tolerance, 1.8, is the error map's own accuracy (its true /
 //! expected ratio at the 90th percentile: 1.3-2.2 on the simulator's
-//! pattern D calibrations since the map is built from the less
-//! pessimistic of two held-out schemes; about 1.5 before, when the
-//! tolerance was 1.5, for the same false-alarm and detection rates); window,
-//! CUSUM level and gross gate were chosen on the simulator's scenarios
-//! (`devices::sim::WorldChange`, both sweep styles and both fields; example
-//! `alarm_scenarios`), and the rates are in README ("Stale-calibration
-//! alarm").
+//! pattern D calibrations; about 1.5 before the map was built from the
+//! less pessimistic of two held-out schemes, when the tolerance was 1.5).
+//! Lower ones flag the 2 mm transmitter shift more often on the rigs they
+//! were tried on (1.4: 95% against 74-76% on rig seeds 1-2) but not on
+//! others (rig 4: 21 of 50 unchanged sessions alarmed at 1.4, 2 at 1.8);
+//! the shift is what a witness receiver ([`WitnessReference`]) sees at
+//! once. Window, CUSUM level and gross gate were chosen on the simulator's
+//! scenarios (`devices::sim::WorldChange`, both sweep styles and both
+//! fields; example `alarm_scenarios`), and the rates are in README
+//! ("Stale-calibration alarm").
 
 use crate::core::calibration::FitReport;
 use crate::core::clock::ClockCorrection;
@@ -48,6 +51,7 @@ use crate::core::hybrid::{HybridOptions, Pair, Setup};
 use crate::core::live_pairs::LivePairing;
 use crate::core::model::{Correction, DistortionModel};
 use crate::core::sample::Sample;
+use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 
 /// Settings of the detector; `Default` is what emcal uses.
@@ -63,8 +67,7 @@ pub struct AlarmOptions {
     /// How far past the expected error the mean residual may go before it
     /// counts as evidence (the error map's accuracy: its true / expected
     /// ratio reaches 1.3-2.2 at its 90th percentile on the simulator's
-    /// pattern D calibrations, the map being the less pessimistic of two
-    /// cross-validation schemes).
+    /// pattern D calibrations).
     pub tolerance: f64,
     /// Smallest expected error used (mm), for a map that promises ~0.
     pub floor_mm: f64,
@@ -155,10 +158,32 @@ impl AlarmState {
     }
 }
 
+/// What an alarm watches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum AlarmSource {
+    /// The rod's corrected EM position against the optical truth.
+    #[default]
+    Rod,
+    /// The witness receiver fixed to the table against its reading at
+    /// calibration ([`WitnessReference`]).
+    Witness,
+}
+
+impl AlarmSource {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AlarmSource::Rod => "rod",
+            AlarmSource::Witness => "witness",
+        }
+    }
+}
+
 /// The live reading of the alarm.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct AlarmStatus {
     pub state: AlarmState,
+    /// What this alarm watches (the rod, or the witness receiver).
+    pub source: AlarmSource,
     /// |mean residual| over the window (mm); NaN before the first window.
     pub residual_mm: f64,
     /// What a holding calibration leaves in that mean (mm).
@@ -175,6 +200,17 @@ impl AlarmStatus {
     /// One line for people: "calibration holds: residual 1.2 mm vs
     /// expected 1.0 mm", "STALE: residual 4.1 mm vs expected 1.0 mm".
     pub fn describe(&self) -> String {
+        if self.source == AlarmSource::Witness {
+            let nums = format!(
+                "the witness moved {:.1} mm vs {:.1} mm expected",
+                self.residual_mm, self.expected_mm
+            );
+            return match self.state {
+                AlarmState::Waiting => "calibration check: waiting for the witness receiver".into(),
+                AlarmState::Holds => format!("calibration holds: {nums}"),
+                AlarmState::Stale => format!("STALE calibration: {nums}"),
+            };
+        }
         let nums = format!(
             "residual {:.1} mm vs expected {:.1} mm",
             self.residual_mm, self.expected_mm
@@ -263,6 +299,16 @@ impl StaleAlarm {
             summary: AlarmSummary::default(),
             first_t_s: None,
         }
+    }
+
+    /// The detector on a witness receiver's reading against its reference
+    /// ([`WitnessReference::alarm_options`]): the same statistic, with the
+    /// reading's offset from the reference as the residual.
+    pub fn witness(options: AlarmOptions) -> Self {
+        let mut a = Self::new(options);
+        a.status.source = AlarmSource::Witness;
+        a.summary.last.source = AlarmSource::Witness;
+        a
     }
 
     pub fn options(&self) -> &AlarmOptions {
@@ -421,14 +467,112 @@ pub struct WatchedPair {
     pub event: Option<AlarmEvent>,
 }
 
+/// A witness receiver's reading at calibration: a second EM receiver fixed
+/// to the table beside the volume, recorded with the sweeps
+/// ([`crate::core::sample::Tool::Witness`] samples). A world that changes
+/// after the calibration (the transmitter slipping in its mount, the bed or
+/// the plate moved, metal brought near) moves its reading, whether or not
+/// the optical tracker sees the rod.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct WitnessReference {
+    /// Median of its valid readings (mm, transmitter frame, as measured).
+    pub position_mm: [f64; 3],
+    /// RMS 3-D distance of those readings from the median (mm): its noise
+    /// (readings over [`WitnessReference::GROSS_MM`] away left out).
+    pub noise_rms_mm: f64,
+    /// Valid readings behind it.
+    pub readings: usize,
+}
+
+impl WitnessReference {
+    /// Fewest valid readings for a reference (1 s at 40 Hz).
+    pub const MIN_READINGS: usize = 40;
+    /// Readings farther than this from the median are gross (the solve
+    /// jumping) and left out of the noise (mm).
+    pub const GROSS_MM: f64 = 10.0;
+    /// Largest noise of a usable reference (mm RMS, 3-D).
+    pub const MAX_NOISE_MM: f64 = 5.0;
+    /// How far a steady witness's windowed mean may stray from its
+    /// reference (mm): slow drift of a real tracker's reading (tenths of a
+    /// millimetre over minutes) and the reference's own scatter; the alarm
+    /// allows [`AlarmOptions::tolerance`] times this, in quadrature with the
+    /// window's noise.
+    pub const STEADY_MM: f64 = 0.5;
+
+    /// The reference from the witness samples among `samples` (any order);
+    /// None with fewer than [`Self::MIN_READINGS`] valid, finite ones.
+    pub fn from_samples<'a>(samples: impl IntoIterator<Item = &'a Sample>) -> Option<Self> {
+        let p: Vec<[f64; 3]> = samples
+            .into_iter()
+            .filter(|s| s.tool == crate::core::sample::Tool::Witness && s.valid)
+            .map(|s| {
+                let v = s.tool_in_device.translation.vector;
+                [v.x, v.y, v.z]
+            })
+            .filter(|p| p.iter().all(|v| v.is_finite()))
+            .collect();
+        if p.len() < Self::MIN_READINGS {
+            return None;
+        }
+        let median: [f64; 3] = std::array::from_fn(|a| {
+            let mut v: Vec<f64> = p.iter().map(|q| q[a]).collect();
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        });
+        let d2: Vec<f64> = p
+            .iter()
+            .map(|q| (0..3).map(|a| (q[a] - median[a]).powi(2)).sum::<f64>())
+            .filter(|d2| *d2 <= Self::GROSS_MM * Self::GROSS_MM)
+            .collect();
+        let noise_rms_mm = (d2.iter().sum::<f64>() / d2.len().max(1) as f64).sqrt();
+        Some(Self {
+            position_mm: median,
+            noise_rms_mm,
+            readings: p.len(),
+        })
+    }
+
+    /// The detector's settings for this witness: its own noise, the rod
+    /// alarm's tolerance, window and CUSUM, and a gross gate at
+    /// [`Self::GROSS_MM`] (a witness reading that far off for
+    /// [`AlarmOptions::gross_persist_s`] makes the calibration stale).
+    pub fn alarm_options(&self) -> AlarmOptions {
+        AlarmOptions {
+            noise_rms_mm: self.noise_rms_mm.max(0.01),
+            floor_mm: Self::STEADY_MM,
+            fallback_expected_mm: Self::STEADY_MM,
+            gross_mm: Self::GROSS_MM,
+            gross_factor: 0.0,
+            ..AlarmOptions::default()
+        }
+    }
+
+    /// Whether it is usable: finite, from enough readings, and steady
+    /// (noise at most [`Self::MAX_NOISE_MM`]; more, and the witness moved
+    /// during the sweeps or its place is too distorted to read).
+    pub fn is_valid(&self) -> bool {
+        self.position_mm.iter().all(|v| v.is_finite())
+            && self.noise_rms_mm.is_finite()
+            && (0.0..=Self::MAX_NOISE_MM).contains(&self.noise_rms_mm)
+            && self.readings >= Self::MIN_READINGS
+    }
+}
+
 /// Live pairing, correction and the alarm together: what the verify step
-/// and `serve` run on the samples of both trackers.
+/// and `serve` run on the samples of both trackers. With a witness
+/// reference in the fit report, the witness receiver's samples are watched
+/// too, and the calibration is stale when either alarm says so
+/// ([`Self::status`], [`Self::take_changes`]).
 #[derive(Debug, Clone)]
 pub struct CalibrationWatch {
     pairing: LivePairing,
     alarm: StaleAlarm,
     setup: Setup,
     clock: ClockCorrection,
+    witness: Option<(WitnessReference, StaleAlarm)>,
+    /// The combined state and its changes not yet taken.
+    state: AlarmState,
+    changes: Vec<AlarmEvent>,
 }
 
 impl CalibrationWatch {
@@ -446,7 +590,20 @@ impl CalibrationWatch {
             drift_ppm: 0.0,
             ..report.latency.clock()
         };
-        Self::with_options(setup, clock, options)
+        let watch = Self::with_options(setup, clock, options);
+        match report.witness {
+            Some(w) => watch.with_witness(w),
+            None => watch,
+        }
+    }
+
+    /// Watch a witness receiver against `reference` too (ignored when the
+    /// reference is not [`WitnessReference::is_valid`]).
+    pub fn with_witness(mut self, reference: WitnessReference) -> Self {
+        if reference.is_valid() {
+            self.witness = Some((reference, StaleAlarm::witness(reference.alarm_options())));
+        }
+        self
     }
 
     pub fn with_options(setup: Setup, clock: ClockCorrection, options: AlarmOptions) -> Self {
@@ -455,22 +612,87 @@ impl CalibrationWatch {
             alarm: StaleAlarm::new(options),
             setup,
             clock,
+            witness: None,
+            state: AlarmState::Waiting,
+            changes: Vec::new(),
         }
     }
 
+    /// The rod's alarm (corrected EM against optical).
     pub fn alarm(&self) -> &StaleAlarm {
         &self.alarm
     }
 
-    /// Feed samples of both trackers; returns the pairs completed by them.
+    /// The witness's alarm and reference, when the calibration has one.
+    pub fn witness(&self) -> Option<(&WitnessReference, &StaleAlarm)> {
+        self.witness.as_ref().map(|(r, a)| (r, a))
+    }
+
+    /// Both alarms in one: the stale one if either is (the witness first),
+    /// else the rod's unless it is still waiting and the witness is not.
+    pub fn status(&self) -> AlarmStatus {
+        let rod = self.alarm.status();
+        match &self.witness {
+            Some((_, w)) => {
+                let w = w.status();
+                let pick_witness = w.state == AlarmState::Stale
+                    || (rod.state != AlarmState::Stale
+                        && rod.state == AlarmState::Waiting
+                        && w.state != AlarmState::Waiting);
+                if pick_witness { w } else { rod }
+            }
+            None => rod,
+        }
+    }
+
+    /// Changes of the combined state ([`Self::status`]) since the last call.
+    pub fn take_changes(&mut self) -> Vec<AlarmEvent> {
+        std::mem::take(&mut self.changes)
+    }
+
+    fn note_combined(&mut self, t_s: f64) {
+        let status = self.status();
+        if status.state != self.state {
+            self.changes.push(AlarmEvent {
+                t_s,
+                from: self.state,
+                status,
+            });
+            self.state = status.state;
+        }
+    }
+
+    /// Feed samples of both trackers; returns the pairs completed by them
+    /// (their events are the rod alarm's; the combined state's changes,
+    /// the witness's included, come from [`Self::take_changes`]).
     pub fn push(&mut self, samples: &[Sample], model: &DistortionModel) -> Vec<WatchedPair> {
+        if let Some((reference, alarm)) = self.witness.as_mut() {
+            let mut changed_at = None;
+            for s in samples
+                .iter()
+                .filter(|s| s.tool == crate::core::sample::Tool::Witness && s.valid)
+            {
+                let v = s.tool_in_device.translation.vector;
+                let r = [
+                    v.x - reference.position_mm[0],
+                    v.y - reference.position_mm[1],
+                    v.z - reference.position_mm[2],
+                ];
+                if alarm.push(s.t_host_s, r, WitnessReference::STEADY_MM).is_some() {
+                    changed_at = Some(s.t_host_s);
+                }
+            }
+            if let Some(t) = changed_at {
+                self.note_combined(t);
+            }
+        }
         let pairs = self.pairing.push(
             samples,
             &self.setup,
             &self.clock,
             HybridOptions::default().max_bracket_s,
         );
-        pairs
+        let watched: Vec<WatchedPair> = pairs
             .into_iter()
             .map(|pair| {
                 let correction = model.correct(&pair.measured);
@@ -490,7 +712,16 @@ impl CalibrationWatch {
                     event,
                 }
             })
-            .collect()
+            .collect();
+        if let Some(t) = watched
+            .iter()
+            .rev()
+            .find(|p| p.event.is_some())
+            .map(|p| p.pair.t_s)
+        {
+            self.note_combined(t);
+        }
+        watched
     }
 }
 
@@ -591,6 +822,116 @@ mod tests {
         assert!(ev[2].t_s > 13.8 && ev[2].t_s < 14.7, "{:?}", ev[2]);
         let s = a.summary();
         assert!((s.stale_s - (ev[2].t_s - ev[1].t_s)).abs() < 0.05, "{s:?}");
+    }
+
+    fn witness_sample(t: f64, p: [f64; 3]) -> Sample {
+        use crate::core::pose::Pose;
+        use crate::core::sample::{Device, Tool};
+        Sample {
+            device: Device::Magnetic,
+            tool: Tool::Witness,
+            t_host_s: t,
+            valid: true,
+            tool_in_device: Pose::from_parts(
+                nalgebra::Translation3::new(p[0], p[1], p[2]),
+                nalgebra::UnitQuaternion::identity(),
+            ),
+            frame: None,
+        }
+    }
+
+    #[test]
+    fn the_witness_reference_is_the_median_reading_and_its_spread() {
+        // 100 readings at x = 10 +- 1 (alternating), one gross 50 mm jump
+        let mut samples: Vec<Sample> = (0..100)
+            .map(|k| {
+                witness_sample(
+                    k as f64 * 0.025,
+                    [10.0 + if k % 2 == 0 { 1.0 } else { -1.0 }, 2.0, 3.0],
+                )
+            })
+            .collect();
+        samples.push(witness_sample(2.5, [60.0, 2.0, 3.0]));
+        let mut invalid = witness_sample(2.6, [0.0; 3]);
+        invalid.valid = false;
+        samples.push(invalid);
+        let r = WitnessReference::from_samples(&samples).unwrap();
+        // upper median of 50 x 9, 50 x 11 and one 60
+        assert_eq!(r.position_mm, [11.0, 2.0, 3.0]);
+        assert_eq!(r.readings, 101);
+        // distances 0 (the 50 at 11) and 2 (the 50 at 9); the jump left out
+        assert!(
+            (r.noise_rms_mm - (50.0 * 4.0 / 100.0f64).sqrt()).abs() < 1e-12,
+            "{r:?}"
+        );
+        assert!(r.is_valid());
+        // too few readings: none
+        assert_eq!(WitnessReference::from_samples(&samples[..39]), None);
+    }
+
+    #[test]
+    fn a_witness_that_moves_2_mm_makes_the_calibration_stale_without_the_rod() {
+        use crate::core::basis::Normalisation;
+        use crate::core::coverage::{SampledRegion, TargetVolume};
+        use crate::core::model::VectorField;
+        let vol = TargetVolume {
+            centre_mm: [0.0, 0.0, 200.0],
+            size_mm: [200.0, 200.0, 20.0],
+        };
+        let model = DistortionModel {
+            position: VectorField::zero(Normalisation::from_volume(&vol)),
+            orientation: VectorField::zero(Normalisation::from_volume(&vol)),
+            region: SampledRegion::whole(vol),
+        };
+        let setup = Setup {
+            transmitter_in_generator_marker: crate::core::pose::Pose::identity(),
+            receiver_in_stylus_marker: crate::core::pose::Pose::identity(),
+        };
+        let reference = WitnessReference {
+            position_mm: [-130.0, -130.0, 200.0],
+            noise_rms_mm: 1.8,
+            readings: 2800,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let n = Normal::new(0.0, 1.8 / 3f64.sqrt()).unwrap();
+        let mut watch = CalibrationWatch::with_options(setup, ClockCorrection::ZERO, AlarmOptions::default())
+            .with_witness(reference);
+        let mut changes = vec![];
+        for k in 0..(60.0 * 40.0) as usize {
+            let t = k as f64 / 40.0;
+            // the transmitter slips 2 mm at 30 s: the table's witness reads 2 mm off
+            let shift = if t >= 30.0 { 2.0 } else { 0.0 };
+            let p = std::array::from_fn(|a| {
+                reference.position_mm[a] + if a == 1 { shift } else { 0.0 } + n.sample(&mut rng)
+            });
+            assert!(watch.push(&[witness_sample(t, p)], &model).is_empty());
+            changes.extend(watch.take_changes());
+        }
+        let states: Vec<AlarmState> = changes.iter().map(|e| e.status.state).collect();
+        assert_eq!(states, [AlarmState::Holds, AlarmState::Stale], "{changes:?}");
+        // the window mean passes 1.8 x sqrt(0.5^2 + 1.8^2 / 60) = 0.99 mm
+        // about 0.75 s after the change; the CUSUM adds ~0.4 s
+        let raised = changes[1].t_s;
+        assert!(raised > 30.5 && raised < 31.8, "{raised}");
+        let status = watch.status();
+        assert_eq!(status.source, AlarmSource::Witness);
+        assert!(
+            status
+                .describe()
+                .starts_with("STALE calibration: the witness moved 2."),
+            "{}",
+            status.describe()
+        );
+        // the rod was never seen: its alarm still waits
+        assert_eq!(watch.alarm().status().state, AlarmState::Waiting);
+        // a reference that is not steady is not watched
+        let shaky = WitnessReference {
+            noise_rms_mm: 7.0,
+            ..reference
+        };
+        let w = CalibrationWatch::with_options(setup, ClockCorrection::ZERO, AlarmOptions::default())
+            .with_witness(shaky);
+        assert!(w.witness().is_none());
     }
 
     #[test]

@@ -3,6 +3,7 @@
 //! with coverage and warnings. Both the CLI `fit` and the wizard's compute
 //! step call [`calibrate`].
 
+use crate::core::alarm::WitnessReference;
 use crate::core::basis::Normalisation;
 use crate::core::coverage::{RegionOptions, SampledRegion, TargetVolume};
 use crate::core::hybrid::{HybridOptions, Pair, Setup, SetupUncertainty, build_pairs};
@@ -133,6 +134,11 @@ pub struct FitReport {
     #[serde(default = "yes")]
     pub better_than_uncorrected: bool,
     pub warnings: Vec<String>,
+    /// The witness receiver's reading during the sweeps, when they carry
+    /// one ([`crate::core::sample::Tool::Witness`]): what the
+    /// stale-calibration alarm watches it against.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub witness: Option<WitnessReference>,
 }
 
 fn yes() -> bool {
@@ -282,7 +288,16 @@ pub fn calibrate(
         dropped += before - pairs.len();
         per_sweep.push(pairs);
     }
-    fit_pairs(per_sweep, latency_report, dropped, invalid, options)
+    let mut cal = fit_pairs(per_sweep, latency_report, dropped, invalid, options)?;
+    cal.report.witness = WitnessReference::from_samples(sweeps.iter().flat_map(|r| &r.samples));
+    if let Some(w) = cal.report.witness.filter(|w| !w.is_valid()) {
+        cal.report.warnings.push(format!(
+            "the witness receiver's readings spread {:.1} mm RMS during the sweeps (it moved, or its \
+             readings are unstable): it is not watched",
+            w.noise_rms_mm
+        ));
+    }
+    Ok(cal)
 }
 
 /// A model fitted on clean pairs, with the selection behind it.
@@ -675,7 +690,9 @@ pub fn fit_pairs(
         .into_iter()
         .map(|t| measured_of(&model, t))
         .collect();
-    let mut best: Option<(SampledRegion, f64, Vec<([f64; 3], f64)>, f64)> = None;
+    // per scheme: the map, its mean over the volume, and what built it
+    type Scheme = (SampledRegion, f64, Vec<([f64; 3], f64)>, f64);
+    let mut best: Option<Scheme> = None;
     for scheme in &map_held_out {
         let held: Vec<&HeldOutPoint> = {
             let scored: Vec<&HeldOutPoint> = scheme.iter().filter(|h| h.scored).collect();
@@ -869,6 +886,7 @@ pub fn fit_pairs(
         corrected_residual_mean_mm,
         better_than_uncorrected,
         warnings,
+        witness: None,
     };
     Ok(Calibration {
         model,

@@ -24,6 +24,10 @@ pub enum Tool {
     Generator,
     /// Optical marker on the rod carrying the receiver (device `optical`).
     Stylus,
+    /// A second EM receiver fixed to the table beside the volume (device
+    /// `magnetic`, optional): its reading, recorded at calibration, is
+    /// watched by the stale-calibration alarm (`core::alarm`).
+    Witness,
 }
 
 impl Device {
@@ -36,17 +40,31 @@ impl Device {
 }
 
 impl Tool {
+    /// Every tool, in the order files and messages list them.
+    pub const ALL: [Tool; 4] = [Tool::Receiver, Tool::Generator, Tool::Stylus, Tool::Witness];
+    /// The tools' names, for messages ("receiver, generator, stylus or witness").
+    pub const NAMES: &'static str = "receiver, generator, stylus or witness";
+
     pub fn as_str(self) -> &'static str {
         match self {
             Tool::Receiver => "receiver",
             Tool::Generator => "generator",
             Tool::Stylus => "stylus",
+            Tool::Witness => "witness",
         }
     }
+
+    /// The tool named `name` (as [`Self::as_str`] writes it, any case).
+    pub fn parse(name: &str) -> Option<Tool> {
+        Self::ALL
+            .into_iter()
+            .find(|t| t.as_str().eq_ignore_ascii_case(name.trim()))
+    }
+
     /// The device that observes this tool.
     pub fn device(self) -> Device {
         match self {
-            Tool::Receiver => Device::Magnetic,
+            Tool::Receiver | Tool::Witness => Device::Magnetic,
             Tool::Generator | Tool::Stylus => Device::Optical,
         }
     }

@@ -10,6 +10,7 @@
 //! counts that do not match the degree and non-finite numbers, naming the
 //! file and, where it can, the line.
 
+use crate::core::alarm::WitnessReference;
 use crate::core::calibration::{FitReport, PointCounts};
 use crate::core::coverage::TargetVolume;
 use crate::core::model::{DistortionModel, FieldFamily, VectorField};
@@ -272,6 +273,9 @@ pub struct ReportFile {
     pub warnings: Vec<String>,
     /// The whole temporal calibration (method, drift sigma, speed, notes).
     pub latency: LatencyReport,
+    /// The witness receiver's reference reading, when the sweeps had one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub witness: Option<WitnessReference>,
 }
 
 impl ReportFile {
@@ -306,6 +310,7 @@ impl ReportFile {
             better_than_uncorrected: r.better_than_uncorrected,
             warnings: r.warnings.clone(),
             latency: r.latency.clone(),
+            witness: r.witness,
         }
     }
 
@@ -337,6 +342,7 @@ impl ReportFile {
             corrected_residual_mean_mm: self.corrected_residual_mean_mm,
             better_than_uncorrected: self.better_than_uncorrected,
             warnings: self.warnings.clone(),
+            witness: self.witness,
         }
     }
 }

@@ -84,6 +84,7 @@ pub fn default_transform_name(tool: Tool) -> &'static str {
         Tool::Stylus => "StylusToTracker",
         Tool::Generator => "GeneratorToTracker",
         Tool::Receiver => "ReceiverToTransmitter",
+        Tool::Witness => "WitnessToTransmitter",
     }
 }
 
@@ -542,7 +543,7 @@ pub struct FrameConverter<'a> {
     path: &'a Path,
     found: Vec<bool>,
     /// Last timestamp and frame index per tool.
-    last: [Option<(f64, usize)>; 3],
+    last: [Option<(f64, usize)>; Tool::ALL.len()],
     /// Transform names seen (for messages; at most a few hundred kept).
     names: Vec<String>,
     /// Samples produced.
@@ -556,7 +557,7 @@ impl<'a> FrameConverter<'a> {
             all_required,
             path,
             found: vec![false; map.len()],
-            last: [None; 3],
+            last: [None; Tool::ALL.len()],
             names: Vec::new(),
             samples: 0,
         }

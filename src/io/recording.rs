@@ -264,7 +264,7 @@ fn parse_rows_unchecked(body: &str, with_frame: bool) -> Option<Vec<Sample>> {
 
 /// Timestamps never go backwards within one tool's stream.
 fn timestamps_monotonic(samples: &[Sample]) -> bool {
-    let mut last_t = [f64::NEG_INFINITY; 3];
+    let mut last_t = [f64::NEG_INFINITY; Tool::ALL.len()];
     samples.iter().all(|s| {
         let slot = &mut last_t[s.tool as usize];
         let ok = s.t_host_s >= *slot;
@@ -345,7 +345,8 @@ fn parse_row_checked(l: &str, with_frame: bool) -> Result<Sample, String> {
         "receiver" => Tool::Receiver,
         "generator" => Tool::Generator,
         "stylus" => Tool::Stylus,
-        other => return Err(format!("unknown tool `{other}` (receiver, generator or stylus)")),
+        "witness" => Tool::Witness,
+        other => return Err(format!("unknown tool `{other}` ({})", Tool::NAMES)),
     };
     if tool.device() != device {
         return Err(format!(
@@ -412,7 +413,7 @@ fn parse_sequential(text: &str, path: &Path) -> Result<Recording, FormatError> {
     };
     // (upper bound on rows: one per line)
     let mut samples = Vec::with_capacity(text.len() / 80);
-    let mut last_t = [f64::NEG_INFINITY; 3];
+    let mut last_t = [f64::NEG_INFINITY; Tool::ALL.len()];
     for (n, line) in lines {
         let l = line.trim();
         if l.is_empty() || l.starts_with('#') {

@@ -100,6 +100,7 @@ pub fn write_constant_model(
         corrected_residual_mean_mm: 0.0,
         better_than_uncorrected: true,
         warnings: vec![],
+        witness: None,
     };
     emcal::io::model::save_model(path, &model, &report).unwrap();
     model

@@ -55,14 +55,36 @@ impl ReportContext {
             devices: w.devices.clone(),
             setup: w.setup,
             notices: w.notices.clone(),
-            alarm: w
-                .verify
-                .alarm_summary()
-                .filter(|a| a.pairs > 0)
-                .map(|a| alarm_section(&a)),
+            alarm: {
+                let rod = w.verify.alarm_summary().filter(|a| a.pairs > 0);
+                let witness = w.verify.witness_summary().filter(|a| a.pairs > 0);
+                match (rod, witness) {
+                    (Some(r), w) => {
+                        let mut section = alarm_section(&r);
+                        section.paragraphs.extend(w.map(|w| witness_paragraph(&w)));
+                        Some(section)
+                    }
+                    (None, Some(w)) => Some(ReportSection {
+                        title: "Stale-calibration alarm (verify step)".into(),
+                        paragraphs: vec![witness_paragraph(&w)],
+                        header: vec![],
+                        rows: vec![],
+                    }),
+                    (None, None) => None,
+                }
+            },
             extra: vec![],
         }
     }
+}
+
+/// What the witness receiver's alarm saw, in one paragraph.
+fn witness_paragraph(a: &crate::core::alarm::AlarmSummary) -> String {
+    format!(
+        "Witness receiver: {} readings over {:.1} s; raised {} time(s), stale for {:.1} s; largest \
+         offset-to-allowance ratio {:.2}. At the end: {:?}.",
+        a.pairs, a.watched_s, a.raised, a.stale_s, a.max_ratio, a.state
+    )
 }
 
 /// The stale-calibration alarm's verify-step summary as a report section.
@@ -149,6 +171,7 @@ mod tests {
             ratio: 2.0,
             pairs: 40,
             t_s: 12.5,
+            ..AlarmStatus::default()
         };
         let a = AlarmSummary {
             state: AlarmState::Stale,

@@ -90,7 +90,7 @@ pub struct Liveness {
     /// Latest sample time of any tool (s).
     pub latest_t_s: Option<f64>,
     /// Per tool: (last seen at, last valid at).
-    last: [(Option<f64>, Option<f64>); 3],
+    last: [(Option<f64>, Option<f64>); 4],
     /// Per device: sample times over the last second.
     times: [VecDeque<f64>; 2],
 }
@@ -100,6 +100,7 @@ fn tool_index(tool: Tool) -> usize {
         Tool::Receiver => 0,
         Tool::Generator => 1,
         Tool::Stylus => 2,
+        Tool::Witness => 3,
     }
 }
 

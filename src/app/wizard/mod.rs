@@ -320,6 +320,12 @@ impl CaptureState {
         if self.last_t_s.is_none_or(|l| s.t_host_s > l) {
             self.last_t_s = Some(s.t_host_s);
         }
+        if s.tool == Tool::Witness {
+            // the table's witness receiver: kept for the calibration's
+            // reference reading, not part of the sweep
+            self.recording.samples.push(s.clone());
+            return;
+        }
         match (s.device, s.valid) {
             (Device::Magnetic, true) => {
                 self.magnetic_valid += 1;
@@ -342,7 +348,7 @@ impl CaptureState {
                             self.track(s.t_host_s, [v.x, v.y, v.z]);
                         }
                     }
-                    Tool::Receiver => {}
+                    Tool::Receiver | Tool::Witness => {}
                 }
             }
             (Device::Optical, false) => self.optical_invalid += 1,

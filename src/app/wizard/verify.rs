@@ -107,7 +107,7 @@ impl VerifyState {
             .watch
             .get_or_insert_with(|| CalibrationWatch::new(*setup, &cal.report));
         let watched = watch.push(samples, &cal.model);
-        self.alarm = Some(watch.alarm().status());
+        self.alarm = Some(watch.status());
         let mut captured = false;
         for w in watched {
             let c = w.correction.receiver_in_transmitter.translation.vector;
@@ -145,6 +145,14 @@ impl VerifyState {
     /// What the stale-calibration alarm saw since verification (re)started.
     pub fn alarm_summary(&self) -> Option<AlarmSummary> {
         self.watch.as_ref().map(|w| w.alarm().summary().clone())
+    }
+
+    /// What the witness receiver's alarm saw, when the calibration has one.
+    pub fn witness_summary(&self) -> Option<AlarmSummary> {
+        self.watch
+            .as_ref()
+            .and_then(|w| w.witness())
+            .map(|(_, a)| a.summary().clone())
     }
 
     /// Static detection over the recent readings; captures a point when the

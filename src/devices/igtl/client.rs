@@ -85,19 +85,15 @@ impl IgtlOptions {
     }
 }
 
-/// Parse `Name=tool[,Name=tool...]` (tools: receiver, generator, stylus).
+/// Parse `Name=tool[,Name=tool...]` (tools: receiver, generator, stylus, witness).
 pub fn parse_tool_map(spec: &str) -> Result<Vec<(String, Tool)>, String> {
     let mut out = Vec::new();
     for item in spec.split(',').map(str::trim).filter(|s| !s.is_empty()) {
         let (name, tool) = item
             .split_once('=')
             .ok_or_else(|| format!("'{item}' is not Name=tool"))?;
-        let tool = match tool.trim() {
-            "receiver" => Tool::Receiver,
-            "generator" => Tool::Generator,
-            "stylus" => Tool::Stylus,
-            other => return Err(format!("unknown tool '{other}' (receiver, generator or stylus)")),
-        };
+        let tool =
+            Tool::parse(tool).ok_or_else(|| format!("unknown tool '{}' ({})", tool.trim(), Tool::NAMES))?;
         out.push((name.trim().to_string(), tool));
     }
     if out.is_empty() {

@@ -152,6 +152,13 @@ pub struct SimOptions {
     pub rig_centre_mm: [f64; 3],
     /// Length of the rig step's turns (s); 20.
     pub rig_duration_s: f64,
+    /// A witness EM receiver fixed to the table at this place (transmitter
+    /// frame, mm; [`Tool::Witness`] samples at the EM rate, the same noise
+    /// and field as the rod's receiver); None (the default) for none. The
+    /// table stays in the room: when the transmitter slips in its mount
+    /// ([`WorldChange::TransmitterShifted`]) the witness moves the other way
+    /// in its frame. [`SimOptions::witness_beside_volume`] is a place.
+    pub witness_mm: Option<[f64; 3]>,
 }
 
 impl Default for SimOptions {
@@ -188,11 +195,23 @@ impl Default for SimOptions {
             straight_bob_mm: 3.0,
             rig_centre_mm: [0.0, 0.0, 30.0],
             rig_duration_s: 20.0,
+            witness_mm: None,
         }
     }
 }
 
 impl SimOptions {
+    /// A witness's place on the table: 30 mm beyond the target volume's
+    /// corner at -x, -y, on its mid-plane (out of the operator's way).
+    pub fn witness_beside_volume(&self) -> [f64; 3] {
+        let v = &self.volume;
+        [
+            v.centre_mm[0] - 0.5 * v.size_mm[0] - 30.0,
+            v.centre_mm[1] - 0.5 * v.size_mm[1] - 30.0,
+            v.centre_mm[2],
+        ]
+    }
+
     /// The default rig with every imperfection except the metal switched
     /// off: no noise, jitter, drop-outs, invalid samples or set-up errors
     /// (latency and drift stay as set).
@@ -283,6 +302,7 @@ const TAG_RIG: u64 = 1;
 const TAG_HAND: u64 = 2;
 const TAG_NOISE: u64 = 3;
 const TAG_GRID: u64 = 4;
+const TAG_WITNESS: u64 = 6;
 
 fn gaussian3<R: Rng>(rng: &mut R, sigma: f64) -> Vector3<f64> {
     Vector3::from_fn(|_, _| sigma * rng.sample::<f64, _>(StandardNormal))
@@ -321,6 +341,10 @@ struct Session {
     rng: ChaCha8Rng,
     /// The tracker's previous solution (warm start).
     previous: Option<Pose>,
+    /// The witness's noise (its own stream, so that a rig with a witness
+    /// gives the rod the same readings as one without) and warm start.
+    witness_rng: ChaCha8Rng,
+    witness_previous: Option<Pose>,
     /// Stylus occlusions generated so far: (start, end) in s.
     occlusions: Vec<(f64, f64)>,
     next_occlusion_s: f64,
@@ -732,6 +756,8 @@ impl Rig {
         Session {
             rng,
             previous: None,
+            witness_rng: ChaCha8Rng::seed_from_u64(mix(self.inner.options.seed, seed, TAG_WITNESS)),
+            witness_previous: None,
             occlusions: Vec::new(),
             next_occlusion_s: first,
         }
@@ -884,6 +910,32 @@ impl Rig {
                 receiver_in_transmitter: truth,
                 reading_noise_free: reading.unwrap_or(truth),
             });
+            if let Some(w) = o.witness_mm {
+                let truth = Pose::from_parts(Translation3::new(w[0], w[1], w[2]), inner.base_rotation);
+                let solution = field::solve(
+                    &field.coupling(&truth),
+                    session.witness_previous.as_ref(),
+                    &inner.hemisphere,
+                );
+                let reading = solution.map(|s| s.receiver_in_transmitter);
+                session.witness_previous = reading;
+                let measured = reading.map(|r| {
+                    noisy(
+                        &mut session.witness_rng,
+                        &r,
+                        o.em_position_noise_rms_mm,
+                        o.em_orientation_noise_deg,
+                    )
+                });
+                magnetic.push(Sample {
+                    device: Device::Magnetic,
+                    tool: Tool::Witness,
+                    t_host_s: t_host,
+                    valid: measured.is_some(),
+                    tool_in_device: measured.unwrap_or(Pose::identity()),
+                    frame: Some(n.max(0) as u64),
+                });
+            }
             n += 1;
         }
 

@@ -111,6 +111,8 @@ impl Rig {
                 // it sits at -d
                 options.metal.plate_point_mm = add(o.metal.plate_point_mm, -d);
                 options.metal.induced_point_mm = add(o.metal.induced_point_mm, -d);
+                // and so does the table with the witness on it
+                options.witness_mm = o.witness_mm.map(|w| add(w, -d));
             }
         }
         let mut field = super::Field::with_metal(&options.metal, options.metal_scale);
