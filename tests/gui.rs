@@ -609,11 +609,24 @@ fn verify_shows_the_calibration_holding_then_stale_after_the_plate_moved() {
         emcal::core::sample::Recording { samples },
         Pacing::AsFastAsPossible,
     )));
+    // both alarms: the rod's (corrected EM against optical) and the
+    // simulated table's witness receiver's
     until(&mut h, "the alarm", |a| {
-        a.wizard()
-            .is_some_and(|w| w.verify.alarm.is_some_and(|s| s.state == AlarmState::Stale))
+        a.wizard().is_some_and(|w| {
+            w.verify.alarm.is_some_and(|s| s.state == AlarmState::Stale)
+                && w.verify.alarm_summary().is_some_and(|s| s.raised > 0)
+                && w.verify.witness_summary().is_some_and(|s| s.raised > 0)
+        })
     });
-    assert!(shows(&h, "STALE calibration: residual"));
+    assert!(shows(&h, "STALE calibration: "));
+    let witness = h.state().wizard().unwrap().verify.witness_summary().unwrap();
+    let raised = witness
+        .events
+        .iter()
+        .find(|e| e.status.state == AlarmState::Stale)
+        .unwrap()
+        .t_s;
+    assert!(raised >= t_change && raised <= t_change + 3.0, "{witness:?}");
     let summary = h.state().wizard().unwrap().verify.alarm_summary().unwrap();
     let states: Vec<_> = summary
         .events

@@ -243,10 +243,16 @@ pub fn run_simulated(opts: &HeadlessOptions) -> anyhow::Result<HeadlessOutcome> 
     })
 }
 
-/// The paper's simulated set-up with a given seed.
+/// The paper's simulated set-up with a given seed, and a witness receiver
+/// on the table beside the volume (`SimOptions::witness_beside_volume`)
+/// for the verify step's stale-calibration alarm.
 pub fn sim_options(seed: u64) -> SimOptions {
-    SimOptions {
+    let d = SimOptions {
         seed,
         ..SimOptions::default()
+    };
+    SimOptions {
+        witness_mm: Some(d.witness_beside_volume()),
+        ..d
     }
 }

@@ -395,7 +395,7 @@ pub const ERROR_MAP_FACTOR: f64 = 0.92;
 /// Smallest value of the error map (mm).
 pub const ERROR_MAP_FLOOR_MM: f64 = 0.05;
 /// Degree of the polynomial basis whose leverage shapes the error map
-/// (see [`LeverageShape`]).
+/// (the shape `fit_pairs` gives the map between and beyond the data).
 pub const ERROR_MAP_LEVERAGE_DEGREE: u32 = 4;
 /// Power of the relative leverage in the shape: between the standard
 /// error's own (1/2) and its square root (1/4), both of which were better

@@ -502,13 +502,15 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
                 ui.label(RichText::new("Tools").strong());
                 ui.end_row();
                 for (device, tools) in [
-                    (Device::Magnetic, &[Tool::Receiver][..]),
+                    (Device::Magnetic, &[Tool::Receiver, Tool::Witness][..]),
                     (Device::Optical, &[Tool::Generator, Tool::Stylus][..]),
                 ] {
                     ui.label(device.as_str());
                     ui.label(format!("{:.0} Hz", w.liveness.rate_hz(device)));
                     let t: Vec<String> = tools
                         .iter()
+                        // the witness is optional: listed once its device reports it
+                        .filter(|&&t| t != Tool::Witness || w.liveness.reported(t))
                         .map(|&t| {
                             format!(
                                 "{} {}",
