@@ -89,7 +89,7 @@ struct Args {
     noise_scale: f64,
     /// The optical marker noise instead (position mm RMS, orientation
     /// deg), e.g. `--optical-noise 0.1,0.12` for the independent rig's.
-    #[arg(long, value_delimiter = ',', num_args = 2)]
+    #[arg(long, value_delimiter = ',')]
     optical_noise: Option<Vec<f64>>,
     /// Scale of the errors in the two fixed transforms of the set-up the
     /// fit is given (1 = the simulator's 0.3 mm and 0.2 deg each).
@@ -188,11 +188,13 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
         optical_position_noise_rms_mm: args
             .optical_noise
             .as_ref()
-            .map_or(k * d.optical_position_noise_rms_mm, |v| v[0]),
+            .and_then(|v| v.first().copied())
+            .unwrap_or(k * d.optical_position_noise_rms_mm),
         optical_orientation_noise_deg: args
             .optical_noise
             .as_ref()
-            .map_or(k * d.optical_orientation_noise_deg, |v| v[1]),
+            .and_then(|v| v.get(1).copied())
+            .unwrap_or(k * d.optical_orientation_noise_deg),
         setup_error_mm: args.setup_error_scale * d.setup_error_mm,
         setup_error_deg: args.setup_error_scale * d.setup_error_deg,
         ..d
