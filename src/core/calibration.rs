@@ -690,9 +690,8 @@ pub fn fit_pairs(
         .into_iter()
         .map(|t| measured_of(&model, t))
         .collect();
-    // per scheme: the map, its mean over the volume, and what built it
-    type Scheme = (SampledRegion, f64, Vec<([f64; 3], f64)>, f64);
-    let mut best: Option<Scheme> = None;
+    // per scheme: the map, its mean over the volume, and its inside values
+    let mut best: Option<(SampledRegion, f64, Vec<f64>)> = None;
     for scheme in &map_held_out {
         let held: Vec<&HeldOutPoint> = {
             let scored: Vec<&HeldOutPoint> = scheme.iter().filter(|h| h.scored).collect();
@@ -711,7 +710,7 @@ pub fn fit_pairs(
             })
             .collect();
         let mut region = model.region.clone();
-        region.set_error_map(
+        let Some(base) = region.set_error_map(
             &samples,
             &points,
             ERROR_MAP_SIGMA_MM,
@@ -719,39 +718,36 @@ pub fn fit_pairs(
             ERROR_MAP_FLOOR_MM,
             ERROR_MAP_FACTOR,
             slope,
-            None,
-        );
+        ) else {
+            continue;
+        };
         let mean = map_mean_mm(&region, &lattice).unwrap_or(f64::INFINITY);
-        if best.as_ref().is_none_or(|(_, b, _, _)| mean < *b) {
-            best = Some((region, mean, samples, g2));
+        if best.as_ref().is_none_or(|(_, b, _)| mean < *b) {
+            best = Some((region, mean, base));
         }
     }
-    if let Some((mut region, mean, samples, g2)) = best {
+    if let Some((mut region, mean, base)) = best {
         // the map's shape between and beyond the data from the leverage,
         // scaled so that its mean over the volume (the estimate) stays
         if mean.is_finite()
-            && let Some(shape) = LeverageShape::new(&points, &volume, &lattice)
+            && let Some(leverage) = LeverageShape::new(&points, &volume, &lattice)
         {
+            let shape: Vec<f64> = region
+                .voxel_centres()
+                .into_iter()
+                .map(|c| leverage.at(c))
+                .collect();
             let mut k = 1.0;
             for _ in 0..3 {
-                let mut shaped = model.region.clone();
-                let f = |p: [f64; 3]| k * shape.at(p);
-                shaped.set_error_map(
-                    &samples,
-                    &points,
-                    ERROR_MAP_SIGMA_MM,
-                    g2,
-                    ERROR_MAP_FLOOR_MM,
-                    ERROR_MAP_FACTOR,
-                    slope,
-                    Some(&f),
-                );
-                let Some(m) = map_mean_mm(&shaped, &lattice).filter(|m| *m > 0.0) else {
+                let scaled: Vec<f64> = shape.iter().map(|s| k * s).collect();
+                region.apply_error_map(&base, slope, Some(&scaled));
+                let Some(m) = map_mean_mm(&region, &lattice).filter(|m| *m > 0.0) else {
                     break;
                 };
-                region = shaped;
                 k *= mean / m;
             }
+            let scaled: Vec<f64> = shape.iter().map(|s| k * s).collect();
+            region.apply_error_map(&base, slope, Some(&scaled));
         }
         model.region = region;
         if let Some(m) = map_mean_mm(&model.region, &lattice) {

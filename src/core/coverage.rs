@@ -752,10 +752,10 @@ impl SampledRegion {
     /// weights are too thin, `b2` is the nearest such value. Outside the
     /// region, the nearest inside value plus `slope` (mm per mm) times the
     /// distance to it: the limiter holds the correction there, so the
-    /// error grows as the distortion changes. `shape`, when given,
-    /// multiplies the inside values (at each voxel centre; a non-finite or
-    /// negative value counts as 1): where the data constrain the model
-    /// less than where its held-out errors were measured.
+    /// error grows as the distortion changes. Returns the per-voxel values
+    /// `E` before the outside rule ([`Self::error_map_base`]), for
+    /// [`Self::apply_error_map`] to reshape cheaply; None (and no map) with
+    /// no samples.
     #[allow(clippy::too_many_arguments)]
     pub fn set_error_map(
         &mut self,
@@ -766,11 +766,26 @@ impl SampledRegion {
         floor_mm: f64,
         factor: f64,
         slope: f64,
-        shape: Option<&dyn Fn([f64; 3]) -> f64>,
-    ) {
+    ) -> Option<Vec<f64>> {
+        let base = self.error_map_base(samples, data_mm, sigma_mm, g2, floor_mm, factor)?;
+        self.apply_error_map(&base, slope, None);
+        Some(base)
+    }
+
+    /// The inside values of [`Self::set_error_map`] at every voxel (the
+    /// expensive part: blur, nearest data); None with no samples or voxels.
+    pub fn error_map_base(
+        &self,
+        samples: &[([f64; 3], f64)],
+        data_mm: &[[f64; 3]],
+        sigma_mm: f64,
+        g2: f64,
+        floor_mm: f64,
+        factor: f64,
+    ) -> Option<Vec<f64>> {
         let total = self.occupancy.len();
         if total == 0 || samples.is_empty() {
-            return;
+            return None;
         }
         let mut sum = vec![0.0f64; total];
         let mut count = vec![0.0f64; total];
@@ -792,23 +807,48 @@ impl SampledRegion {
             .collect();
         let nearest_known = self.nearest_of(&known);
         if nearest_known.is_empty() {
-            return;
+            return None;
         }
-        let half = 0.5 * self.voxel_mm;
-        let centres: Vec<[f64; 3]> = (0..total)
-            .map(|i| self.corner(self.coords(i)).map(|v| v + half))
-            .collect();
+        let centres = self.voxel_centres();
         let d = nearest_distances_mm(data_mm, &centres, 200.0);
         let g2 = if g2.is_finite() { g2.max(0.0) } else { 0.0 };
+        Some(
+            (0..total)
+                .map(|i| {
+                    let k = nearest_known[i] as usize;
+                    let b2 = (sum[k] / count[k]).max(floor_mm * floor_mm);
+                    factor * (b2 + g2 * d[i] * d[i]).sqrt()
+                })
+                .collect(),
+        )
+    }
+
+    /// Centres of all voxels of the grid, in index order (mm).
+    pub fn voxel_centres(&self) -> Vec<[f64; 3]> {
+        let half = 0.5 * self.voxel_mm;
+        (0..self.occupancy.len())
+            .map(|i| self.corner(self.coords(i)).map(|v| v + half))
+            .collect()
+    }
+
+    /// Make the map from per-voxel inside values `base` (from
+    /// [`Self::error_map_base`]; ignored unless one per voxel), each
+    /// multiplied by `shape[i]` when given (non-finite or negative counts as
+    /// 1): where the data constrain the model less than where its held-out
+    /// errors were measured. Outside the region, the nearest inside value
+    /// plus `slope` times the distance to it.
+    pub fn apply_error_map(&mut self, base: &[f64], slope: f64, shape: Option<&[f64]>) {
+        let total = self.occupancy.len();
+        if base.len() != total || shape.is_some_and(|s| s.len() != total) {
+            return;
+        }
         let inside_value: Vec<f64> = (0..total)
             .map(|i| {
-                let k = nearest_known[i] as usize;
-                let b2 = (sum[k] / count[k]).max(floor_mm * floor_mm);
                 let s = shape
-                    .map(|f| f(centres[i]))
+                    .map(|s| s[i])
                     .filter(|v| v.is_finite() && *v >= 0.0)
                     .unwrap_or(1.0);
-                s * factor * (b2 + g2 * d[i] * d[i]).sqrt()
+                s * base[i]
             })
             .collect();
         let dist_mm = |a: usize, b: usize| -> f64 {
