@@ -649,3 +649,62 @@ fn fit_with_a_setup_that_carries_its_uncertainty_includes_it_in_the_estimate() {
     );
     assert!(said.contains("set-up's own error"), "{said}");
 }
+
+/// `simulate --witness` puts a witness receiver's rows in the recordings,
+/// and `fit` keeps their median and spread in the model's report (the
+/// reference the stale-calibration alarm watches); without it, neither.
+#[test]
+fn a_simulated_witness_receiver_is_recorded_and_fit_keeps_its_reference() {
+    use emcal::core::sample::Tool;
+    let dir = tempfile::tempdir().unwrap();
+    for witness in [true, false] {
+        let s = dir.path().join(format!("session-{witness}"));
+        let mut args = vec!["simulate", "--pattern", "D", "--seed", "2", "--out", p(&s)];
+        if witness {
+            args.push("--witness");
+        }
+        let o = emcal(&args);
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        let recs: Vec<_> = ["V.csv", "W.csv"]
+            .iter()
+            .map(|f| emcal::io::recording::read_recording(&s.join(f)).unwrap())
+            .collect();
+        let rows: usize = recs.iter().map(|r| r.count(Tool::Witness).1).sum();
+        let receiver_rows: usize = recs.iter().map(|r| r.count(Tool::Receiver).0).sum();
+        let model = s.join("model.json");
+        let o = emcal(&[
+            "fit",
+            "--setup",
+            p(&s.join("setup.json")),
+            "--recording",
+            p(&s.join("V.csv")),
+            "--recording",
+            p(&s.join("W.csv")),
+            "--out",
+            p(&model),
+        ]);
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        let file: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&model).unwrap()).unwrap();
+        let w = &file["report"]["witness"];
+        if !witness {
+            assert_eq!(rows, 0);
+            assert!(w.is_null(), "{w}");
+            continue;
+        }
+        // one witness reading per EM frame
+        assert_eq!(
+            recs.iter().map(|r| r.count(Tool::Witness).0).sum::<usize>(),
+            receiver_rows
+        );
+        assert_eq!(w["readings"].as_u64(), Some(rows as u64));
+        // where the simulator put it (its reading bent by the field by a few mm)
+        let placed = emcal::devices::sim::SimOptions::default().witness_beside_volume();
+        let at: Vec<f64> = (0..3).map(|a| w["position_mm"][a].as_f64().unwrap()).collect();
+        let off = (0..3).map(|a| (at[a] - placed[a]).powi(2)).sum::<f64>().sqrt();
+        assert!(off < 30.0, "{at:?} vs {placed:?}");
+        // its spread: the simulator's EM noise, 1.8 mm RMS
+        let noise = w["noise_rms_mm"].as_f64().unwrap();
+        assert!((noise - 1.8).abs() < 0.3, "{noise}");
+    }
+}

@@ -67,6 +67,11 @@ pub struct SimulateArgs {
         hide_possible_values = true
     )]
     pub rig_turns: RigTurns,
+    /// Put a witness EM receiver on the table beside the volume (30 mm
+    /// beyond its -x, -y corner): `witness` rows in every recording, which
+    /// `fit` keeps as the reference the stale-calibration alarm watches.
+    #[arg(long)]
+    pub witness: bool,
 }
 
 /// A seed for part `k` of a simulation seeded `seed`.
@@ -114,6 +119,10 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
         sweep_style: args.style,
         metal: args.field.metal(),
         ..SimOptions::default()
+    };
+    let options = SimOptions {
+        witness_mm: args.witness.then(|| options.witness_beside_volume()),
+        ..options
     };
     let pb = progress::bar(7, "simulating");
     let rig = Rig::new(&options);
