@@ -636,9 +636,7 @@ impl CalibrationWatch {
             Some((_, w)) => {
                 let w = w.status();
                 let pick_witness = w.state == AlarmState::Stale
-                    || (rod.state != AlarmState::Stale
-                        && rod.state == AlarmState::Waiting
-                        && w.state != AlarmState::Waiting);
+                    || (rod.state == AlarmState::Waiting && w.state != AlarmState::Waiting);
                 if pick_witness { w } else { rod }
             }
             None => rod,
