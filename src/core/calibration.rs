@@ -466,11 +466,11 @@ fn correction_slope(model: &DistortionModel, points: &[[f64; 3]]) -> f64 {
 /// errors (measured at the data) do not look. On the simulator (36
 /// pattern C-E runs, both fields and styles, paper noise) it lifted the
 /// error map's rank correlation with the true per-node error from 0.02-0.41
-/// to 0.09-0.57 on the default field (README, "Expected error per pose").
+/// to 0.16-0.55 on the default field (README, "Expected error per pose").
 struct LeverageShape {
     normalisation: Normalisation,
-    /// Cholesky factor of the (slightly ridged) information matrix.
-    chol: nalgebra::Cholesky<f64, nalgebra::Dyn>,
+    /// Lower Cholesky factor `L` of the (slightly ridged) information matrix.
+    l: DMatrix<f64>,
     median_q: f64,
 }
 
@@ -507,10 +507,10 @@ impl LeverageShape {
         for a in 0..n {
             info[(a, a)] += ridge;
         }
-        let chol = info.cholesky()?;
+        let l = info.cholesky()?.l();
         let mut shape = Self {
             normalisation,
-            chol,
+            l,
             median_q: 1.0,
         };
         let mut q: Vec<f64> = lattice_mm
@@ -539,11 +539,10 @@ impl LeverageShape {
     }
 
     fn leverage(&self, p_mm: [f64; 3]) -> f64 {
-        let n = self.chol.l_dirty().nrows();
-        let mut phi = DVector::<f64>::zeros(n);
+        let mut phi = DVector::<f64>::zeros(self.l.nrows());
         Self::monomials(&self.normalisation, p_mm, phi.as_mut_slice());
         // |L^-1 phi|^2 = phi^T (L L^T)^-1 phi
-        match self.chol.l().solve_lower_triangular(&phi) {
+        match self.l.solve_lower_triangular(&phi) {
             Some(v) => v.norm_squared(),
             None => f64::NAN,
         }
