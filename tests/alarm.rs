@@ -158,9 +158,7 @@ fn serve_sends_the_alarm_as_status_and_the_expected_error_as_metadata_to_pyigtl(
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let (rig, cal) = calibrated(SweepStyle::Swaying, FieldKind::Default, false);
-    let model_path = dir.path().join("model.json");
-    emcal::io::model::save_model(&model_path, &cal.model, &cal.report).unwrap();
+    let (rig, cal, model_path) = saved_model(SweepStyle::Swaying, false, dir.path());
     let setup_path = dir.path().join("setup.json");
     emcal::io::setup::write_setup(&setup_path, &rig.nominal_setup()).unwrap();
     let t_change = 8.0;
@@ -190,6 +188,42 @@ fn serve_sends_the_alarm_as_status_and_the_expected_error_as_metadata_to_pyigtl(
         assert!((got - want).abs() < 1e-3, "pose {i}: {got} vs {want}");
     }
     // the alarm: HOLDS before the world changed, STALE within 3 s after
+    let stale = holds_then_stale(&lines, &log, t_change);
+    assert_eq!(stale["metadata"]["CalibrationStatus"], "STALE");
+    let residual = metadata_f64(stale, "residual_mm");
+    let expected = metadata_f64(stale, "expected_mm");
+    assert!(residual > expected, "{residual} vs {expected}");
+    assert!((stale["subcode"].as_f64().unwrap() - 1000.0 * residual).abs() <= 1.0);
+    assert!(
+        stale["message"]
+            .as_str()
+            .unwrap()
+            .starts_with("STALE calibration: residual"),
+        "{stale}"
+    );
+    assert!(log.iter().any(|l| l.contains("calibration alarm: ")), "{log:?}");
+}
+
+/// The default field's calibration of [`calibrated`], saved as `dir/model.json`.
+fn saved_model(
+    style: SweepStyle,
+    witness: bool,
+    dir: &std::path::Path,
+) -> (Rig, Calibration, std::path::PathBuf) {
+    let (rig, cal) = calibrated(style, FieldKind::Default, witness);
+    let path = dir.join("model.json");
+    emcal::io::model::save_model(&path, &cal.model, &cal.report).unwrap();
+    (rig, cal, path)
+}
+
+/// The alarm's STATUS messages a client saw: the first says HOLDS (code 1)
+/// before `t_change`, the second STALE (code 10) within [`WITHIN_S`] after
+/// it; returns that one.
+fn holds_then_stale<'a>(
+    lines: &'a [serde_json::Value],
+    log: &[String],
+    t_change: f64,
+) -> &'a serde_json::Value {
     let alarms: Vec<_> = lines
         .iter()
         .filter(|l| l["type"] == "STATUS" && l["device"] == "CalibrationAlarm")
@@ -203,27 +237,12 @@ fn serve_sends_the_alarm_as_status_and_the_expected_error_as_metadata_to_pyigtl(
     assert_eq!(stale["code"], 10);
     let t = stale["timestamp"].as_f64().unwrap();
     assert!(t >= t_change && t <= t_change + WITHIN_S, "raised at {t}");
-    assert_eq!(stale["metadata"]["CalibrationStatus"], "STALE");
-    let residual: f64 = stale["metadata"]["residual_mm"]
-        .as_str()
-        .unwrap()
-        .parse()
-        .unwrap();
-    let expected: f64 = stale["metadata"]["expected_mm"]
-        .as_str()
-        .unwrap()
-        .parse()
-        .unwrap();
-    assert!(residual > expected, "{residual} vs {expected}");
-    assert!((stale["subcode"].as_f64().unwrap() - 1000.0 * residual).abs() <= 1.0);
-    assert!(
-        stale["message"]
-            .as_str()
-            .unwrap()
-            .starts_with("STALE calibration: residual"),
-        "{stale}"
-    );
-    assert!(log.iter().any(|l| l.contains("calibration alarm: ")), "{log:?}");
+    stale
+}
+
+/// A STATUS message's numeric metadata value (sent as text).
+fn metadata_f64(message: &serde_json::Value, key: &str) -> f64 {
+    message["metadata"][key].as_str().unwrap().parse().unwrap()
 }
 
 /// 14 s of the operator sweeping on while `change` happens at `t_change_s`
@@ -317,14 +336,12 @@ fn serve_watches_the_witness_receiver_without_the_optical_tracker() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let (rig, cal) = calibrated(SweepStyle::Straight, FieldKind::Default, true);
+    let (rig, cal, model_path) = saved_model(SweepStyle::Straight, true, dir.path());
     assert!(
         cal.report.witness.is_some_and(|w| w.is_valid()),
         "{:?}",
         cal.report.witness
     );
-    let model_path = dir.path().join("model.json");
-    emcal::io::model::save_model(&model_path, &cal.model, &cal.report).unwrap();
     let t_change = 8.0;
     let (samples, rec_path) = session_file(&rig, WorldChange::TransmitterShifted, t_change, 78, dir.path());
     let valid = samples
@@ -334,23 +351,9 @@ fn serve_watches_the_witness_receiver_without_the_optical_tracker() {
     let replay = format!("replay:{}", rec_path.display());
     let (lines, log) = serve_to_pyigtl(&model_path, &["--magnetic", &replay], valid);
     assert_eq!(lines.iter().filter(|l| l["type"] == "TRANSFORM").count(), valid);
-    let alarms: Vec<_> = lines
-        .iter()
-        .filter(|l| l["type"] == "STATUS" && l["device"] == "CalibrationAlarm")
-        .collect();
-    assert!(alarms.len() >= 2, "{alarms:?}\n{log:?}");
-    let (holds, stale) = (alarms[0], alarms[1]);
-    assert_eq!(holds["error_name"], "HOLDS");
-    assert!(holds["timestamp"].as_f64().unwrap() < t_change);
-    assert_eq!(stale["error_name"], "STALE");
+    let stale = holds_then_stale(&lines, &log, t_change);
     assert_eq!(stale["metadata"]["CalibrationSource"], "witness");
-    let t = stale["timestamp"].as_f64().unwrap();
-    assert!(t >= t_change && t <= t_change + WITHIN_S, "raised at {t}");
-    let moved: f64 = stale["metadata"]["residual_mm"]
-        .as_str()
-        .unwrap()
-        .parse()
-        .unwrap();
+    let moved = metadata_f64(stale, "residual_mm");
     assert!(moved > 1.0 && moved < 3.0, "{moved}");
     assert!(
         stale["message"]

@@ -2,7 +2,7 @@
 //! failures naming the file and line (exit 1), streaming `correct`, and
 //! simulate -> fit -> correct -> evaluate end to end on pattern C.
 
-use crate::common::{emcal, p, stderr};
+use crate::common::{emcal, fit_sweeps, p, stderr};
 use std::path::Path;
 
 #[test]
@@ -383,21 +383,18 @@ fn run_pattern_c_pipeline() -> Pipeline {
 
     let model = dir.path().join("model.json");
     let report = dir.path().join("report.json");
-    let o = emcal(&[
-        "fit",
-        "--setup",
-        p(&s.join("setup.json")),
-        "--recording",
-        p(&s.join("V.csv")),
-        "--recording",
-        p(&s.join("W.csv")),
-        "--latency-recording",
-        p(&s.join("latency_in_place.csv")),
-        "--out",
-        p(&model),
-        "--report",
-        p(&report),
-    ]);
+    let o = fit_sweeps(
+        &s.join("setup.json"),
+        &s,
+        &[
+            "--latency-recording",
+            p(&s.join("latency_in_place.csv")),
+            "--out",
+            p(&model),
+            "--report",
+            p(&report),
+        ],
+    );
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     assert!(stderr(&o).contains("chosen: position"), "{}", stderr(&o));
     let r = emcal::io::model::read_report(&report).unwrap();
@@ -607,19 +604,7 @@ fn fit_with_a_setup_that_carries_its_uncertainty_includes_it_in_the_estimate() {
     emcal::io::setup::write_setup_with(&with_sigma, &setup, Some(&u)).unwrap();
     let fit = |setup: &Path, name: &str| {
         let model = dir.path().join(format!("{name}.json"));
-        let o = emcal(&[
-            "fit",
-            "--setup",
-            p(setup),
-            "--recording",
-            p(&s.join("V.csv")),
-            "--recording",
-            p(&s.join("W.csv")),
-            "--latency-ms",
-            "28",
-            "--out",
-            p(&model),
-        ]);
+        let o = fit_sweeps(setup, &s, &["--latency-ms", "28", "--out", p(&model)]);
         assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
         let m = emcal::io::model::load_model(&model).unwrap();
         let p_mm = [0.0, 0.0, 200.0];
@@ -672,17 +657,7 @@ fn a_simulated_witness_receiver_is_recorded_and_fit_keeps_its_reference() {
         let rows: usize = recs.iter().map(|r| r.count(Tool::Witness).1).sum();
         let receiver_rows: usize = recs.iter().map(|r| r.count(Tool::Receiver).0).sum();
         let model = s.join("model.json");
-        let o = emcal(&[
-            "fit",
-            "--setup",
-            p(&s.join("setup.json")),
-            "--recording",
-            p(&s.join("V.csv")),
-            "--recording",
-            p(&s.join("W.csv")),
-            "--out",
-            p(&model),
-        ]);
+        let o = fit_sweeps(&s.join("setup.json"), &s, &["--out", p(&model)]);
         assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
         let file: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&model).unwrap()).unwrap();

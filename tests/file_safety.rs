@@ -5,7 +5,7 @@
 //! a write error (full disk) keeps the old output; `--latency-ms -28`.
 
 use crate::common::{emcal, p, stderr};
-use crate::common::{emcal_bin, write_constant_model};
+use crate::common::{emcal_bin, fit_sweeps, write_constant_model};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -110,21 +110,11 @@ fn fit_writes_model_and_report_both_or_neither_and_never_over_an_input() {
     let old_model = "{\"an\": \"older model\"}\n";
     std::fs::write(&model, old_model).unwrap();
     let fit = |out: &Path, report: &Path, latency: &str| {
-        emcal(&[
-            "fit",
-            "--setup",
-            p(&s.join("setup.json")),
-            "--recording",
-            p(&s.join("V.csv")),
-            "--recording",
-            p(&s.join("W.csv")),
-            "--latency-ms",
-            latency,
-            "--out",
-            p(out),
-            "--report",
-            p(report),
-        ])
+        fit_sweeps(
+            &s.join("setup.json"),
+            &s,
+            &["--latency-ms", latency, "--out", p(out), "--report", p(report)],
+        )
     };
     // the report cannot be created: the model is not replaced either
     let o = fit(&model, &dir.path().join("no-such-dir/report.json"), "28");

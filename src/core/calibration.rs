@@ -709,17 +709,17 @@ pub fn fit_pairs(
             })
             .collect();
         let mut region = model.region.clone();
-        let Some(base) = region.set_error_map(
+        let Some(base) = region.error_map_base(
             &samples,
             &points,
             ERROR_MAP_SIGMA_MM,
             g2,
             ERROR_MAP_FLOOR_MM,
             ERROR_MAP_FACTOR,
-            slope,
         ) else {
             continue;
         };
+        region.apply_error_map(&base, slope, None);
         let mean = map_mean_mm(&region, &lattice).unwrap_or(f64::INFINITY);
         if best.as_ref().is_none_or(|(_, b, _)| mean < *b) {
             best = Some((region, mean, base));

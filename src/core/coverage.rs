@@ -247,7 +247,7 @@ pub struct SampledRegion {
     bounds_min_mm: [f64; 3],
     bounds_max_mm: [f64; 3],
     /// Expected position error of a corrected pose per voxel (mm), empty
-    /// when unknown (see [`SampledRegion::set_error_map`]).
+    /// when unknown (see [`SampledRegion::error_map_base`]).
     expected_error_mm: Vec<f32>,
     /// Growth of the expected error per mm beyond the grid.
     error_slope: f64,
@@ -743,37 +743,15 @@ impl SampledRegion {
         (false, at)
     }
 
-    /// Build the expected-error map: at every voxel centre `c`,
-    /// `E(c) = factor * sqrt(max(b2(c), floor^2) + g2 * d(c)^2)` inside the
-    /// region, where `b2` is a Gaussian-weighted (`sigma_mm`) local mean of
-    /// `samples` (measured position, model-error squared at the data,
-    /// mm^2), `d(c)` the distance from `c` to the nearest of `data_mm` and
-    /// `g2` how fast the squared error grows with that distance; where the
-    /// weights are too thin, `b2` is the nearest such value. Outside the
-    /// region, the nearest inside value plus `slope` (mm per mm) times the
-    /// distance to it: the limiter holds the correction there, so the
-    /// error grows as the distortion changes. Returns the per-voxel values
-    /// `E` before the outside rule ([`Self::error_map_base`]), for
-    /// [`Self::apply_error_map`] to reshape cheaply; None (and no map) with
-    /// no samples.
-    #[allow(clippy::too_many_arguments)]
-    pub fn set_error_map(
-        &mut self,
-        samples: &[([f64; 3], f64)],
-        data_mm: &[[f64; 3]],
-        sigma_mm: f64,
-        g2: f64,
-        floor_mm: f64,
-        factor: f64,
-        slope: f64,
-    ) -> Option<Vec<f64>> {
-        let base = self.error_map_base(samples, data_mm, sigma_mm, g2, floor_mm, factor)?;
-        self.apply_error_map(&base, slope, None);
-        Some(base)
-    }
-
-    /// The inside values of [`Self::set_error_map`] at every voxel (the
-    /// expensive part: blur, nearest data); None with no samples or voxels.
+    /// The inside values of the expected-error map at every voxel centre
+    /// `c`: `E(c) = factor * sqrt(max(b2(c), floor^2) + g2 * d(c)^2)`, where
+    /// `b2` is a Gaussian-weighted (`sigma_mm`) local mean of `samples`
+    /// (measured position, model-error squared at the data, mm^2), `d(c)`
+    /// the distance from `c` to the nearest of `data_mm` and `g2` how fast
+    /// the squared error grows with that distance; where the weights are
+    /// too thin, `b2` is the nearest such value. The expensive part (blur,
+    /// nearest data); [`Self::apply_error_map`] makes the map from it, and
+    /// can reshape it cheaply. None with no samples or voxels.
     pub fn error_map_base(
         &self,
         samples: &[([f64; 3], f64)],
@@ -835,8 +813,10 @@ impl SampledRegion {
     /// [`Self::error_map_base`]; ignored unless one per voxel), each
     /// multiplied by `shape[i]` when given (non-finite or negative counts as
     /// 1): where the data constrain the model less than where its held-out
-    /// errors were measured. Outside the region, the nearest inside value
-    /// plus `slope` times the distance to it.
+    /// errors were measured. Inside the region the map is those values;
+    /// outside, the nearest inside value plus `slope` (mm per mm) times the
+    /// distance to it: the limiter holds the correction there, so the
+    /// error grows as the distortion changes.
     pub fn apply_error_map(&mut self, base: &[f64], slope: f64, shape: Option<&[f64]>) {
         let total = self.occupancy.len();
         if base.len() != total || shape.is_some_and(|s| s.len() != total) {

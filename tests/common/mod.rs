@@ -20,6 +20,23 @@ pub fn emcal(args: &[&str]) -> std::process::Output {
         .expect("cannot run emcal")
 }
 
+/// `emcal fit --setup SETUP --recording DIR/V.csv --recording DIR/W.csv
+/// EXTRA...` on the two sweeps `emcal simulate` wrote into `dir`.
+pub fn fit_sweeps(setup: &Path, dir: &Path, extra: &[&str]) -> std::process::Output {
+    let (v, w) = (dir.join("V.csv"), dir.join("W.csv"));
+    let mut args = vec![
+        "fit",
+        "--setup",
+        p(setup),
+        "--recording",
+        p(&v),
+        "--recording",
+        p(&w),
+    ];
+    args.extend_from_slice(extra);
+    emcal(&args)
+}
+
 /// A process's stderr as text.
 pub fn stderr(o: &std::process::Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
