@@ -147,9 +147,36 @@ const EXPONENTS: [[u8; 3]; n_terms(MAX_DEGREE)] = {
 /// at normalised coordinates `u`, in the documented order. Powers are built
 /// incrementally on the stack; nothing is allocated. One flat loop over a
 /// compile-time exponent table (the hot path of `correct`).
+/// Degrees up to 4 (the paper's range, and what `fit` chooses) get a copy
+/// of the loop whose length and exponents are known at compile time, so it
+/// unrolls with no bounds checks; the values and their order are the same.
 #[inline]
-pub fn for_each_monomial(u: [f64; 3], degree: u32, mut f: impl FnMut(usize, f64)) {
-    let r = degree.min(MAX_DEGREE) as usize;
+pub fn for_each_monomial(u: [f64; 3], degree: u32, f: impl FnMut(usize, f64)) {
+    match degree {
+        0 => monomials_of::<0>(u, f),
+        1 => monomials_of::<1>(u, f),
+        2 => monomials_of::<2>(u, f),
+        3 => monomials_of::<3>(u, f),
+        4 => monomials_of::<4>(u, f),
+        _ => monomials_up_to(u, degree.min(MAX_DEGREE) as usize, f),
+    }
+}
+
+/// [`for_each_monomial`] for the degree `R`, fixed at compile time.
+#[inline(always)]
+fn monomials_of<const R: usize>(u: [f64; 3], mut f: impl FnMut(usize, f64)) {
+    let [px, py, pz] = powers(u, R);
+    let mut t = 0;
+    while t < n_terms(R as u32) {
+        let e = EXPONENTS[t];
+        f(t, px[e[0] as usize] * py[e[1] as usize] * pz[e[2] as usize]);
+        t += 1;
+    }
+}
+
+/// [`for_each_monomial`] for any degree up to [`MAX_DEGREE`].
+#[inline(always)]
+fn monomials_up_to(u: [f64; 3], r: usize, mut f: impl FnMut(usize, f64)) {
     let [px, py, pz] = powers(u, r);
     for (t, e) in EXPONENTS[..n_terms(r as u32)].iter().enumerate() {
         f(t, px[e[0] as usize] * py[e[1] as usize] * pz[e[2] as usize]);

@@ -12,6 +12,55 @@
 /// Append `v` as `format!("{v}")` would write it.
 #[inline]
 pub fn push_f64(out: &mut Vec<u8>, v: f64) {
+    // The common case, decided from the bits before looking at any text:
+    // in [1e-5, 1e15) zmij writes `-?d+.d+` (no exponent: its decimal
+    // exponent is in -5..=15), and its last digit sits at 10^k with
+    // k >= -21 (a first digit at 10^-5 or above, at most 17 digits). A tie
+    // needs `e + 1 + tz(m) = k` (`tie_possible`), so below -21 there is
+    // none; then only a whole number's `.0` differs from `{}`.
+    let a = v.abs();
+    if (1e-5..1e15).contains(&a) {
+        let mut buf = zmij::Buffer::new();
+        let s = buf.format_finite(v).as_bytes();
+        let bits = a.to_bits();
+        let m = (bits & ((1u64 << 52) - 1)) | (1u64 << 52);
+        let lowest_bit = ((bits >> 52) as i64) - 1075 + 1 + i64::from(m.trailing_zeros());
+        if lowest_bit < -21 && !s.ends_with(b".0") {
+            push_short(out, s);
+            return;
+        }
+    }
+    push_f64_general(out, v);
+}
+
+/// Append at most 32 bytes with fixed-size copies (two overlapping halves)
+/// rather than a call to `memcpy` sized at run time: a quarter of the time
+/// of writing a number went to that call.
+#[inline]
+fn push_short(out: &mut Vec<u8>, s: &[u8]) {
+    let n = s.len();
+    if n > 32 {
+        out.extend_from_slice(s);
+        return;
+    }
+    let old = out.len();
+    out.extend_from_slice(&[0u8; 32]);
+    let dst = &mut out[old..old + 32];
+    if n >= 16 {
+        dst[..16].copy_from_slice(&s[..16]);
+        dst[n - 16..n].copy_from_slice(&s[n - 16..]);
+    } else if n >= 8 {
+        dst[..8].copy_from_slice(&s[..8]);
+        dst[n - 8..n].copy_from_slice(&s[n - 8..]);
+    } else {
+        dst[..n].copy_from_slice(s);
+    }
+    out.truncate(old + n);
+}
+
+/// [`push_f64`] for every value: zmij's text decoded into digits and point,
+/// ties and special values settled.
+fn push_f64_general(out: &mut Vec<u8>, v: f64) {
     if !v.is_finite() {
         out.extend_from_slice(if v.is_nan() {
             b"NaN"
@@ -692,6 +741,14 @@ mod tests {
             // many exact halfway cases between two shortest candidates
             let m = rng.random_range((1u64 << 52)..(1u64 << 53));
             check(m as f64 * 2f64.powi(rng.random_range(-10..6)));
+            // short binary fractions: ties at every digit position, also
+            // near the fast path's bound (lowest bit 2^-21 and below)
+            let short = rng.random_range(1..100_000u64) as f64;
+            check(short * 2f64.powi(-rng.random_range(0..70)));
+            // the fast path's range ends, 1e-5 and 1e15, crossed by an ulp or two
+            let edge: f64 = if rng.random_bool(0.5) { 1e-5 } else { 1e15 };
+            let step = rng.random_range(-3i64..=3);
+            check(f64::from_bits(edge.to_bits().wrapping_add_signed(step)));
         }
     }
 
