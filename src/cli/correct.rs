@@ -122,7 +122,7 @@ pub fn correct_block(
     stats: &mut CorrectStats,
 ) -> Result<usize, (usize, String)> {
     // (`t` passes through unchanged: its text is copied where it can be)
-    parse_block(block, columns, |row, t_text| {
+    parse_block(block, columns, true, |row, t_text| {
         push_row_with_t(out, &correct_row(model, row, stats), true, t_text);
     })
 }

@@ -259,11 +259,17 @@ fn sibling(path: &Path, tag: &str) -> std::io::Result<PathBuf> {
     )))
 }
 
-/// Create `tmp`, let `write` fill it through a large buffer, flush and sync.
+/// Bytes a writer gathers before a `write` call. Writes at least this
+/// large go to the file directly, not through the buffer: writers that
+/// format blocks themselves (`emcal correct`: ~150 KB per block) are not
+/// copied once more (with a 1 MB buffer, that copy was 1% of `correct`).
+const WRITE_BUFFER_BYTES: usize = 64 << 10;
+
+/// Create `tmp`, let `write` fill it through a buffer, flush and sync.
 fn write_temp(tmp: &Path, write: impl FnOnce(&mut dyn Write) -> std::io::Result<()>) -> std::io::Result<()> {
     let file = std::fs::File::create(tmp)?;
     std::thread::scope(|scope| {
-        let mut w = std::io::BufWriter::with_capacity(1 << 20, SyncingFile::new(file, scope));
+        let mut w = std::io::BufWriter::with_capacity(WRITE_BUFFER_BYTES, SyncingFile::new(file, scope));
         write(&mut w)?;
         let file = w.into_inner().map_err(|e| e.into_error())?;
         file.finish()

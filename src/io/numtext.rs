@@ -550,6 +550,23 @@ impl<'a> FieldCursor<'a> {
         parse_f64(self.text()?).ok()
     }
 
+    /// The next field's length if it is a number in the form of
+    /// [`is_display_form`] (its text is then all there is to keep of it);
+    /// else None and the cursor stays.
+    #[inline]
+    pub fn display_form(&mut self) -> Option<usize> {
+        if self.done {
+            return None;
+        }
+        let rest = self.line.get(self.pos..)?;
+        let len = display_form_prefix(rest)?;
+        if !matches!(rest.get(len), None | Some(b',')) {
+            return None;
+        }
+        self.advance(len)?;
+        Some(len)
+    }
+
     /// The next field if it is exactly `1` or `0`.
     #[inline]
     pub fn flag(&mut self) -> Option<bool> {
@@ -642,23 +659,42 @@ pub fn push_thousandths(out: &mut Vec<u8>, n: u64) {
 /// digits are these.) Lets an unchanged column be copied, not reformatted.
 #[inline]
 pub fn is_display_form(s: &[u8]) -> bool {
-    let body = s.strip_prefix(b"-").unwrap_or(s);
-    let int_len = body.iter().take_while(|b| b.is_ascii_digit()).count();
-    let (int, rest) = body.split_at(int_len);
-    let frac = match rest {
-        [] => &[][..],
-        [b'.', frac @ ..] if !frac.is_empty() && frac.iter().all(u8::is_ascii_digit) => frac,
-        _ => return false,
-    };
-    if int.is_empty() || (int.len() > 1 && int[0] == b'0') || frac.last() == Some(&b'0') {
-        return false;
+    display_form_prefix(s) == Some(s.len())
+}
+
+/// The length of the longest decimal at the start of `b` (digits, then
+/// `.` and digits if they follow), if that decimal is in the form of
+/// [`is_display_form`]. Read eight bytes at a time; no value is computed.
+#[inline]
+pub fn display_form_prefix(b: &[u8]) -> Option<usize> {
+    let sign = usize::from(b.first() == Some(&b'-'));
+    let body = &b[sign..];
+    let mut ignored = 0u64;
+    let int = digits(body, &mut ignored);
+    // (no digits, or a leading zero before more digits)
+    if int == 0 || (int > 1 && body[0] == b'0') {
+        return None;
     }
-    let significant = if int == b"0" {
-        frac.len() - frac.iter().take_while(|&&b| b == b'0').count()
-    } else {
-        int.len() + frac.len()
+    let zero_int = body[0] == b'0';
+    let (frac, significant) = match body.get(int) {
+        Some(b'.') => {
+            let frac = &body[int + 1..];
+            let n = digits(frac, &mut ignored);
+            if n == 0 || frac[n - 1] == b'0' {
+                return None;
+            }
+            let significant = if zero_int {
+                n - frac[..n].iter().take_while(|&&c| c == b'0').count()
+            } else {
+                int + n
+            };
+            (n, significant)
+        }
+        _ => (0, if zero_int { 0 } else { int }),
     };
-    (1..=15).contains(&significant)
+    (1..=15)
+        .contains(&significant)
+        .then_some(sign + int + if frac > 0 { 1 + frac } else { 0 })
 }
 
 /// Append an unsigned integer in decimal.

@@ -188,14 +188,19 @@ pub struct Columns {
 }
 
 /// Parse a block of whole lines of a pose CSV (after its header, e.g. from
-/// [`PoseCsvReader::into_blocks`]), handing each row to `each` in order,
-/// with the text of its `t` field where it is at hand (else empty: see
-/// [`push_row_with_t`]); comment and blank lines are skipped as by the
-/// reader. Returns the number of lines in the block, or the first bad
-/// line's index in the block (0-based) with the reader's message for it.
+/// [`PoseCsvReader::into_blocks`]), handing each row to `each` in order;
+/// comment and blank lines are skipped as by the reader. Returns the number
+/// of lines in the block, or the first bad line's index in the block
+/// (0-based) with the reader's message for it.
+///
+/// With `t_as_text`, a `t` written as `{}` writes it ([`is_display_form`],
+/// the usual case) is handed over as its text and not parsed: the row's
+/// `t_s` is then NaN, and the text (else empty) is what
+/// [`push_row_with_t`] writes back. Without it, the text is always empty.
 pub fn parse_block(
     block: &[u8],
     columns: Columns,
+    t_as_text: bool,
     mut each: impl FnMut(PoseRow, &[u8]),
 ) -> Result<usize, (usize, String)> {
     let mut lines = 0;
@@ -207,7 +212,7 @@ pub fn parse_block(
         lines += 1;
         // the common line, a row of plain ASCII numbers, straight from bytes
         if let Some(l) = plain_line(raw)
-            && let Some((row, t_len)) = parse_row_fast(l, columns)
+            && let Some((row, t_len)) = parse_row_fast(l, columns, t_as_text)
         {
             each(row, &l[..t_len]);
             continue;
@@ -230,7 +235,7 @@ fn parse_row(l: &str, with_inside: bool, with_expected: bool) -> Result<PoseRow,
         inside: with_inside,
         expected: with_expected,
     };
-    match parse_row_fast(l.as_bytes(), columns) {
+    match parse_row_fast(l.as_bytes(), columns, false) {
         Some((row, _)) => Ok(row),
         None => parse_row_checked(l, with_inside, with_expected),
     }
@@ -240,12 +245,15 @@ fn parse_row(l: &str, with_inside: bool, with_expected: bool) -> Result<PoseRow,
 /// without splitting the line first, or None for anything unusual (then
 /// [`parse_row_checked`] decides, with its message). Where it gives a row,
 /// it is the row `parse_row_checked` gives (tested); with the length of
-/// the `t` field's text.
+/// the length of the `t` field's text if it stands for `t` (`t_as_text`,
+/// see [`parse_block`]), else 0.
 #[inline]
-fn parse_row_fast(l: &[u8], columns: Columns) -> Option<(PoseRow, usize)> {
+fn parse_row_fast(l: &[u8], columns: Columns, t_as_text: bool) -> Option<(PoseRow, usize)> {
     let mut f = FieldCursor::new(l);
-    let t_s = f.number()?;
-    let t_len = f.position() - 1;
+    let (t_s, t_len) = match t_as_text.then(|| f.display_form()).flatten() {
+        Some(len) => (f64::NAN, len),
+        None => (f.number()?, 0),
+    };
     let valid = f.flag()?;
     let mut v = [0.0; 7];
     for x in &mut v {
@@ -386,10 +394,12 @@ pub fn push_row(out: &mut Vec<u8>, row: &PoseRow, with_inside: bool) {
     push_row_with_t(out, row, with_inside, b"");
 }
 
-/// [`push_row`], with the `t` column as it was read (`t_text`, if that
-/// is what `{}` writes for it: copied, not reformatted; else ignored).
+/// [`push_row`], with the `t` column as it was read: `t_text`, if not
+/// empty, is what `{}` writes for `t` (from [`parse_block`]) and is copied
+/// instead of `row.t_s`.
 pub fn push_row_with_t(out: &mut Vec<u8>, row: &PoseRow, with_inside: bool, t_text: &[u8]) {
-    if is_display_form(t_text) {
+    if !t_text.is_empty() {
+        debug_assert!(is_display_form(t_text));
         out.extend_from_slice(t_text);
     } else {
         push_f64(out, row.t_s);
@@ -495,10 +505,15 @@ pub(crate) mod tests {
             // `plain`: every field as `{}` writes it, nothing out of place
             let valid = ["1", "0", "1", "1", " 1", "2"][rng.random_range(0..6)];
             let mut plain = valid == "1" || valid == "0";
-            let mut fields = vec![
-                format!("{}", 1.7e9 + rng.random_range(0.0..1e4)),
-                valid.to_string(),
-            ];
+            // `t` as `{}` writes it (17 digits, or a short decimal) or not (a trailing zero)
+            let whole = 1_700_000_000 + rng.random_range(0..10_000u64);
+            let t = match rng.random_range(0..4) {
+                0 => format!("{}", 1.7e9 + rng.random_range(0.0..1e4)),
+                1 => format!("{whole}.{:03}", rng.random_range(0..1000) * 10 + 1),
+                2 => format!("{whole}.{}0", rng.random_range(1..100)),
+                _ => format!("-{}.{}", rng.random_range(0..100), rng.random_range(1..10)),
+            };
+            let mut fields = vec![t, valid.to_string()];
             for k in 0..7 {
                 let v = if k < 3 {
                     rng.random_range(-300.0..300.0)
@@ -534,10 +549,21 @@ pub(crate) mod tests {
                 plain = false;
             }
             let careful = parse_row_checked(&line, columns.inside, columns.expected);
-            match parse_row_fast(line.as_bytes(), columns) {
-                Some((row, t_len)) => {
+            let t_as_text = i % 2 == 0;
+            match parse_row_fast(line.as_bytes(), columns, t_as_text) {
+                Some((mut row, t_len)) => {
                     let t_text = line.split(',').next().unwrap_or_default();
-                    assert_eq!(&line[..t_len], t_text, "`{line}`");
+                    // the text stands for `t` exactly when asked for and in `{}`'s form
+                    let display = is_display_form(t_text.as_bytes());
+                    assert_eq!(
+                        t_len,
+                        if t_as_text && display { t_text.len() } else { 0 },
+                        "`{line}`"
+                    );
+                    if t_len > 0 {
+                        assert!(row.t_s.is_nan(), "`{line}`");
+                        row.t_s = t_text.parse().unwrap();
+                    }
                     fast_rows += 1;
                     let careful = careful.unwrap_or_else(|e| panic!("`{line}`: fast {row:?}, careful {e}"));
                     assert_eq!(format!("{row:?}"), format!("{careful:?}"), "`{line}`");
@@ -600,7 +626,14 @@ pub(crate) mod tests {
                 if n == 0 {
                     break;
                 }
-                match parse_block(&block[..n], columns, |r, _| got.push(r)) {
+                // (with `t` as text on odd cases: the value it stands for)
+                let t_as_text = case % 2 == 1;
+                match parse_block(&block[..n], columns, t_as_text, |mut r, t_text| {
+                    if !t_text.is_empty() {
+                        r.t_s = std::str::from_utf8(t_text).unwrap().parse().unwrap();
+                    }
+                    got.push(r)
+                }) {
                     Ok(n) => line += n,
                     Err((k, m)) => {
                         failed = Some((line + k + 1, m));
