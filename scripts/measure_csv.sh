@@ -12,6 +12,10 @@
 #                 difference between runs on ROWS/10 and ROWS/5 rows, per row
 #   EMCAL_BIN=path  measure that binary instead of building one
 #   COMPARE=path    also that binary (e.g. an older build), runs alternating
+#   OVERWRITE=1   each run replaces the previous run's output (the kernel
+#                 then frees the old 150 MB file inside the timed run);
+#                 by default the output is removed (and the disk synced)
+#                 before each run, untimed: a new file, as for a new session
 set -euo pipefail
 rows=${1:-1000000}
 runs=${2:-5}
@@ -66,10 +70,14 @@ if [ -n "${COMPARE:-}" ]; then bins+=("$COMPARE"); fi
 : >"$work/times"
 for r in $(seq 0 "$runs"); do
   for b in "${bins[@]}"; do
-    /usr/bin/time -f "%e %U %S %M" -o "$work/t" "$b" correct --model "$work/model.json" --in "$work/in.csv" \
+    if [ -z "${OVERWRITE:-}" ]; then rm -f "$work/out.csv"; sync; fi
+    # (wall time to the microsecond; time(1)'s is in hundredths)
+    t0=$(date +%s%N)
+    /usr/bin/time -f "%U %S %M" -o "$work/t" "$b" correct --model "$work/model.json" --in "$work/in.csv" \
       --out "$work/out.csv" 2>/dev/null
+    t1=$(date +%s%N)
     # run 0 is a warm-up (page cache, CPU frequency)
-    if [ "$r" -gt 0 ]; then echo "$b $(cat "$work/t")" >>"$work/times"; fi
+    if [ "$r" -gt 0 ]; then echo "$b $(( (t1 - t0) / 1000 ))e-6 $(cat "$work/t")" >>"$work/times"; fi
   done
 done
 python3 - "$work/times" "$rows" <<'PY'
