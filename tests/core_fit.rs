@@ -446,6 +446,7 @@ fn pairs_of(field: Field, n: usize, noise_mm: f64, seed: u64) -> Vec<Pair> {
                 t_s: t,
                 measured,
                 truth,
+                optical_frame: f64::NAN,
             }
         })
         .collect()
@@ -480,6 +481,7 @@ fn pairs_with_error(
                 t_s: i as f64 * 0.025,
                 measured,
                 truth,
+                optical_frame: f64::NAN,
             }
         })
         .collect()
@@ -786,6 +788,7 @@ fn a_known_rotation_field_is_recovered() {
                 t_s: i as f64 * 0.025,
                 measured,
                 truth,
+                optical_frame: f64::NAN,
             }
         })
         .collect();
@@ -952,6 +955,7 @@ fn pair_error_helpers_agree_with_the_synthetic_truth() {
         t_s: 0.0,
         measured,
         truth,
+        optical_frame: f64::NAN,
     };
     let e = position_error(&pair);
     let d = -field.displacement(truth.translation.vector);
@@ -1039,6 +1043,82 @@ mod with_sim {
                 r.cv.chosen_position.polynomial_degree(),
                 r.cv.chosen_orientation.polynomial_degree(),
             );
+        }
+    }
+}
+
+/// Pairs along a straight pass at 40 Hz whose EM readings carry white
+/// noise `em_sigma` and whose truths are interpolated between optical
+/// readings at 20 Hz (first reading `phase_s` into the pass) that carry
+/// `optical_sigma` (mm per axis); with each pair's optical bracket.
+fn pairs_with_shared_optical_noise(em_sigma: f64, optical_sigma: f64, phase_s: f64, seed: u64) -> Vec<Pair> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (em, opt) = (
+        Normal::new(0.0, em_sigma).unwrap(),
+        Normal::new(0.0, optical_sigma).unwrap(),
+    );
+    let optical: Vec<[f64; 3]> = (0..4001)
+        .map(|_| std::array::from_fn(|_| opt.sample(&mut rng)))
+        .collect();
+    (2..7900)
+        .map(|i| {
+            let t = 0.025 * i as f64;
+            let frame = (t - phase_s) / 0.05;
+            let (k, w) = (frame.floor() as usize, frame - frame.floor());
+            let path = [-100.0 + 20.0 * (0.3 * t).sin(), 40.0 * (0.2 * t).cos(), 200.0];
+            // a smooth distortion: the second differences cancel it
+            let distortion = [5.0 + 0.02 * path[0], -3.0 + 0.01 * path[1], 2.0];
+            let truth: [f64; 3] =
+                std::array::from_fn(|a| path[a] + (1.0 - w) * optical[k][a] + w * optical[k + 1][a]);
+            let measured: [f64; 3] = std::array::from_fn(|a| path[a] - distortion[a] + em.sample(&mut rng));
+            Pair {
+                t_s: t,
+                measured: pose_from_parts(measured, [1.0, 0.0, 0.0, 0.0]).unwrap(),
+                truth: pose_from_parts(truth, [1.0, 0.0, 0.0, 0.0]).unwrap(),
+                optical_frame: frame,
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn the_pairs_noise_counts_the_optical_noise_their_truths_share() {
+    use emcal::core::selection::pair_noise_rms;
+    // (EM, optical) per-axis noise: optical dominant (an independent rig's
+    // mix), EM dominant (the simulator's default), equal
+    for (k, (em, opt)) in [(0.02, 0.1), (0.5, 0.1), (0.1, 0.1)].into_iter().enumerate() {
+        // optical phases: the pairs' weights alternate 0.4 / 0.9, 0.1 / 0.6, 0.35 / 0.85
+        for phase_s in [0.005, 0.02, 0.0325] {
+            let pairs = pairs_with_shared_optical_noise(em, opt, phase_s, 40 + k as u64);
+            // the truth: 3 axes of EM noise plus optical noise weighted
+            // (1 - w)^2 + w^2 by each pair's interpolation
+            let share = pairs
+                .iter()
+                .map(|p| {
+                    let w = p.optical_frame - p.optical_frame.floor();
+                    (1.0 - w).powi(2) + w * w
+                })
+                .sum::<f64>()
+                / pairs.len() as f64;
+            let truth = (3.0 * (em * em + opt * opt * share)).sqrt();
+            let (got, _) = pair_noise_rms(&[&pairs]).unwrap();
+            assert!(
+                (got / truth - 1.0).abs() < 0.1,
+                "em {em} optical {opt} phase {phase_s}: {got:.4} mm against {truth:.4}"
+            );
+            // without the brackets, all of it counts as EM noise: the
+            // optical share is lost where it dominates
+            let unknown: Vec<Pair> = pairs
+                .iter()
+                .map(|p| Pair {
+                    optical_frame: f64::NAN,
+                    ..*p
+                })
+                .collect();
+            let (blind, _) = pair_noise_rms(&[&unknown]).unwrap();
+            if em < opt {
+                assert!(blind < 0.7 * truth, "{blind:.4} against {truth:.4}");
+            }
         }
     }
 }

@@ -275,6 +275,7 @@ fn grid_pairs(field: FieldKind, seed: u64, spacing_mm: f64, averaging: usize) ->
             t_s: i as f64,
             measured: *m,
             truth: *t,
+            optical_frame: f64::NAN,
         })
         .collect();
     (rig, pairs)

@@ -76,6 +76,12 @@ pub struct Pair {
     pub measured: Pose,
     /// What the optical tracker says it was (truth).
     pub truth: Pose,
+    /// Where `truth` lies among the optical stylus readings: the index of
+    /// the reading before it plus the weight of the one after (`k + w`,
+    /// `truth ~ (1 - w) o_k + w o_k+1`), so the optical noise pairs share
+    /// is known ([`crate::core::selection::pair_noise_rms`]). NaN when not
+    /// known (pairs read from a file).
+    pub optical_frame: f64,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -148,9 +154,16 @@ impl OpticalStreams {
         t_optical_s: f64,
         max_bracket_s: f64,
     ) -> Option<Pose> {
+        self.truth_at(setup, t_optical_s, max_bracket_s).map(|(p, _)| p)
+    }
+
+    /// [`Self::receiver_in_transmitter_at`] with the stylus reading it was
+    /// interpolated at ([`Pair::optical_frame`]).
+    pub fn truth_at(&self, setup: &Setup, t_optical_s: f64, max_bracket_s: f64) -> Option<(Pose, f64)> {
         let g = self.generator.at(t_optical_s, max_bracket_s)?;
         let s = self.stylus.at(t_optical_s, max_bracket_s)?;
-        Some(receiver_in_transmitter_from_optical(setup, &g, &s))
+        let (k, w) = self.stylus.bracket(t_optical_s, max_bracket_s)?;
+        Some((receiver_in_transmitter_from_optical(setup, &g, &s), k as f64 + w))
     }
 }
 
@@ -173,15 +186,12 @@ pub fn build_pairs(
             continue;
         }
         let t_m = magnetic.t_s[i];
-        match optical.receiver_in_transmitter_at(
-            setup,
-            clock.magnetic_to_optical_s(t_m),
-            options.max_bracket_s,
-        ) {
-            Some(truth) => out.pairs.push(Pair {
+        match optical.truth_at(setup, clock.magnetic_to_optical_s(t_m), options.max_bracket_s) {
+            Some((truth, optical_frame)) => out.pairs.push(Pair {
                 t_s: t_m,
                 measured: magnetic.poses[i],
                 truth,
+                optical_frame,
             }),
             None => out.dropped += 1,
         }

@@ -66,11 +66,13 @@ impl LivePairing {
                 break; // wait for the optical data that brackets it
             }
             let Some(m) = self.pending.pop_front() else { break };
-            if let Some(truth) = optical.receiver_in_transmitter_at(setup, t_o, max_bracket_s) {
+            if let Some((truth, _)) = optical.truth_at(setup, t_o, max_bracket_s) {
                 out.push(Pair {
                     t_s: m.t_host_s,
                     measured: m.tool_in_device,
                     truth,
+                    // (indices into a sliding window: not comparable between calls)
+                    optical_frame: f64::NAN,
                 });
             }
         }

@@ -800,6 +800,7 @@ mod tests {
             t_s: 0.0,
             measured,
             truth,
+            optical_frame: f64::NAN,
         };
         assert_eq!(position_error(&pair), [1.0, -2.0, 0.5]);
         let q = orientation_error(&pair);

@@ -177,6 +177,7 @@ mod tests {
                     t_s: t,
                     measured: pose_from_parts([x, 0.0, 200.0], [1.0, 0.0, 0.0, 0.0]).unwrap(),
                     truth: pose_from_parts([x + e[0], e[1], 200.0 + e[2]], [1.0, 0.0, 0.0, 0.0]).unwrap(),
+                    optical_frame: f64::NAN,
                 }
             })
             .collect()

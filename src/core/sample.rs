@@ -107,23 +107,30 @@ impl Stream {
     /// bracket it; None when either is invalid, they are more than
     /// `max_bracket_s` apart, or `t_s` lies outside the stream.
     pub fn at(&self, t_s: f64, max_bracket_s: f64) -> Option<Pose> {
+        let (a, w) = self.bracket(t_s, max_bracket_s)?;
+        Some(match self.poses.get(a + 1) {
+            Some(b) => interpolate(&self.poses[a], b, w),
+            None => self.poses[a],
+        })
+    }
+
+    /// The readings [`Self::at`] interpolates between at `t_s`: the index
+    /// `a` of the one before and the weight `w` in [0, 1) of the one after
+    /// (`pose = (1 - w) * poses[a] + w * poses[a + 1]`; `w` = 0 exactly on
+    /// a reading, also the last one). None where `at` gives None.
+    pub fn bracket(&self, t_s: f64, max_bracket_s: f64) -> Option<(usize, f64)> {
         let j = self.t_s.partition_point(|&t| t <= t_s);
         if j == 0 || j >= self.t_s.len() {
             // exactly on the last reading is still usable
             let last = self.t_s.len().checked_sub(1)?;
-            return (j == self.t_s.len() && self.t_s[last] == t_s && self.valid[last])
-                .then(|| self.poses[last]);
+            return (j == self.t_s.len() && self.t_s[last] == t_s && self.valid[last]).then_some((last, 0.0));
         }
         let (a, b) = (j - 1, j);
         let dt = self.t_s[b] - self.t_s[a];
         if !self.valid[a] || !self.valid[b] || dt > max_bracket_s || dt <= 0.0 {
             return None;
         }
-        Some(interpolate(
-            &self.poses[a],
-            &self.poses[b],
-            (t_s - self.t_s[a]) / dt,
-        ))
+        Some((a, (t_s - self.t_s[a]) / dt))
     }
 }
 

@@ -121,15 +121,37 @@ pub fn one() -> f64 {
     1.0
 }
 
-/// White measurement noise of the pairs' errors, from second differences
-/// `e[i-1] - 2 e[i] + e[i+1]` along each sweep in time (their variance is
-/// 6 sigma^2 per component for white noise, while the smooth distortion and
-/// linear trends cancel). Returns (position mm, orientation deg) RMS over
-/// the three components, or None with too few consecutive triplets.
+/// The pairs' own noise: the RMS (3-D, position mm and orientation deg) of
+/// what a pair's error carries beyond the distortion, from second
+/// differences `D = e[i-1] - 2 e[i] + e[i+1]` along each sweep in time
+/// (the smooth distortion and linear trends cancel). None with too few
+/// consecutive triplets.
+///
+/// A pair's error carries the EM reading's own noise (white, one per
+/// pair: `6 V_em` in `E|D|^2`) and the optical truth's, interpolated
+/// between two optical readings that neighbouring pairs share: at optical
+/// frames of half the EM rate, `D` keeps only 0.06-0.96 of `V_opt`. Where
+/// each pair's optical bracket is known ([`Pair::optical_frame`]),
+/// `E|D|^2 = 6 V_em + b V_opt` is fitted by least squares over the
+/// triplets, `b` the sum of the squared optical coefficients of each, and
+/// the pair's noise is `V_em + V_opt ((1 - w)^2 + w^2)` on average; of
+/// `V_opt` only the part beyond two standard errors is kept (what else
+/// moves with the interpolation weights, a hand's tremor between optical
+/// frames, can bias it either way, and where EM noise dominates an unsure
+/// split would move the estimate by chance). Otherwise (pairs from a file,
+/// or weights too alike to tell the noises apart) all of `D` is taken for
+/// EM noise, `|D|^2 / 6`, which undercounts the optical share.
 pub fn pair_noise_rms(sweeps: &[&[Pair]]) -> Option<(f64, f64)> {
     const MAX_SPAN_S: f64 = 0.2;
-    let (mut sp, mut sq, mut n) = (0.0, 0.0, 0usize);
+    let mut triplets: Vec<Triplet> = Vec::new();
+    // the mean over pairs of (1 - w)^2 + w^2
+    let (mut share_sum, mut known_pairs) = (0.0, 0usize);
     for sweep in sweeps {
+        for p in sweep.iter().filter(|p| p.optical_frame.is_finite()) {
+            let w = p.optical_frame - p.optical_frame.floor();
+            share_sum += (1.0 - w).powi(2) + w * w;
+            known_pairs += 1;
+        }
         for w in sweep.windows(3) {
             if !(w[2].t_s - w[0].t_s <= MAX_SPAN_S && w[2].t_s > w[0].t_s) {
                 continue;
@@ -139,20 +161,93 @@ pub fn pair_noise_rms(sweeps: &[&[Pair]]) -> Option<(f64, f64)> {
             if d2.iter().any(|v| !v.is_finite()) {
                 continue;
             }
-            sp += d2[..3].iter().map(|v| v * v).sum::<f64>();
-            sq += d2[3..].iter().map(|v| v * v).sum::<f64>();
-            n += 1;
+            triplets.push(Triplet {
+                y: [
+                    d2[..3].iter().map(|v| v * v).sum::<f64>(),
+                    d2[3..].iter().map(|v| v * v).sum::<f64>(),
+                ],
+                b: optical_coefficients_sq(w).unwrap_or(f64::NAN),
+            });
         }
     }
+    let n = triplets.len();
     if n < 10 {
         return None;
     }
+    let share = share_sum / known_pairs.max(1) as f64;
+    let known: Vec<Triplet> = triplets.iter().copied().filter(|t| t.b.is_finite()).collect();
+    let pair_variance = |k: usize| match noise_components(&known, k) {
+        Some([v_em, v_opt]) => v_em + v_opt * share,
+        None => triplets.iter().map(|t| t.y[k]).sum::<f64>() / (6.0 * n as f64),
+    };
     // quaternion vector part -> angle: theta ~ 2 |v| (rad)
     let rad_to_deg = 2.0 * 180.0 / std::f64::consts::PI;
-    Some((
-        (sp / (6.0 * n as f64)).sqrt(),
-        (sq / (6.0 * n as f64)).sqrt() * rad_to_deg,
-    ))
+    Some((pair_variance(0).sqrt(), pair_variance(1).sqrt() * rad_to_deg))
+}
+
+/// One second difference of [`pair_noise_rms`]: `|D|^2` of position and
+/// orientation, and the triplet's optical `b` (NaN: brackets unknown).
+#[derive(Debug, Clone, Copy)]
+struct Triplet {
+    y: [f64; 2],
+    b: f64,
+}
+
+/// `sum c_k^2` of the optical readings' coefficients `c_k` in the second
+/// difference of three pairs (+1, -2, +1), each pair's truth being
+/// `(1 - w) o_k + w o_k+1` ([`Pair::optical_frame`] = `k + w`). None if a
+/// bracket is unknown or the three span more than a few readings.
+fn optical_coefficients_sq(w: &[Pair]) -> Option<f64> {
+    let frames: Vec<f64> = w.iter().map(|p| p.optical_frame).collect();
+    if frames.iter().any(|f| !f.is_finite() || *f < 0.0) {
+        return None;
+    }
+    let first = frames[0].floor();
+    let mut c = [0.0; 8];
+    for (f, weight) in frames.iter().zip([1.0, -2.0, 1.0]) {
+        let k = f.floor();
+        let offset = k - first;
+        if !(0.0..=6.0).contains(&offset) {
+            return None;
+        }
+        let (i, frac) = (offset as usize, f - k);
+        c[i] += weight * (1.0 - frac);
+        c[i + 1] += weight * frac;
+    }
+    Some(c.iter().map(|v| v * v).sum())
+}
+
+/// `[V_em, V_opt] >= 0` of the least-squares fit `E y = 6 V_em + b V_opt`
+/// over `triplets` (`y` their `|D|^2` of kind `k`: 0 position, 1
+/// orientation; see [`pair_noise_rms`]), `V_opt` less twice its standard
+/// error and `V_em` then from the mean; None when too few triplets or
+/// their `b` vary too little (standard deviation below 0.1) to tell the
+/// two noises apart.
+fn noise_components(triplets: &[Triplet], k: usize) -> Option<[f64; 2]> {
+    if triplets.len() < 50 {
+        return None;
+    }
+    let n = triplets.len() as f64;
+    let mean_b = triplets.iter().map(|t| t.b).sum::<f64>() / n;
+    let mean_y = triplets.iter().map(|t| t.y[k]).sum::<f64>() / n;
+    let (sbb, sby) = triplets.iter().fold((0.0, 0.0), |(bb, by), t| {
+        let db = t.b - mean_b;
+        (bb + db * db, by + db * (t.y[k] - mean_y))
+    });
+    // (NaN b's spread fails too)
+    if sbb.is_nan() || sbb / n < 0.01 {
+        return None;
+    }
+    // the slope is V_opt, the intercept 6 V_em
+    let slope = sby / sbb;
+    let residual2 = triplets
+        .iter()
+        .map(|t| (t.y[k] - mean_y - (t.b - mean_b) * slope).powi(2))
+        .sum::<f64>()
+        / (n - 2.0);
+    let se = (residual2 / sbb).sqrt();
+    let v_opt = (slope - 2.0 * se).clamp(0.0, mean_y / mean_b.max(1e-9));
+    Some([(mean_y - mean_b * v_opt) / 6.0, v_opt])
 }
 
 /// Take the held-out points' own noise out of a cross-validated mean

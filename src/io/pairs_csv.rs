@@ -47,6 +47,7 @@ fn parse_row(l: &str, index: usize) -> Result<Pair, String> {
         t_s: index as f64,
         measured,
         truth,
+        optical_frame: f64::NAN,
     })
 }
 
