@@ -649,6 +649,49 @@ fn aurora_wired_sensor_becomes_the_magnetic_receiver() {
 }
 
 #[test]
+fn a_second_aurora_sensor_is_the_witness_receiver_and_none_is_no_warning() {
+    use emcal::devices::open::{ndi_config, parse_spec};
+    let _serial = crate::common::serial_devices();
+    let n = 15;
+    for sensors in [2, 1] {
+        let opts = EmulatorOptions {
+            wired_handles: sensors,
+            frames: frames(n, sensors),
+            ..EmulatorOptions::default()
+        };
+        let emu = Emulator::start(opts).unwrap();
+        // the tools `emcal record --magnetic ndi:PORT` assigns, with the test's timeouts
+        let spec = parse_spec(&format!("ndi:{}", emu.path())).unwrap();
+        let mut cfg = ndi_config(&spec, Device::Magnetic, &[]).unwrap();
+        let fast = fast_config(emu.path(), Device::Magnetic, ReplyMode::Binary);
+        (cfg.reply_timeout, cfg.probe_timeout, cfg.reset_timeout) =
+            (fast.reply_timeout, fast.probe_timeout, fast.reset_timeout);
+        let mut tracker = NdiTracker::open(cfg).unwrap();
+        let tools = BTreeMap::from_iter(
+            [(0x01, Tool::Receiver), (0x02, Tool::Witness)]
+                .into_iter()
+                .take(sensors),
+        );
+        assert_eq!(
+            tracker.handle_tools(),
+            tools.clone().into_iter().collect::<Vec<_>>()
+        );
+        let r = run(&mut tracker, n as u64 - 1);
+        assert_eq!(r.error, None);
+        // no "no port handle found for: witness" on a rig without one
+        assert!(r.warnings.is_empty(), "{sensors} sensor(s): {:?}", r.warnings);
+        let log = emu.stop();
+        let want = expected_samples(&log, &tools);
+        assert_samples_match(&r.samples, &want, Device::Magnetic, 1e-3);
+        assert_eq!(
+            r.samples.iter().any(|s| s.tool == Tool::Witness),
+            sensors == 2,
+            "{sensors} sensor(s)"
+        );
+    }
+}
+
+#[test]
 fn bad_crc_error_replies_garbage_and_drops_are_survived_and_reported() {
     let _serial = crate::common::serial_devices();
     let n = 25;

@@ -3,7 +3,9 @@
 //! and the wizard's set-up step.
 //!
 //! Syntax: `KIND:ADDRESS[?key=value&...]`. NDI keys: `baud` (rate after
-//! `COMM`, default 115200) and `reply` (`bx`, the default, or `tx`).
+//! `COMM`, default 115200), `reply` (`bx`, the default, or `tx`) and, for
+//! an Aurora, `sensors` (its wired sensors' tools in port order, default
+//! `receiver,witness`: a second sensor is the witness receiver).
 //! Flock of Birds keys: `baud` (the unit's DIP-switch rate, default
 //! 115200), `mode` (`stream`, the default, or `point`) and `reset` (`rts`,
 //! the default, or `none`). OpenIGTLink keys: `map` (`StylusToTracker=stylus,...`) and `clock`
@@ -24,6 +26,9 @@ pub enum DeviceSpec {
         path: String,
         baud: Baud,
         mode: ReplyMode,
+        /// `sensors=`: the magnetic tools of the wired sensors in port
+        /// order (default: receiver, then a witness if plugged in).
+        sensors: Option<Vec<Tool>>,
     },
     /// Ascension Flock of Birds / miniBIRD on a serial port.
     /// Flock of Birds / miniBIRD on a serial port; the query options are
@@ -76,8 +81,10 @@ pub fn parse_spec(spec: &str) -> Result<DeviceSpec, SpecError> {
         "ndi" => {
             let mut baud = Baud::B115200;
             let mut mode = ReplyMode::Binary;
+            let mut sensors = None;
             for (k, v) in params {
                 match k {
+                    "sensors" => sensors = Some(parse_sensors(v).map_err(|m| fail(&m))?),
                     "baud" => {
                         baud = v
                             .parse::<u32>()
@@ -99,6 +106,7 @@ pub fn parse_spec(spec: &str) -> Result<DeviceSpec, SpecError> {
                 path: address.to_string(),
                 baud,
                 mode,
+                sensors,
             })
         }
         "fob" => {
@@ -158,33 +166,14 @@ pub fn parse_spec(spec: &str) -> Result<DeviceSpec, SpecError> {
 /// tool definitions (tool, file bytes) for an optical NDI tracker, in the
 /// order they are loaded; an optical NDI tracker without them tracks wired
 /// (active) tools as stylus then generator; a magnetic NDI tracker (Aurora)
-/// tracks its first sensor as the receiver.
+/// tracks its sensors as [`ndi_config`] says.
 pub fn open_tracker(
     spec: &DeviceSpec,
     device: Device,
     roms: &[(Tool, Vec<u8>)],
 ) -> Result<Box<dyn Tracker>, DeviceError> {
     match spec {
-        DeviceSpec::Ndi { path, baud, mode } => {
-            let mut config = NdiConfig::new(path.clone(), device);
-            config.baud = *baud;
-            config.mode = *mode;
-            match device {
-                Device::Optical if roms.is_empty() => {
-                    config.wired_tools = vec![Tool::Stylus, Tool::Generator]
-                }
-                Device::Optical => config.passive_tools = roms.to_vec(),
-                Device::Magnetic => {
-                    if !roms.is_empty() {
-                        return Err(DeviceError::Protocol(
-                            ".rom files are for the optical tracker, not for the magnetic one".into(),
-                        ));
-                    }
-                    config.wired_tools = vec![Tool::Receiver];
-                }
-            }
-            Ok(Box::new(NdiTracker::open(config)?))
-        }
+        DeviceSpec::Ndi { .. } => Ok(Box::new(NdiTracker::open(ndi_config(spec, device, roms)?)?)),
         DeviceSpec::Fob { path, options } => {
             if device != Device::Magnetic {
                 return Err(DeviceError::Protocol(
@@ -220,6 +209,69 @@ pub fn open_tracker(
             )?))
         }
     }
+}
+
+/// The driver configuration of an NDI spec in the role `device` (see
+/// [`open_tracker`]). An Aurora's wired sensors are, in port-handle order,
+/// the `sensors=` tools, by default the receiver and then, if a second
+/// sensor is plugged in, the witness receiver (no warning when there is
+/// none).
+pub fn ndi_config(
+    spec: &DeviceSpec,
+    device: Device,
+    roms: &[(Tool, Vec<u8>)],
+) -> Result<NdiConfig, DeviceError> {
+    let DeviceSpec::Ndi {
+        path,
+        baud,
+        mode,
+        sensors,
+    } = spec
+    else {
+        return Err(DeviceError::Protocol("not an NDI device spec".into()));
+    };
+    let mut config = NdiConfig::new(path.clone(), device);
+    config.baud = *baud;
+    config.mode = *mode;
+    match device {
+        Device::Optical if roms.is_empty() => config.wired_tools = vec![Tool::Stylus, Tool::Generator],
+        Device::Optical => config.passive_tools = roms.to_vec(),
+        Device::Magnetic => {
+            if !roms.is_empty() {
+                return Err(DeviceError::Protocol(
+                    ".rom files are for the optical tracker, not for the magnetic one".into(),
+                ));
+            }
+            match sensors {
+                Some(tools) => config.wired_tools = tools.clone(),
+                None => {
+                    config.wired_tools = vec![Tool::Receiver, Tool::Witness];
+                    config.optional_tools = vec![Tool::Witness];
+                }
+            }
+        }
+    }
+    Ok(config)
+}
+
+/// The `sensors=` option of an NDI magnetic tracker: the magnetic tools
+/// its wired sensors are, in port-handle order (`receiver,witness` or
+/// `witness,receiver`; `receiver` alone ignores a second sensor).
+fn parse_sensors(v: &str) -> Result<Vec<Tool>, String> {
+    let mut tools = Vec::new();
+    for name in v.split(',').map(str::trim) {
+        let tool = Tool::parse(name)
+            .filter(|t| t.device() == Device::Magnetic)
+            .ok_or_else(|| format!("sensors: {name:?} is not a magnetic tool (receiver, witness)"))?;
+        if tools.contains(&tool) {
+            return Err(format!("sensors: {name} is named twice"));
+        }
+        tools.push(tool);
+    }
+    if !tools.contains(&Tool::Receiver) {
+        return Err("sensors: one of them must be the receiver".into());
+    }
+    Ok(tools)
 }
 
 /// `[stylus=|generator=]FILE` tool-definition arguments resolved to
@@ -329,7 +381,8 @@ mod tests {
             DeviceSpec::Ndi {
                 path: "/dev/ttyUSB1".into(),
                 baud: Baud::B115200,
-                mode: ReplyMode::Binary
+                mode: ReplyMode::Binary,
+                sensors: None
             }
         );
         assert_eq!(
@@ -337,9 +390,29 @@ mod tests {
             DeviceSpec::Ndi {
                 path: "/dev/ttyS0".into(),
                 baud: Baud::B57600,
-                mode: ReplyMode::Text
+                mode: ReplyMode::Text,
+                sensors: None
             }
         );
+        // an Aurora with the witness on the first port
+        assert_eq!(
+            parse_spec("ndi:/dev/ttyUSB2?sensors=witness,receiver").unwrap(),
+            DeviceSpec::Ndi {
+                path: "/dev/ttyUSB2".into(),
+                baud: Baud::B115200,
+                mode: ReplyMode::Binary,
+                sensors: Some(vec![Tool::Witness, Tool::Receiver])
+            }
+        );
+        for bad in [
+            "stylus,receiver",
+            "receiver,receiver",
+            "witness",
+            "receiver,banana",
+        ] {
+            let e = parse_spec(&format!("ndi:/dev/ttyUSB2?sensors={bad}")).unwrap_err();
+            assert!(e.to_string().contains("sensors"), "{bad}: {e}");
+        }
         assert_eq!(
             parse_spec("fob:/dev/ttyUSB0").unwrap(),
             DeviceSpec::Fob {

@@ -64,6 +64,9 @@ pub struct NdiConfig {
     /// Tools assigned to wired handles (Aurora sensors, active Polaris tools)
     /// in ascending handle order.
     pub wired_tools: Vec<Tool>,
+    /// Tools of `wired_tools` that may be absent (a witness receiver that
+    /// not every rig has): no warning when no handle is left for them.
+    pub optional_tools: Vec<Tool>,
     pub mode: ReplyMode,
     /// Longest wait for a reply to one command.
     pub reply_timeout: Duration,
@@ -98,6 +101,7 @@ impl NdiConfig {
             baud: Baud::B115200,
             passive_tools: Vec::new(),
             wired_tools: Vec::new(),
+            optional_tools: Vec::new(),
             mode: ReplyMode::Binary,
             reply_timeout: Duration::from_secs(2),
             probe_timeout: Duration::from_millis(500),
@@ -510,7 +514,10 @@ impl NdiTracker {
                 )),
             }
         }
-        let unassigned: Vec<&str> = wired.map(|t| t.as_str()).collect();
+        let unassigned: Vec<&str> = wired
+            .filter(|t| !self.config.optional_tools.contains(t))
+            .map(|t| t.as_str())
+            .collect();
         if !unassigned.is_empty() {
             self.warnings.push(format!(
                 "no port handle found for: {} (is the sensor plugged in?)",
