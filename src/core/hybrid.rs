@@ -80,7 +80,8 @@ pub struct Pair {
     /// the reading before it plus the weight of the one after (`k + w`,
     /// `truth ~ (1 - w) o_k + w o_k+1`), so the optical noise pairs share
     /// is known ([`crate::core::selection::pair_noise_rms`]). NaN when not
-    /// known (pairs read from a file).
+    /// known (pairs read from a file; such pairs compare unequal to
+    /// themselves with `==`: compare times and poses instead).
     pub optical_frame: f64,
 }
 
