@@ -513,6 +513,44 @@ impl SplineField {
         acc
     }
 
+    /// [`Self::eval_exact`] at `LANES` points at once, each value bit for
+    /// bit the same (each point keeps its own sums, in the same order):
+    /// the loop over the centres runs once for all of them, with the
+    /// points' arithmetic side by side where the compiler can pair it
+    /// (`sqrtpd`). For the bake, whose ~10^5 exact sums are most of the
+    /// time to load a spline model.
+    fn eval_exact_lanes<const LANES: usize>(&self, p_mm: [[f64; 3]; LANES]) -> [[f64; 3]; LANES] {
+        let d = &self.data;
+        let u: [[f64; LANES]; 3] =
+            std::array::from_fn(|a| std::array::from_fn(|k| d.scale.apply(p_mm[k])[a]));
+        let mut acc = [[0.0; LANES]; 3];
+        for (c, w) in self.centres_u.iter().zip(&d.weights) {
+            let mut phi = [0.0; LANES];
+            for k in 0..LANES {
+                let e = [u[0][k] - c[0], u[1][k] - c[1], u[2][k] - c[2]];
+                let r2 = e[0] * e[0] + e[1] * e[1] + e[2] * e[2];
+                phi[k] = r2 * r2.sqrt();
+            }
+            for a in 0..3 {
+                for k in 0..LANES {
+                    acc[a][k] += phi[k] * w[a];
+                }
+            }
+        }
+        std::array::from_fn(|k| {
+            let mut out = [acc[0][k], acc[1][k], acc[2][k]];
+            let v = d.tail_normalisation.apply(p_mm[k]);
+            basis::for_each_monomial(v, d.tail_degree, |t, x| {
+                if let Some(c) = d.tail.get(t) {
+                    for a in 0..3 {
+                        out[a] += x * c[a];
+                    }
+                }
+            });
+            out
+        })
+    }
+
     /// The field at `p_mm`: trilinear interpolation of the bake inside its
     /// domain, the exact sum outside. Does not allocate.
     #[inline]
@@ -558,12 +596,22 @@ impl SplineField {
             .map_or(1, |n| n.get())
             .clamp(1, 16);
         let rows_per_part = rows.div_ceil(threads).max(1);
+        let node = |first_row: usize, k: usize| -> [f64; 3] {
+            let (x, row) = (k % dims[0], first_row + k / dims[0]);
+            let idx = [x, row % dims[1], row / dims[1]];
+            std::array::from_fn(|a| d.domain_min_mm[a] + idx[a] as f64 * step)
+        };
         let bake_rows = |first_row: usize, part: &mut [[f64; 3]]| {
-            for (k, v) in part.iter_mut().enumerate() {
-                let (x, row) = (k % dims[0], first_row + k / dims[0]);
-                let idx = [x, row % dims[1], row / dims[1]];
-                let p = std::array::from_fn(|a| d.domain_min_mm[a] + idx[a] as f64 * step);
-                *v = self.eval_exact(p);
+            const LANES: usize = 4;
+            let mut chunks = part.chunks_exact_mut(LANES);
+            let mut k0 = 0;
+            for chunk in &mut chunks {
+                let values = self.eval_exact_lanes::<LANES>(std::array::from_fn(|j| node(first_row, k0 + j)));
+                chunk.copy_from_slice(&values);
+                k0 += LANES;
+            }
+            for (j, v) in chunks.into_remainder().iter_mut().enumerate() {
+                *v = self.eval_exact(node(first_row, k0 + j));
             }
         };
         let bake_rows = &bake_rows;
