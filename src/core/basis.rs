@@ -147,6 +147,7 @@ const EXPONENTS: [[u8; 3]; n_terms(MAX_DEGREE)] = {
 /// at normalised coordinates `u`, in the documented order. Powers are built
 /// incrementally on the stack; nothing is allocated. One flat loop over a
 /// compile-time exponent table (the hot path of `correct`).
+///
 /// Degrees up to 4 (the paper's range, and what `fit` chooses) get a copy
 /// of the loop whose length and exponents are known at compile time, so it
 /// unrolls with no bounds checks; the values and their order are the same.

@@ -198,7 +198,7 @@ struct Triplet {
 /// `(1 - w) o_k + w o_k+1` ([`Pair::optical_frame`] = `k + w`). None if a
 /// bracket is unknown or the three span more than a few readings.
 fn optical_coefficients_sq(w: &[Pair]) -> Option<f64> {
-    let frames: Vec<f64> = w.iter().map(|p| p.optical_frame).collect();
+    let frames: [f64; 3] = [w.first()?, w.get(1)?, w.get(2)?].map(|p| p.optical_frame);
     if frames.iter().any(|f| !f.is_finite() || *f < 0.0) {
         return None;
     }

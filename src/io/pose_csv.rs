@@ -245,8 +245,8 @@ fn parse_row(l: &str, with_inside: bool, with_expected: bool) -> Result<PoseRow,
 /// without splitting the line first, or None for anything unusual (then
 /// [`parse_row_checked`] decides, with its message). Where it gives a row,
 /// it is the row `parse_row_checked` gives (tested); with the length of
-/// the length of the `t` field's text if it stands for `t` (`t_as_text`,
-/// see [`parse_block`]), else 0.
+/// the `t` field's text if that text stands for `t` (`t_as_text`, see
+/// [`parse_block`]), else 0.
 #[inline]
 fn parse_row_fast(l: &[u8], columns: Columns, t_as_text: bool) -> Option<(PoseRow, usize)> {
     let mut f = FieldCursor::new(l);
