@@ -34,9 +34,10 @@ impl FieldFormat {
             "nrrd" => Ok(Self::Nrrd),
             "mha" => Ok(Self::MetaImage),
             "h5" | "hdf5" | "hdf" => Err(format!(
-                "{}: ITK HDF5 transform files are not written (no maintained pure-Rust HDF5 writer, and \
-                 Slicer reads every .h5 transform in the resampling direction, the inverse of this \
-                 field); write {SUPPORTED} instead, which Slicer loads as the same transform",
+                "{}: ITK HDF5 transform files are not written (Slicer reads every .h5 transform in the \
+                 resampling direction, so the file would have to hold the inverse of this field, which \
+                 is not unique where the correction folds space near metal); write {SUPPORTED} \
+                 instead, which Slicer loads as the same transform",
                 path.display()
             )),
             _ => Err(format!(
