@@ -336,6 +336,30 @@ fn noisy<R: Rng>(rng: &mut R, pose: &Pose, rms_mm: f64, rms_deg: f64) -> Pose {
     )
 }
 
+/// The EM tracker's reading of a receiver at `truth` (noise-free), solved
+/// warm from the receiver's previous reading, which it then replaces.
+fn solve_reading(
+    field: &Field,
+    truth: &Pose,
+    previous: &mut Option<Pose>,
+    hemisphere: &Vector3<f64>,
+) -> Option<Pose> {
+    let reading = field::solve(&field.coupling(truth), previous.as_ref(), hemisphere)
+        .map(|s| s.receiver_in_transmitter);
+    *previous = reading;
+    reading
+}
+
+/// An EM reading with the tracker's noise added.
+fn em_noisy<R: Rng>(rng: &mut R, reading: &Pose, o: &SimOptions) -> Pose {
+    noisy(
+        rng,
+        reading,
+        o.em_position_noise_rms_mm,
+        o.em_orientation_noise_deg,
+    )
+}
+
 /// Per-call state of the two simulated devices.
 struct Session {
     rng: ChaCha8Rng,
@@ -874,22 +898,9 @@ impl Rig {
             }
             let tau = t_nominal - o.latency_s - o.drift_ppm * 1e-6 * t_nominal;
             let truth = motion(tau);
-            let solution = field::solve(
-                &field.coupling(&truth),
-                session.previous.as_ref(),
-                &inner.hemisphere,
-            );
-            let reading = solution.map(|s| s.receiver_in_transmitter);
-            session.previous = reading;
+            let reading = solve_reading(field, &truth, &mut session.previous, &inner.hemisphere);
             let flagged = session.rng.random::<f64>() < o.em_invalid_fraction;
-            let measured = reading.map(|r| {
-                noisy(
-                    &mut session.rng,
-                    &r,
-                    o.em_position_noise_rms_mm,
-                    o.em_orientation_noise_deg,
-                )
-            });
+            let measured = reading.map(|r| em_noisy(&mut session.rng, &r, o));
             let t_host = t_nominal + self.jitter(&mut session.rng, period_m);
             let valid = !flagged && measured.is_some();
             magnetic.push(Sample {
@@ -912,21 +923,8 @@ impl Rig {
             });
             if let Some(w) = o.witness_mm {
                 let truth = Pose::from_parts(Translation3::new(w[0], w[1], w[2]), inner.base_rotation);
-                let solution = field::solve(
-                    &field.coupling(&truth),
-                    session.witness_previous.as_ref(),
-                    &inner.hemisphere,
-                );
-                let reading = solution.map(|s| s.receiver_in_transmitter);
-                session.witness_previous = reading;
-                let measured = reading.map(|r| {
-                    noisy(
-                        &mut session.witness_rng,
-                        &r,
-                        o.em_position_noise_rms_mm,
-                        o.em_orientation_noise_deg,
-                    )
-                });
+                let reading = solve_reading(field, &truth, &mut session.witness_previous, &inner.hemisphere);
+                let measured = reading.map(|r| em_noisy(&mut session.witness_rng, &r, o));
                 magnetic.push(Sample {
                     device: Device::Magnetic,
                     tool: Tool::Witness,
