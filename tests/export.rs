@@ -2,7 +2,7 @@
 //! as a transform, checked with SimpleITK as the peer) and `emcal fit
 //! --pairs` (the fit from poses a reference already paired).
 
-use crate::common::{emcal, p, stderr, write_constant_model};
+use crate::common::{emcal, p, stderr, write_constant_model, write_polynomial_model};
 use emcal::core::hybrid::Pair;
 use emcal::core::pose::Pose;
 use emcal::devices::sim::{FieldKind, Rig, SimOptions};
@@ -83,16 +83,19 @@ fn a_constant_model_exports_its_hand_computed_lps_vector_on_a_hand_computed_grid
 }
 
 #[test]
-fn export_field_refuses_h5_and_unknown_formats_and_absurd_grids() {
+fn export_field_refuses_unknown_formats_and_absurd_grids() {
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("model.json");
     write_constant_model(&model, [0.0, 0.0, 200.0], [1.0, 0.0, 0.0], [0.0; 3]);
-    for name in ["f.h5", "f.nii", "f"] {
+    for name in ["f.hdf", "f.nii", "f"] {
         let out = dir.path().join(name);
         let o = emcal(&["export-field", "--model", p(&model), "--out", p(&out)]);
         assert_eq!(o.status.code(), Some(1), "{name}");
         let e = stderr(&o);
-        assert!(e.contains(".nrrd") && e.contains(".mha"), "{name}: {e}");
+        assert!(
+            e.contains(".nrrd") && e.contains(".mha") && e.contains(".h5"),
+            "{name}: {e}"
+        );
         assert!(!out.exists());
     }
     let out = dir.path().join("f.nrrd");
@@ -106,6 +109,71 @@ fn export_field_refuses_h5_and_unknown_formats_and_absurd_grids() {
         assert!(stderr(&o).contains(says), "{flag} {v}: {}", stderr(&o));
         assert!(!out.exists());
     }
+}
+
+/// An `.h5` file holds the inverse field; where the correction folds
+/// space (two readings corrected to one place) there is none, and the
+/// export is refused, saying where and why, unless `--allow-misses`.
+#[test]
+fn a_correction_that_folds_space_is_refused_as_h5_unless_allowed() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("model.json");
+    // c_x = -52.1 (x / 100)^3 mm: x - 52.1 x^3 / 1e6 turns back at |x| = 80 mm
+    let k = 1e6 / (3.0 * 6400.0);
+    write_polynomial_model(
+        &model,
+        [0.0, 0.0, 200.0],
+        3,
+        |e| if e == [3, 0, 0] { [-k, 0.0, 0.0] } else { [0.0; 3] },
+        [0.0; 3],
+    );
+    let out = dir.path().join("f.h5");
+    let o = emcal(&["export-field", "--model", p(&model), "--out", p(&out)]);
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(!out.exists());
+    for says in [
+        "folds space",
+        "not unique",
+        ".nrrd",
+        "--allow-misses",
+        "more than 0.5 mm",
+    ] {
+        assert!(e.contains(says), "{says}: {e}");
+    }
+    // the two readings named correct to one place (hand-computed map)
+    let f = |x: f64| x - k * x.powi(3) / 1e6;
+    let named: Vec<f64> = e
+        .split("(e.g. (")
+        .nth(1)
+        .and_then(|r| r.split(" mm)").next())
+        .unwrap()
+        .split(['(', ')', ','])
+        .filter_map(|v| v.trim().strip_prefix("and ").unwrap_or(v.trim()).parse().ok())
+        .collect();
+    assert_eq!(named.len(), 6, "{e}");
+    assert!((f(named[0]) - f(named[3])).abs() < 0.2, "{named:?}");
+    assert!((named[0] - named[3]).abs() > 10.0, "{named:?}");
+    let o = emcal(&[
+        "export-field",
+        "--model",
+        p(&model),
+        "--out",
+        p(&out),
+        "--allow-misses",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(stderr(&o).contains("written anyway"), "{}", stderr(&o));
+    assert!(out.exists());
+    // .nrrd carries the correction itself, folds and all
+    let o = emcal(&[
+        "export-field",
+        "--model",
+        p(&model),
+        "--out",
+        p(&dir.path().join("f.nrrd")),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
 }
 
 /// What the SimpleITK peer reported, or None when it is missing (and not
@@ -155,6 +223,40 @@ fn run_ok(args: &[&str]) {
     assert_eq!(o.status.code(), Some(0), "{args:?}: {}", stderr(&o));
 }
 
+/// A simulated pattern C session of `field` and `seed` in `dir/s`, its
+/// model fitted (latency 28 ms) to `dir/model.json` and the sweep's
+/// receiver poses in `dir/sweep.csv`; the session directory.
+fn simulated_fit(dir: &Path, field: &str, seed: &str) -> PathBuf {
+    let s = dir.join("s");
+    let sp = |n: &str| s.join(n);
+    run_ok(&[
+        "simulate",
+        "--pattern",
+        "C",
+        "--seed",
+        seed,
+        "--field",
+        field,
+        "--out",
+        p(&s),
+    ]);
+    run_ok(&[
+        "fit",
+        "--setup",
+        p(&sp("setup.json")),
+        "--recording",
+        p(&sp("V.csv")),
+        "--recording",
+        p(&sp("W.csv")),
+        "--latency-ms",
+        "28",
+        "--out",
+        p(&dir.join("model.json")),
+    ]);
+    receiver_poses(&sp("V.csv"), &dir.join("sweep.csv"));
+    s
+}
+
 /// SimpleITK, reading the exported file as ITK does for Slicer, moves the
 /// measured EM points of a sweep and of the truth grid where `emcal
 /// correct` moves them, within 0.05 mm wherever the model interpolates;
@@ -169,34 +271,9 @@ fn simpleitk_moves_measured_points_where_emcal_correct_does() {
         ("harder", "4"),
     ] {
         let dir = tempfile::tempdir().unwrap();
-        let s = dir.path().join("s");
+        let s = simulated_fit(dir.path(), field, seed);
         let d = |n: &str| dir.path().join(n);
         let sp = |n: &str| s.join(n);
-        run_ok(&[
-            "simulate",
-            "--pattern",
-            "C",
-            "--seed",
-            seed,
-            "--field",
-            field,
-            "--out",
-            p(&s),
-        ]);
-        run_ok(&[
-            "fit",
-            "--setup",
-            p(&sp("setup.json")),
-            "--recording",
-            p(&sp("V.csv")),
-            "--recording",
-            p(&sp("W.csv")),
-            "--latency-ms",
-            "28",
-            "--out",
-            p(&d("model.json")),
-        ]);
-        receiver_poses(&sp("V.csv"), &d("sweep.csv"));
         let inputs = [sp("truth/grid_measured.csv"), d("sweep.csv")];
         let outputs = [d("grid_corrected.csv"), d("sweep_corrected.csv")];
         for (i, o) in inputs.iter().zip(&outputs) {
@@ -254,6 +331,78 @@ fn simpleitk_moves_measured_points_where_emcal_correct_does() {
         }
     }
     assert_eq!(worst.len(), 16);
+}
+
+/// SimpleITK reads the `.h5` file with ITK's transform reader as a
+/// `DisplacementFieldTransform` that moves the positions `emcal correct`
+/// wrote back to the measured ones (the direction of ITK transform files,
+/// which 3D Slicer reads as the transform from parent), within what
+/// export-field says wherever the model interpolates (on the default
+/// field within 0.05 mm); both fields (the harder one on a seed whose
+/// model folds space at fewer than 0.1% of its region's readings:
+/// `a_correction_that_folds_space_...`).
+#[test]
+fn simpleitk_reads_the_h5_transform_as_the_inverse_of_the_correction() {
+    for (field, seed) in [("default", "1"), ("harder", "3")] {
+        let dir = tempfile::tempdir().unwrap();
+        let s = simulated_fit(dir.path(), field, seed);
+        let d = |n: &str| dir.path().join(n);
+        let sp = |n: &str| s.join(n);
+        let f = d("field.h5");
+        let o = emcal(&["export-field", "--model", p(&d("model.json")), "--out", p(&f)]);
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        assert!(
+            stderr(&o).contains("corrected positions to measured ones"),
+            "{}",
+            stderr(&o)
+        );
+        let said: f64 = stderr(&o)
+            .split("back to the measured ones within ")
+            .nth(1)
+            .and_then(|s| s.split(' ').next())
+            .unwrap()
+            .parse()
+            .unwrap();
+        for input in [sp("truth/grid_measured.csv"), d("sweep.csv")] {
+            let out = d("corrected.csv");
+            run_ok(&[
+                "correct",
+                "--model",
+                p(&d("model.json")),
+                "--in",
+                p(&input),
+                "--out",
+                p(&out),
+            ]);
+            let Some(r) = sitk_peer(&f, &input, &out) else {
+                return;
+            };
+            assert_eq!(r["transform"], "DisplacementFieldTransform", "{r}");
+            assert_eq!(
+                r["direction"],
+                serde_json::json!([1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
+            );
+            let n_in = r["inside"]["count"].as_u64().unwrap();
+            let n_all = r["all"]["count"].as_u64().unwrap();
+            let max_in = r["inside"]["max"].as_f64().unwrap();
+            let line = format!(
+                "{field} seed {seed} {}: {n_in} inside of {n_all}, max {max_in:.4} mean {:.5} mm; all: max {:.3} mm; {} off the grid",
+                input.file_name().unwrap().to_string_lossy(),
+                r["inside"]["mean"].as_f64().unwrap(),
+                r["all"]["max"].as_f64().unwrap(),
+                r["outside_grid"],
+            );
+            eprintln!("{line}");
+            assert!(n_in as f64 > 0.5 * n_all as f64, "{line}");
+            // what export-field said holds at the readings it checked
+            // (1 mm apart) holds at these; on the default field within
+            // the 0.05 mm the issue asks of the displacement fields
+            assert!(max_in <= said + 0.002, "{line}: said {said} mm");
+            if field == "default" {
+                assert!(max_in <= 0.05, "{line}");
+            }
+        }
+    }
 }
 
 /// The simulator's truth grid as pairs: static EM readings (each the mean

@@ -174,41 +174,47 @@ fn unlimited_at(model: &DistortionModel, p_mm: [f64; 3]) -> [f64; 3] {
 /// the limited correction of `emcal correct`, but the model's own value
 /// at nodes next to the fitted region (module doc).
 pub fn sample(model: &DistortionModel, geometry: GridGeometry) -> DisplacementGrid {
-    let [nx, ny, nz] = geometry.dims;
-    let index = |i: usize, j: usize, k: usize| i + nx * (j + ny * k);
-    let position = |i, j, k| lps_to_transmitter(geometry.node_lps_mm([i, j, k]));
-    let mut inside = Vec::with_capacity(geometry.nodes());
-    for k in 0..nz {
-        for j in 0..ny {
-            for i in 0..nx {
-                inside.push(model.region.inside(position(i, j, k)));
-            }
-        }
-    }
-    let near_inside = |i: usize, j: usize, k: usize| {
-        (k.saturating_sub(1)..(k + 2).min(nz)).any(|c| {
-            (j.saturating_sub(1)..(j + 2).min(ny))
-                .any(|b| (i.saturating_sub(1)..(i + 2).min(nx)).any(|a| inside[index(a, b, c)]))
+    let position = |n: [usize; 3]| lps_to_transmitter(geometry.node_lps_mm(n));
+    let inside: Vec<bool> = nodes(geometry)
+        .map(|n| model.region.inside(position(n)))
+        .collect();
+    let near = near_inside(geometry, &inside);
+    let values_lps_mm = nodes(geometry)
+        .zip(near)
+        .map(|(n, near)| {
+            let p = position(n);
+            transmitter_to_lps(if near {
+                unlimited_at(model, p)
+            } else {
+                correction_at(model, p)
+            })
         })
-    };
-    let mut values_lps_mm = Vec::with_capacity(geometry.nodes());
-    for k in 0..nz {
-        for j in 0..ny {
-            for i in 0..nx {
-                let p = position(i, j, k);
-                let d = if near_inside(i, j, k) {
-                    unlimited_at(model, p)
-                } else {
-                    correction_at(model, p)
-                };
-                values_lps_mm.push(transmitter_to_lps(d));
-            }
-        }
-    }
+        .collect();
     DisplacementGrid {
         geometry,
         values_lps_mm,
     }
+}
+
+/// The node indices of `geometry`, x fastest, then y, then z.
+pub(crate) fn nodes(geometry: GridGeometry) -> impl Iterator<Item = [usize; 3]> {
+    let [nx, ny, nz] = geometry.dims;
+    (0..nz).flat_map(move |k| (0..ny).flat_map(move |j| (0..nx).map(move |i| [i, j, k])))
+}
+
+/// For every node, whether it or a node of the 3 x 3 x 3 block around it
+/// is `inside` (module doc, "The guard's limiter").
+pub(crate) fn near_inside(geometry: GridGeometry, inside: &[bool]) -> Vec<bool> {
+    let [nx, ny, nz] = geometry.dims;
+    let index = |i: usize, j: usize, k: usize| i + nx * (j + ny * k);
+    nodes(geometry)
+        .map(|[i, j, k]| {
+            (k.saturating_sub(1)..(k + 2).min(nz)).any(|c| {
+                (j.saturating_sub(1)..(j + 2).min(ny))
+                    .any(|b| (i.saturating_sub(1)..(i + 2).min(nx)).any(|a| inside[index(a, b, c)]))
+            })
+        })
+        .collect()
 }
 
 /// The whole export grid of a model: [`export_box`] + [`grid_over`] + [`sample`].
@@ -231,6 +237,18 @@ pub fn displacement_grid(
 /// interpolator gives there, where its error is largest). 0 without
 /// such cells.
 pub fn interpolation_error_mm(model: &DistortionModel, grid: &DisplacementGrid) -> f64 {
+    cell_centre_error_mm(grid, |p| {
+        model
+            .region
+            .inside(p)
+            .then(|| transmitter_to_lps(correction_at(model, p)))
+    })
+}
+
+/// The largest distance, over the cells of `grid` where `want` (at the
+/// cell's centre, transmitter frame) gives the exact LPS vector, between it
+/// and the mean of the cell's eight corners.
+fn cell_centre_error_mm(grid: &DisplacementGrid, want: impl Fn([f64; 3]) -> Option<[f64; 3]>) -> f64 {
     let g = &grid.geometry;
     let [nx, ny, nz] = g.dims;
     let mut worst: f64 = 0.0;
@@ -239,23 +257,56 @@ pub fn interpolation_error_mm(model: &DistortionModel, grid: &DisplacementGrid) 
             for i in 0..nx.saturating_sub(1) {
                 let lps: [f64; 3] =
                     std::array::from_fn(|a| g.origin_lps_mm[a] + ([i, j, k][a] as f64 + 0.5) * g.spacing_mm);
-                let p = lps_to_transmitter(lps);
-                if !model.region.inside(p) {
+                let Some(want) = want(lps_to_transmitter(lps)) else {
                     continue;
-                }
+                };
                 let mut mean = [0.0; 3];
                 for c in 0..8 {
                     let (a, b, d) = (i + (c & 1), j + ((c >> 1) & 1), k + ((c >> 2) & 1));
                     let v = grid.values_lps_mm[a + nx * (b + ny * d)];
                     (0..3).for_each(|x| mean[x] += v[x] / 8.0);
                 }
-                let want = transmitter_to_lps(correction_at(model, p));
                 let e = (0..3).map(|x| (mean[x] - want[x]).powi(2)).sum::<f64>().sqrt();
                 worst = worst.max(e);
             }
         }
     }
     worst
+}
+
+/// The trilinear interpolation of `grid` at the LPS point `lps` (what
+/// ITK's displacement-field transform computes between nodes); `None`
+/// outside the grid's nodes.
+pub fn interpolate_lps(grid: &DisplacementGrid, lps: [f64; 3]) -> Option<[f64; 3]> {
+    let g = &grid.geometry;
+    let [nx, ny, _] = g.dims;
+    let mut base = [0usize; 3];
+    let mut frac = [0.0; 3];
+    for a in 0..3 {
+        let u = (lps[a] - g.origin_lps_mm[a]) / g.spacing_mm;
+        let last = (g.dims[a] - 1) as f64;
+        if !(u >= 0.0 && u <= last) {
+            return None;
+        }
+        // the last node's cell is the one before it
+        let i = (u.floor() as usize).min(g.dims[a].saturating_sub(2));
+        base[a] = i;
+        frac[a] = u - i as f64;
+    }
+    let mut v = [0.0; 3];
+    for c in 0..8usize {
+        let off = [c & 1, (c >> 1) & 1, (c >> 2) & 1];
+        let idx: [usize; 3] = std::array::from_fn(|a| (base[a] + off[a]).min(g.dims[a] - 1));
+        let w: f64 = (0..3)
+            .map(|a| if off[a] == 1 { frac[a] } else { 1.0 - frac[a] })
+            .product();
+        if w == 0.0 {
+            continue;
+        }
+        let node = grid.values_lps_mm[idx[0] + nx * (idx[1] + ny * idx[2])];
+        (0..3).for_each(|x| v[x] += w * node[x]);
+    }
+    Some(v)
 }
 
 /// The export grid without a given spacing: the coarsest of

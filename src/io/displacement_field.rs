@@ -1,7 +1,10 @@
 //! Displacement-field files that ITK reads as a displacement field and 3D
 //! Slicer loads as a transform (`emcal export-field`): NRRD (`.nrrd`) and
 //! MetaImage (`.mha`), one file each, little-endian raw 32-bit floats
-//! (1e-5 mm steps at 100 mm, half the size of doubles), written
+//! (1e-5 mm steps at 100 mm, half the size of doubles), and ITK's HDF5
+//! transform file (`.h5`: a `DisplacementFieldTransform_double_3_3`, in
+//! doubles, holding the inverse field: see
+//! [`crate::core::inverse_field::sample_inverse`]), all written
 //! atomically. The grid and what its vectors mean are in
 //! [`crate::core::displacement`]; the keys below are those ITK's NRRD and
 //! MetaImage readers pass to Slicer (docs/FORMATS.md, "Displacement field").
@@ -17,14 +20,17 @@ pub enum FieldFormat {
     Nrrd,
     /// MetaImage, header and data in one `.mha` file.
     MetaImage,
+    /// ITK's HDF5 transform file (`.h5`, `.hdf5`): the inverse field as a
+    /// `DisplacementFieldTransform`.
+    ItkTransform,
 }
 
 /// The formats, as named in messages.
-pub const SUPPORTED: &str = ".nrrd (NRRD) and .mha (MetaImage)";
+pub const SUPPORTED: &str = ".nrrd (NRRD), .mha (MetaImage) and .h5 (ITK transform)";
 
 impl FieldFormat {
-    /// The format a file name asks for, by its extension; anything else
-    /// (ITK's HDF5 transform files `.h5` among them) is refused in words.
+    /// The format a file name asks for, by its extension; anything else is
+    /// refused in words.
     pub fn of_path(path: &Path) -> Result<Self, String> {
         let ext = path
             .extension()
@@ -33,13 +39,7 @@ impl FieldFormat {
         match ext.as_str() {
             "nrrd" => Ok(Self::Nrrd),
             "mha" => Ok(Self::MetaImage),
-            "h5" | "hdf5" | "hdf" => Err(format!(
-                "{}: ITK HDF5 transform files are not written (Slicer reads every .h5 transform in the \
-                 resampling direction, so the file would have to hold the inverse of this field, which \
-                 is not unique where the correction folds space near metal); write {SUPPORTED} \
-                 instead, which Slicer loads as the same transform",
-                path.display()
-            )),
+            "h5" | "hdf5" => Ok(Self::ItkTransform),
             _ => Err(format!(
                 "{}: unknown displacement-field format `.{ext}`; emcal writes {SUPPORTED}",
                 path.display()
@@ -119,7 +119,9 @@ fn write_values(out: &mut dyn Write, grid: &DisplacementGrid) -> std::io::Result
 }
 
 /// Write `grid` to `path` in `format`, atomically (the old file, if any,
-/// stays whole until the new one is complete).
+/// stays whole until the new one is complete). For
+/// [`FieldFormat::ItkTransform`] `grid` is the inverse field
+/// ([`crate::core::inverse_field::sample_inverse`]); `notes` go to NRRD only.
 pub fn write_displacement_field(
     path: &Path,
     grid: &DisplacementGrid,
@@ -129,11 +131,53 @@ pub fn write_displacement_field(
     let header = match format {
         FieldFormat::Nrrd => nrrd_header(grid, notes),
         FieldFormat::MetaImage => mha_header(grid),
+        FieldFormat::ItkTransform => {
+            return crate::io::write_atomic_by_path(path, |tmp| write_itk_transform(tmp, grid));
+        }
     };
     crate::io::write_atomic(path, |w| {
         w.write_all(header.as_bytes())?;
         write_values(w, grid)
     })
+}
+
+/// ITK's name of the transform an `.h5` file holds.
+pub const ITK_TRANSFORM_TYPE: &str = "DisplacementFieldTransform_double_3_3";
+
+/// The layout ITK's HDF5 transform reader (`itk::HDF5TransformIO`) expects:
+/// `/TransformGroup/0/TransformType` (one variable-length ASCII string),
+/// `TransformFixedParameters` (the grid: size, origin, spacing, direction;
+/// 18 doubles) and `TransformParameters` (the vectors, component fastest,
+/// then x, y, z).
+fn write_itk_transform(path: &Path, grid: &DisplacementGrid) -> std::io::Result<()> {
+    use rust_hdf5::H5File;
+    let fail = |e: rust_hdf5::Hdf5Error| std::io::Error::other(format!("HDF5: {e}"));
+    let g = &grid.geometry;
+    let mut fixed: Vec<f64> = g.dims.iter().map(|&n| n as f64).collect();
+    fixed.extend(g.origin_lps_mm);
+    fixed.extend([g.spacing_mm; 3]);
+    fixed.extend([1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
+    let file = H5File::create(path).map_err(fail)?;
+    let transform = file
+        .root_group()
+        .create_group("TransformGroup")
+        .and_then(|g| g.create_group("0"))
+        .map_err(fail)?;
+    transform
+        .write_vlen_strings_ascii("TransformType", &[ITK_TRANSFORM_TYPE])
+        .map_err(fail)?;
+    for (name, data) in [
+        ("TransformFixedParameters", fixed.as_slice()),
+        ("TransformParameters", grid.values_lps_mm.as_flattened()),
+    ] {
+        transform
+            .new_dataset::<f64>()
+            .shape([data.len() as u64])
+            .create(name)
+            .and_then(|d| d.write_raw(data))
+            .map_err(fail)?;
+    }
+    file.close().map_err(fail)
 }
 
 #[cfg(test)]
@@ -153,19 +197,47 @@ mod tests {
     }
 
     #[test]
-    fn formats_follow_the_extension_and_h5_is_refused_naming_the_supported_ones() {
+    fn formats_follow_the_extension_and_others_are_refused_naming_the_supported_ones() {
         assert_eq!(FieldFormat::of_path(Path::new("a/F.NRRD")), Ok(FieldFormat::Nrrd));
         assert_eq!(
             FieldFormat::of_path(Path::new("F.mha")),
             Ok(FieldFormat::MetaImage)
         );
-        let e = FieldFormat::of_path(Path::new("F.h5")).unwrap_err();
-        assert!(
-            e.contains(".nrrd") && e.contains(".mha") && e.contains("HDF5"),
-            "{e}"
-        );
-        let e = FieldFormat::of_path(Path::new("F.nii")).unwrap_err();
-        assert!(e.contains("unknown") && e.contains(".nrrd"), "{e}");
+        for name in ["F.h5", "F.HDF5"] {
+            assert_eq!(
+                FieldFormat::of_path(Path::new(name)),
+                Ok(FieldFormat::ItkTransform)
+            );
+        }
+        for name in ["F.nii", "F.hdf"] {
+            let e = FieldFormat::of_path(Path::new(name)).unwrap_err();
+            assert!(
+                e.contains("unknown") && e.contains(".nrrd") && e.contains(".mha") && e.contains(".h5"),
+                "{e}"
+            );
+        }
+    }
+
+    #[test]
+    fn an_h5_file_has_itks_transform_layout_with_the_grid_in_its_fixed_parameters() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("f.h5");
+        write_displacement_field(&p, &tiny(), FieldFormat::ItkTransform, &[]).unwrap();
+        let file = rust_hdf5::H5File::open(&p).unwrap();
+        let dataset = |name: &str| file.dataset(&format!("/TransformGroup/0/{name}")).unwrap();
+        let kind = dataset("TransformType").read_vlen_strings().unwrap();
+        assert_eq!(kind, [ITK_TRANSFORM_TYPE]);
+        let fixed: Vec<f64> = dataset("TransformFixedParameters").read_raw().unwrap();
+        let g = tiny().geometry;
+        let mut want = vec![2.0, 1.0, 1.0];
+        want.extend(g.origin_lps_mm);
+        want.extend([g.spacing_mm; 3]);
+        want.extend([1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
+        assert_eq!(fixed, want);
+        let values: Vec<f64> = dataset("TransformParameters").read_raw().unwrap();
+        assert_eq!(values, [1.0, -2.0, 0.25, 0.0, 0.0, -1.0]);
+        // no temporary sibling is left behind
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
     }
 
     #[test]

@@ -370,6 +370,21 @@ pub fn write_atomic(
     Ok(())
 }
 
+/// [`write_atomic`] for a writer that creates its file itself, by path
+/// (`create` gets the temporary path: a hidden sibling of `path`); the
+/// file is then synced and renamed over `path`.
+pub fn write_atomic_by_path(
+    path: &Path,
+    create: impl FnOnce(&Path) -> std::io::Result<()>,
+) -> std::io::Result<()> {
+    let tmp = TempFile::new(sibling(path, "tmp")?);
+    create(tmp.path())?;
+    std::fs::File::open(tmp.path())?.sync_all()?;
+    std::fs::rename(tmp.path(), path)?;
+    tmp.keep();
+    Ok(())
+}
+
 /// Write several files so that either all of them get their new content or
 /// none changes (e.g. a model and its report): every content goes to its
 /// own synced temporary file first; only then are they renamed into place,

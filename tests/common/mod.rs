@@ -62,6 +62,19 @@ pub fn write_constant_model(
     position_mm: [f64; 3],
     orientation: [f64; 3],
 ) -> emcal::core::model::DistortionModel {
+    write_polynomial_model(path, centre_mm, 0, |_| position_mm, orientation)
+}
+
+/// [`write_constant_model`] with a position correction of `degree`: the
+/// coefficient of each monomial (by its exponents, in coordinates
+/// normalised by (100, 100, 10) mm about `centre_mm`) from `position`.
+pub fn write_polynomial_model(
+    path: &Path,
+    centre_mm: [f64; 3],
+    degree: u32,
+    position: impl Fn([u32; 3]) -> [f64; 3],
+    orientation: [f64; 3],
+) -> emcal::core::model::DistortionModel {
     use emcal::core::basis::Normalisation;
     use emcal::core::calibration::{FitReport, PointCounts};
     use emcal::core::coverage::{SampledRegion, TargetVolume};
@@ -72,19 +85,19 @@ pub fn write_constant_model(
         centre_mm,
         size_mm: TargetVolume::DEFAULT_SIZE_MM,
     };
-    let field = |c: [f64; 3]| {
+    let field = |degree: u32, c: &dyn Fn([u32; 3]) -> [f64; 3]| {
         VectorField::Polynomial(PolynomialField {
-            degree: 0,
+            degree,
             normalisation: Normalisation {
                 centre_mm,
                 half_extent_mm: [100.0, 100.0, 10.0],
             },
-            coefficients: vec![c],
+            coefficients: emcal::core::basis::exponents(degree).into_iter().map(c).collect(),
         })
     };
     let model = DistortionModel {
-        position: field(position_mm),
-        orientation: field(orientation),
+        position: field(degree, &position),
+        orientation: field(0, &|_| orientation),
         region: SampledRegion::whole(volume),
     };
     let report = FitReport {
@@ -92,7 +105,7 @@ pub fn write_constant_model(
         cv: CvReport {
             scheme: CvScheme::TwoFold,
             rows: vec![],
-            chosen_position: FieldFamily::Polynomial { degree: 0 },
+            chosen_position: FieldFamily::Polynomial { degree },
             chosen_orientation: FieldFamily::Polynomial { degree: 0 },
             reason: String::new(),
             estimated_accuracy_mm: 0.0,

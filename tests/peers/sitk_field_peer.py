@@ -1,7 +1,9 @@
 """Peer for `emcal export-field`: SimpleITK (ITK's own NRRD / MetaImage
 readers and DisplacementFieldTransform) reads the field and moves the
 measured positions of a pose CSV; they are compared with the positions
-`emcal correct` wrote for the same rows.
+`emcal correct` wrote for the same rows. An ITK transform file (.h5) is
+read with ITK's transform reader, and the corrected positions are moved
+back: compared with the measured ones.
 
 usage: sitk_field_peer.py FIELD MEASURED_CSV CORRECTED_CSV
 Both CSVs are emcal pose CSVs (transmitter frame); the transmitter frame
@@ -26,8 +28,53 @@ def rows(path):
     return list(csv.DictReader(lines))
 
 
+def stats(v):
+    if not v:
+        return {"count": 0, "max": None, "mean": None}
+    return {"count": len(v), "max": max(v), "mean": sum(v) / len(v)}
+
+
+def transform_file(field_path, measured_path, corrected_path):
+    """An ITK transform file (.h5): read as ITK reads transforms; it maps
+    corrected positions back to the measured ones."""
+    transform = sitk.ReadTransform(field_path)
+    inner = sitk.DisplacementFieldTransform(transform)
+    field = inner.GetDisplacementField()
+    lo = field.GetOrigin()
+    hi = field.TransformIndexToPhysicalPoint([s - 1 for s in field.GetSize()])
+    inside, everywhere, outside_grid = [], [], 0
+    for m, c in zip(rows(measured_path), rows(corrected_path)):
+        if m["valid"] != "1" or c["valid"] != "1":
+            continue
+        t = [float(c["x"]), float(c["y"]), float(c["z"])]
+        lps = (-t[0], -t[1], t[2])
+        if not all(a <= v <= b for a, v, b in zip(lo, lps, hi)):
+            outside_grid += 1
+            continue
+        q = transform.TransformPoint(lps)
+        back = (-q[0], -q[1], q[2])
+        want = (float(m["x"]), float(m["y"]), float(m["z"]))
+        err = sum((a - b) ** 2 for a, b in zip(back, want)) ** 0.5
+        everywhere.append(err)
+        if c["inside"] == "1":
+            inside.append(err)
+    info = {
+        "transform": transform.GetName(),
+        "size": list(field.GetSize()),
+        "spacing": list(field.GetSpacing()),
+        "direction": list(field.GetDirection()),
+        "inside": stats(inside),
+        "all": stats(everywhere),
+        "outside_grid": outside_grid,
+    }
+    print(json.dumps(info))
+
+
 def main():
     field_path, measured_path, corrected_path = sys.argv[1:4]
+    if field_path.endswith(".h5"):
+        transform_file(field_path, measured_path, corrected_path)
+        return
     image = sitk.ReadImage(field_path)
     meta = {k: image.GetMetaData(k) for k in image.GetMetaDataKeys()}
     info = {
@@ -60,11 +107,6 @@ def main():
         everywhere.append(err)
         if c["inside"] == "1":
             inside.append(err)
-
-    def stats(v):
-        if not v:
-            return {"count": 0, "max": None, "mean": None}
-        return {"count": len(v), "max": max(v), "mean": sum(v) / len(v)}
 
     info["inside"] = stats(inside)
     info["all"] = stats(everywhere)
