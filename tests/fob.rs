@@ -869,3 +869,131 @@ fn an_unplug_longer_than_2_s_is_waited_out_and_tracking_resumes() {
         "{messages:?}"
     );
 }
+
+/// Poses of the samples of one tool.
+fn of_tool(samples: &[Sample], tool: emcal::core::sample::Tool) -> Vec<Sample> {
+    samples.iter().filter(|s| s.tool == tool).cloned().collect()
+}
+
+#[test]
+fn a_second_bird_on_the_fbb_is_the_witness_in_group_mode() {
+    use emcal::core::sample::Tool;
+    let _serial = crate::common::serial_devices();
+    let emu = FobEmulator::start(EmulatorConfig {
+        witness_address: Some(2),
+        ..EmulatorConfig::default()
+    })
+    .unwrap();
+    let opts = FobOptions {
+        hemisphere: Hemisphere::Lower,
+        witness_address: Some(2),
+        fbb_settle: Duration::ZERO,
+        ..fast_options()
+    };
+    let mut t = FobTracker::open(emu.path(), &opts).unwrap();
+    // both birds configured, each addressed with RS232 TO FBB
+    assert_eq!(emu.hemisphere_of(1), Some(Hemisphere::Lower));
+    assert_eq!(emu.hemisphere_of(2), Some(Hemisphere::Lower));
+    // the rod sweeps while the witness sits still (tracker noise only)
+    let rod = poses(200, 400.0);
+    let still: Vec<Pose> = poses(150, 2.0)
+        .into_iter()
+        .map(|p| {
+            pose_from_parts(
+                [p.translation.x - 150.0, p.translation.y, 120.0],
+                [1.0, 0.0, 0.0, 0.0],
+            )
+            .unwrap()
+        })
+        .collect();
+    emu.push_poses(rod.clone());
+    emu.push_witness_poses(still.clone());
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let mut samples = vec![];
+    let mut warnings = vec![];
+    while Instant::now() < deadline {
+        samples.extend(t.read().unwrap());
+        warnings.extend(t.take_warnings());
+        let wire = emu.served().len() + emu.served_witness().len();
+        if emu.queued() == 0 && samples.len() + 1 >= wire {
+            break;
+        }
+    }
+    // (read once the stream runs: the emulator has decoded every command)
+    let cmds = emu.commands();
+    let at = |c: &Command| cmds.iter().position(|x| x == c).unwrap_or(usize::MAX);
+    let auto = Command::Change {
+        parameter: param::FBB_AUTO_CONFIG,
+        data: vec![2],
+    };
+    let group = Command::Change {
+        parameter: param::GROUP_MODE,
+        data: vec![1],
+    };
+    assert!(at(&auto) < at(&group) && at(&group) < cmds.len(), "{cmds:?}");
+    let format = Command::Format(RecordFormat::PositionQuaternion);
+    let to_witness = cmds
+        .windows(2)
+        .any(|w| w[0] == Command::ToFbb(2) && w[1] == format);
+    assert!(to_witness, "{cmds:?}");
+    assert_eq!(cmds.last(), Some(&Command::Stream));
+    let receiver = of_tool(&samples, Tool::Receiver);
+    let witness = of_tool(&samples, Tool::Witness);
+    // every witness record as served, in order, with its own frames
+    assert_eq!(emu.served_witness(), still);
+    assert_same_poses(&witness, &still, PositionRange::Inches36);
+    let frames: Vec<u64> = witness.iter().map(|s| s.frame.unwrap()).collect();
+    assert_eq!(frames, (1..=still.len() as u64).collect::<Vec<_>>());
+    // every rod record pushed (the reply to the opening `B`, sent before
+    // group mode, is dropped)
+    assert_same_poses(&receiver, &rod, PositionRange::Inches36);
+    assert!(samples.windows(2).all(|w| w[0].t_host_s <= w[1].t_host_s));
+    assert!(warnings.iter().all(|w| !w.contains("garbage")), "{warnings:?}");
+    assert_eq!(
+        t.status().tools_visible,
+        vec![(Tool::Receiver, true), (Tool::Witness, true)]
+    );
+    // a record from a bird nobody configured is dropped and said
+    let mut stray = Reading::from_pose(&rod[0], RotationConvention::default())
+        .to_record(PositionRange::Inches36)
+        .unwrap();
+    stray.address = Some(5);
+    emu.inject(Fault::Garbage(stray.encode(GROUP)));
+    emu.push_poses(rod[..3].to_vec());
+    let mut more = vec![];
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while more.len() < 3 && Instant::now() < deadline {
+        more.extend(t.read().unwrap());
+        warnings.extend(t.take_warnings());
+    }
+    assert_eq!(more.len(), 3, "{more:?}");
+    assert!(more.iter().all(|s| s.tool == Tool::Receiver));
+    assert!(
+        warnings.iter().any(|w| w.contains("FBB address 5")),
+        "{warnings:?}"
+    );
+    t.shutdown();
+}
+
+#[test]
+fn a_witness_bird_the_flock_lacks_is_refused_naming_its_address() {
+    let _serial = crate::common::serial_devices();
+    let emu = FobEmulator::start(EmulatorConfig::default()).unwrap();
+    let opts = FobOptions {
+        witness_address: Some(3),
+        fbb_settle: Duration::ZERO,
+        ..fast_options()
+    };
+    let e = FobTracker::open(emu.path(), &opts).err().unwrap().to_string();
+    assert!(e.contains("FBB address 3") && e.contains("not accessible"), "{e}");
+    // and a point-mode flock is refused before the port is touched
+    let opts = FobOptions {
+        mode: FobMode::Point,
+        ..opts
+    };
+    let e = FobTracker::open("/nonexistent/port", &opts)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("mode=stream"), "{e}");
+}

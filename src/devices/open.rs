@@ -114,6 +114,7 @@ pub fn parse_spec(spec: &str) -> Result<DeviceSpec, SpecError> {
             for (k, v) in params {
                 options.set(k, v).map_err(|m| fail(&m))?;
             }
+            options.validate().map_err(|m| fail(&m))?;
             Ok(DeviceSpec::Fob {
                 path: address.to_string(),
                 options,
@@ -433,6 +434,29 @@ mod tests {
             }
         );
         assert!(parse_spec("fob:/dev/ttyS1?mode=fast").is_err());
+        // a witness bird on the FBB: group mode, stream only, its own address
+        assert_eq!(
+            parse_spec("fob:/dev/ttyS1?witness=2").unwrap(),
+            DeviceSpec::Fob {
+                path: "/dev/ttyS1".into(),
+                options: FobOptions {
+                    witness_address: Some(2),
+                    ..FobOptions::default()
+                }
+            }
+        );
+        for (bad, says) in [
+            ("witness=1", "both FBB address 1"),
+            ("witness=3&receiver=3", "both FBB address 3"),
+            ("witness=2&mode=point", "mode=stream"),
+            ("witness=15", "1 .. 14"),
+            ("witness=x", "1 .. 14"),
+        ] {
+            let e = parse_spec(&format!("fob:/dev/ttyS1?{bad}"))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(says), "{bad}: {e}");
+        }
         assert_eq!(
             parse_spec("igtl:localhost:18944").unwrap(),
             DeviceSpec::Igtl {

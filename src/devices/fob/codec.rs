@@ -53,6 +53,8 @@ pub mod param {
     pub const EXPANDED_ERROR_CODE: u8 = 16;
     pub const HEMISPHERE: u8 = 22;
     pub const GROUP_MODE: u8 = 35;
+    pub const FLOCK_SYSTEM_STATUS: u8 = 36;
+    pub const FBB_AUTO_CONFIG: u8 = 50;
 }
 
 /// Length in bytes of the reply to EXAMINE VALUE of `parameter`, which is also

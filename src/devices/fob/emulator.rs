@@ -9,6 +9,14 @@
 //! answers with the next queued pose, or repeats the last one when the queue
 //! is empty, as a bird reports its current pose. Every record put on the
 //! wire is logged ([`FobEmulator::served`]) so tests can check that none was lost.
+//!
+//! A flock of two: with [`EmulatorConfig::witness_address`] a second bird
+//! sits on the Flock of Birds Bus at that address, carrying a witness
+//! receiver with its own queue ([`FobEmulator::push_witness_poses`]). It
+//! answers FBB AUTO-CONFIG, GROUP MODE, FLOCK SYSTEM STATUS and commands
+//! addressed to it with RS232 TO FBB; with GROUP MODE on, every record ends
+//! with its bird's FBB address and both birds stream (one record each per
+//! tick), as a real flock does.
 
 use super::codec::{
     Command, CommandDecoder, Hemisphere, PositionRange, Reading, RecordFormat, RecordLayout,
@@ -58,6 +66,9 @@ pub struct EmulatorConfig {
     pub measure_hz: Option<f64>,
     /// Software revision reported by `O 1`.
     pub revision: (u8, u8),
+    /// FBB address of a second bird with a witness receiver (the master,
+    /// address 1, carries the rod's receiver); `None`: a standalone bird.
+    pub witness_address: Option<u8>,
 }
 
 impl Default for EmulatorConfig {
@@ -68,6 +79,7 @@ impl Default for EmulatorConfig {
             rate_hz: None,
             measure_hz: None,
             revision: (3, 67),
+            witness_address: None,
         }
     }
 }
@@ -76,14 +88,19 @@ impl Default for EmulatorConfig {
 #[derive(Debug, Default)]
 struct Shared {
     served: Vec<Pose>,
+    served_witness: Vec<Pose>,
     commands: Vec<Command>,
     bad_commands: usize,
     hemisphere: Option<Hemisphere>,
+    /// Hemisphere last set per FBB address.
+    hemispheres: Vec<(u8, Hemisphere)>,
+    /// Queued and not yet served, both birds together.
     queued: usize,
 }
 
 enum Control {
     Push(Vec<Pose>),
+    PushWitness(Vec<Pose>),
     Fault(Fault),
     Stop,
 }
@@ -132,6 +149,35 @@ impl FobEmulator {
             s.queued += v.len();
         }
         let _ = self.tx.send(Control::Push(v));
+    }
+
+    /// Queue poses for the witness bird (its receiver in the transmitter).
+    pub fn push_witness_poses(&self, poses: impl IntoIterator<Item = Pose>) {
+        let v: Vec<Pose> = poses.into_iter().collect();
+        if let Ok(mut s) = self.shared.0.lock() {
+            s.queued += v.len();
+        }
+        let _ = self.tx.send(Control::PushWitness(v));
+    }
+
+    /// Poses of every witness record put on the wire so far, in order.
+    pub fn served_witness(&self) -> Vec<Pose> {
+        self.shared
+            .0
+            .lock()
+            .map(|s| s.served_witness.clone())
+            .unwrap_or_default()
+    }
+
+    /// Hemisphere last set for the bird at FBB address `address`.
+    pub fn hemisphere_of(&self, address: u8) -> Option<Hemisphere> {
+        self.shared.0.lock().ok().and_then(|s| {
+            s.hemispheres
+                .iter()
+                .rev()
+                .find(|(a, _)| *a == address)
+                .map(|(_, h)| *h)
+        })
     }
 
     pub fn inject(&self, fault: Fault) {
@@ -204,6 +250,13 @@ struct Bird {
     decoder: CommandDecoder,
     queue: VecDeque<Pose>,
     last: Pose,
+    /// The witness bird's queue and last pose.
+    witness_queue: VecDeque<Pose>,
+    witness_last: Pose,
+    /// GROUP MODE on: records end with their bird's address, both stream.
+    group_mode: bool,
+    /// FBB address the next command goes to (RS232 TO FBB), else the master.
+    target: Option<u8>,
     streaming: bool,
     muted: bool,
     format: Option<RecordFormat>,
@@ -230,6 +283,10 @@ impl Bird {
             decoder: CommandDecoder::new(),
             queue: VecDeque::new(),
             last: Pose::identity(),
+            witness_queue: VecDeque::new(),
+            witness_last: Pose::identity(),
+            group_mode: false,
+            target: None,
             streaming: false,
             muted: false,
             format: None,
@@ -247,6 +304,7 @@ impl Bird {
             loop {
                 match rx.try_recv() {
                     Ok(Control::Push(v)) => self.queue.extend(v),
+                    Ok(Control::PushWitness(v)) => self.witness_queue.extend(v),
                     Ok(Control::Fault(f)) => self.fault(f),
                     Ok(Control::Stop) | Err(std::sync::mpsc::TryRecvError::Disconnected) => return,
                     Err(std::sync::mpsc::TryRecvError::Empty) => break,
@@ -259,7 +317,9 @@ impl Bird {
                     Ok(_) => continue,
                 }
             };
-            let busy = self.streaming && !self.muted && !self.queue.is_empty();
+            let busy = self.streaming
+                && !self.muted
+                && (!self.queue.is_empty() || (self.group_mode && !self.witness_queue.is_empty()));
             let wait = if busy {
                 self.next_due
                     .saturating_duration_since(Instant::now())
@@ -277,9 +337,14 @@ impl Bird {
                 }
                 _ => {}
             }
-            if self.streaming && !self.muted && !self.queue.is_empty() && Instant::now() >= self.next_due {
+            if self.streaming && !self.muted && self.has_queued() && Instant::now() >= self.next_due {
                 if let Some(p) = self.queue.pop_front() {
                     self.send_record(p, true);
+                }
+                if self.group_mode
+                    && let Some(p) = self.witness_queue.pop_front()
+                {
+                    self.send_witness_record(p, true);
                 }
                 if let Some(hz) = self.config.rate_hz {
                     self.next_due = self.next_due.max(Instant::now() - Duration::from_millis(50))
@@ -327,6 +392,17 @@ impl Bird {
         if let Ok(mut s) = self.shared.0.lock() {
             s.commands.push(c.clone());
         }
+        // RS232 TO FBB addresses the command after it; others go to the master
+        if let Command::ToFbb(a) = c {
+            self.target = Some(a);
+            return;
+        }
+        let target = self.target.take().unwrap_or(1);
+        if target != 1 && Some(target) != self.config.witness_address {
+            // no bird there: a real master reports an FBB error
+            self.error_code = 13;
+            return;
+        }
         match c {
             Command::Point => {
                 self.streaming = false;
@@ -338,6 +414,12 @@ impl Bird {
                 match self.queue.pop_front() {
                     Some(p) => self.send_record(p, true),
                     None => self.send_record(self.last, false),
+                }
+                if self.group_mode && self.config.witness_address.is_some() {
+                    match self.witness_queue.pop_front() {
+                        Some(p) => self.send_witness_record(p, true),
+                        None => self.send_witness_record(self.witness_last, false),
+                    }
                 }
             }
             Command::Stream => {
@@ -358,6 +440,9 @@ impl Bird {
                 self.write(&reply);
             }
             Command::Change { parameter, data } => {
+                if parameter == param::GROUP_MODE {
+                    self.group_mode = data.first() == Some(&1);
+                }
                 if parameter == param::POSITION_SCALING {
                     self.config.range = match data.first() {
                         Some(1) => PositionRange::Inches72,
@@ -367,7 +452,10 @@ impl Bird {
             }
             Command::Hemisphere(h) => {
                 if let Ok(mut s) = self.shared.0.lock() {
-                    s.hemisphere = Some(h);
+                    if target == 1 {
+                        s.hemisphere = Some(h);
+                    }
+                    s.hemispheres.push((target, h));
                 }
             }
             Command::Run | Command::Sleep | Command::FbbReset | Command::ToFbb(_) => {}
@@ -416,6 +504,14 @@ impl Bird {
                 v[0] = u8::from(self.config.range == PositionRange::Inches72);
             }
             param::CRYSTAL_SPEED => v[0] = 25,
+            param::FLOCK_SYSTEM_STATUS => {
+                // accessible, running, with a receiver: the master and the witness bird
+                for (a, byte) in (1u8..).zip(v.iter_mut()) {
+                    if a == 1 || Some(a) == self.config.witness_address {
+                        *byte = 0x80 | 0x40 | 0x20;
+                    }
+                }
+            }
             param::MEASUREMENT_RATE_COUNT => {
                 // invert rate = 1000 / (4 (n 8 / c) / 1000 + 0.3) for c = 25 MHz
                 let hz = self.config.measure_hz.unwrap_or(103.3);
@@ -427,6 +523,40 @@ impl Bird {
             _ => {}
         }
         v
+    }
+
+    /// Poses queued for a bird that streams.
+    fn has_queued(&self) -> bool {
+        !self.queue.is_empty() || (self.group_mode && !self.witness_queue.is_empty())
+    }
+
+    /// The witness bird's record (group mode), logged as such.
+    fn send_witness_record(&mut self, p: Pose, from_queue: bool) {
+        let Some(address) = self.config.witness_address else {
+            return;
+        };
+        let reading = Reading::from_pose(&p, self.config.rotation);
+        let Ok(mut record) = reading.to_record(self.config.range) else {
+            return;
+        };
+        record.address = Some(address);
+        let (m, cv) = &*self.shared;
+        if let Ok(mut s) = m.lock() {
+            s.served_witness.push(p);
+            if from_queue {
+                s.queued = s.queued.saturating_sub(1);
+            }
+        }
+        cv.notify_all();
+        self.write(&record.encode(self.layout()));
+        self.witness_last = p;
+    }
+
+    fn layout(&self) -> RecordLayout {
+        RecordLayout {
+            button: false,
+            group: self.group_mode,
+        }
     }
 
     /// Put one record on the wire (after any pending garbage) and log it.
@@ -448,8 +578,9 @@ impl Bird {
             }
         }
         cv.notify_all();
-        if let Ok(record) = &record {
-            self.write(&record.encode(RecordLayout::default()));
+        if let Ok(mut record) = record {
+            record.address = Some(1);
+            self.write(&record.encode(self.layout()));
             self.last = p;
         }
     }

@@ -22,6 +22,20 @@
 //! measurement periods (the same measurement polled again) is dropped and
 //! counted, so no measurement is recorded twice under two time stamps.
 //!
+//! A witness receiver (a second bird on the Flock of Birds Bus,
+//! [`FobOptions::witness_address`], spec `fob:PORT?witness=2`): the flock
+//! runs in GROUP MODE as the protocol notes' multi-bird bring-up has it:
+//! FBB AUTO-CONFIG with the number of units (a pause of
+//! [`FobOptions::fbb_settle`] before and after), GROUP MODE 1, format and
+//! hemisphere sent to each bird (RS232 TO FBB), FLOCK SYSTEM STATUS checked
+//! (each bird accessible, running, with a receiver; otherwise opening fails
+//! naming the address), then the stream. Every record ends with its bird's
+//! address: the receiver's records are [`Tool::Receiver`], the witness's
+//! [`Tool::Witness`] (each with its own frame counter); a record from any
+//! other address is dropped and counted. Stream mode only (in point mode a
+//! flock answers one record per bird per `B`, which the duplicate check
+//! cannot pair).
+//!
 //! Recovery: garbage is skipped by the codec (resync on the phasing bit) and
 //! reported once per burst. Every fault is counted by kind in
 //! [`DeviceStatus::faults`] and logged at most a few lines per second per
@@ -86,6 +100,15 @@ pub struct FobOptions {
     /// Pause before the second reconnect attempt; it doubles after each
     /// failed one, up to 2 s.
     pub reconnect_backoff: Duration,
+    /// FBB address of the bird carrying the rod's receiver (1, the master,
+    /// unless the flock is cabled otherwise). Used with a witness only.
+    pub receiver_address: u8,
+    /// FBB address of a second bird whose receiver is the witness, fixed
+    /// to the table (`None`: one standalone bird).
+    pub witness_address: Option<u8>,
+    /// Pause before and after FBB AUTO-CONFIG (spec: >= 300 ms; IGSTK and
+    /// Vrui wait 600 ms after).
+    pub fbb_settle: Duration,
 }
 
 impl Default for FobOptions {
@@ -104,6 +127,9 @@ impl Default for FobOptions {
             silence_timeout: Duration::from_secs(1),
             max_reconnects: u32::MAX,
             reconnect_backoff: Duration::from_millis(250),
+            receiver_address: 1,
+            witness_address: None,
+            fbb_settle: Duration::from_millis(600),
         }
     }
 }
@@ -114,7 +140,10 @@ impl FobOptions {
     /// Keys: `baud`, `range` (36, 72 or 144 inches), `hemisphere` (forward,
     /// aft, upper, lower, left, right), `mode` (stream, point), `rotation`
     /// (`inverse`: the bird reports transmitter->sensor, the default;
-    /// `direct`), `reset` (rts, none).
+    /// `direct`), `reset` (rts, none), `witness` (FBB address 1-14 of a
+    /// second bird carrying the witness receiver), `receiver` (FBB address
+    /// of the rod's bird with a witness, default 1). [`Self::validate`]
+    /// checks the whole set.
     pub fn set(&mut self, key: &str, value: &str) -> Result<(), String> {
         let v = value.trim().to_ascii_lowercase();
         match key.trim().to_ascii_lowercase().as_str() {
@@ -157,9 +186,51 @@ impl FobOptions {
                     _ => return Err(format!("reset {value:?} must be rts or none")),
                 }
             }
+            "witness" | "receiver" => {
+                let a = match v.parse::<u8>() {
+                    Ok(a @ 1..=14) => a,
+                    _ => return Err(format!("{key} {value:?} must be an FBB address, 1 .. 14")),
+                };
+                if key.trim().eq_ignore_ascii_case("witness") {
+                    self.witness_address = Some(a);
+                } else {
+                    self.receiver_address = a;
+                }
+            }
             _ => return Err(format!("unknown Flock of Birds option {key:?}")),
         }
         Ok(())
+    }
+
+    /// Options that cannot work together, in words: a witness on the
+    /// receiver's own address, or a flock in point mode.
+    pub fn validate(&self) -> Result<(), String> {
+        let Some(w) = self.witness_address else {
+            return Ok(());
+        };
+        if w == self.receiver_address {
+            return Err(format!(
+                "witness and receiver are both FBB address {w}; the witness is a second bird"
+            ));
+        }
+        if !(1..=14).contains(&w) || !(1..=14).contains(&self.receiver_address) {
+            return Err("FBB addresses are 1 .. 14".into());
+        }
+        if self.mode == FobMode::Point {
+            return Err(
+                "a witness bird needs mode=stream (a flock answers a poll with one record per bird)".into(),
+            );
+        }
+        Ok(())
+    }
+
+    /// The FBB addresses of the birds in use: the receiver's, then the
+    /// witness's (empty for a standalone bird).
+    fn flock(&self) -> Vec<(u8, Tool)> {
+        match self.witness_address {
+            Some(w) => vec![(self.receiver_address, Tool::Receiver), (w, Tool::Witness)],
+            None => vec![],
+        }
     }
 }
 
@@ -174,12 +245,14 @@ pub struct FobTracker {
     options: FobOptions,
     port: Option<Port>,
     decoder: RecordDecoder<f64>,
-    frame: u64,
+    /// Records received, per tool (receiver, witness).
+    frames: [u64; 2],
     warnings: Vec<String>,
     last_record: Instant,
     failed_reconnects: u32,
     recent: VecDeque<f64>,
-    last_valid: Option<Instant>,
+    /// Last valid record, per tool (receiver, witness).
+    last_valid: [Option<Instant>; 2],
     message: String,
     revision: Option<(u8, u8)>,
     buf: Vec<u8>,
@@ -208,26 +281,28 @@ pub struct FobTracker {
 /// Longest pause between reconnect attempts.
 const MAX_BACKOFF: Duration = Duration::from_secs(2);
 
-const LAYOUT: RecordLayout = RecordLayout {
-    button: false,
-    group: false,
-};
-
 impl FobTracker {
     /// Open the port, reset the bird and start tracking. Fails with a clear
     /// message when the port cannot be opened or the bird does not answer.
     pub fn open(port_path: &str, options: &FobOptions) -> Result<Self, DeviceError> {
+        options
+            .validate()
+            .map_err(|m| DeviceError::Device(format!("Flock of Birds on {port_path}: {m}")))?;
+        let layout = RecordLayout {
+            button: false,
+            group: options.witness_address.is_some(),
+        };
         let mut t = FobTracker {
             path: port_path.to_string(),
             options: options.clone(),
             port: None,
-            decoder: RecordDecoder::new(LAYOUT),
-            frame: 0,
+            decoder: RecordDecoder::new(layout),
+            frames: [0; 2],
             warnings: Vec::new(),
             last_record: Instant::now(),
             failed_reconnects: 0,
             recent: VecDeque::new(),
-            last_valid: None,
+            last_valid: [None; 2],
             message: "connecting".into(),
             revision: None,
             buf: vec![0; 4096],
@@ -292,8 +367,11 @@ impl FobTracker {
         // POSITION/QUATERNION record (a bird still configured from before,
         // e.g. on a reconnect); records of other formats cannot complete
         // (their next phasing byte comes too early) and are skipped.
+        // A flock's decoder expects group-mode records (one byte longer):
+        // the reply of a bird not yet in group mode is dropped unread.
         self.send(&Command::Point)?;
-        out.extend(self.drain(true)?);
+        let standalone = self.options.witness_address.is_none();
+        out.extend(self.drain(standalone)?);
         let rev = self.examine(param::SOFTWARE_REVISION, out)?;
         self.revision = Some((rev[0], rev.get(1).copied().unwrap_or(0)));
         self.configure(out)
@@ -302,15 +380,16 @@ impl FobTracker {
     /// Format, hemisphere, scaling, group mode, run; then check the error
     /// code and start the stream.
     fn configure(&mut self, out: &mut Vec<Sample>) -> Result<(), DeviceError> {
-        self.send(&Command::Format(RecordFormat::PositionQuaternion))?;
-        self.send(&Command::Hemisphere(self.options.hemisphere))?;
-        if let Some(s) = self.options.range.scaling_parameter() {
-            self.send(&Command::change_word(param::POSITION_SCALING, s))?;
+        let flock = self.options.flock();
+        if flock.is_empty() {
+            self.configure_bird(None)?;
+            self.send(&Command::Change {
+                parameter: param::GROUP_MODE,
+                data: vec![0],
+            })?;
+        } else {
+            self.configure_flock(&flock, out)?;
         }
-        self.send(&Command::Change {
-            parameter: param::GROUP_MODE,
-            data: vec![0],
-        })?;
         self.send(&Command::Run)?;
         self.check_error_code(out)?;
         if self.options.mode == FobMode::Stream {
@@ -329,6 +408,75 @@ impl FobTracker {
             self.options.hemisphere
         )
         .to_lowercase();
+        Ok(())
+    }
+
+    /// Format, hemisphere and scaling of one bird: the standalone one
+    /// (`None`) or the bird at an FBB address (each command prefixed with
+    /// RS232 TO FBB).
+    fn configure_bird(&mut self, address: Option<u8>) -> Result<(), DeviceError> {
+        let mut commands = vec![
+            Command::Format(RecordFormat::PositionQuaternion),
+            Command::Hemisphere(self.options.hemisphere),
+        ];
+        if let Some(s) = self.options.range.scaling_parameter() {
+            commands.push(Command::change_word(param::POSITION_SCALING, s));
+        }
+        for c in commands {
+            if let Some(a) = address {
+                self.send(&Command::ToFbb(a))?;
+            }
+            self.send(&c)?;
+        }
+        Ok(())
+    }
+
+    /// The multi-bird bring-up (module doc): auto-configure the flock,
+    /// GROUP MODE on, every bird configured, and each one checked in FLOCK
+    /// SYSTEM STATUS.
+    fn configure_flock(&mut self, flock: &[(u8, Tool)], out: &mut Vec<Sample>) -> Result<(), DeviceError> {
+        let units = flock.iter().map(|(a, _)| *a).max().unwrap_or(1);
+        std::thread::sleep(self.options.fbb_settle);
+        self.send(&Command::Change {
+            parameter: param::FBB_AUTO_CONFIG,
+            data: vec![units],
+        })?;
+        std::thread::sleep(self.options.fbb_settle);
+        self.send(&Command::Change {
+            parameter: param::GROUP_MODE,
+            data: vec![1],
+        })?;
+        for &(a, _) in flock {
+            self.configure_bird(Some(a))?;
+        }
+        out.extend(self.drain(true)?);
+        // a record begun before GROUP MODE (shorter by the address byte)
+        // cannot complete: dropped, not reported as garbage
+        self.decoder.reset();
+        let _ = self.decoder.take_skipped();
+        let status = self.examine_with(param::FLOCK_SYSTEM_STATUS, out, false)?;
+        let mut missing = Vec::new();
+        for &(a, tool) in flock {
+            let bits = status.get(usize::from(a) - 1).copied().unwrap_or(0);
+            let what = if bits & 0x80 == 0 {
+                "is not accessible on the FBB"
+            } else if bits & 0x40 == 0 {
+                "is not running"
+            } else if bits & 0x20 == 0 {
+                "has no receiver"
+            } else {
+                continue;
+            };
+            missing.push(format!("the {} bird at FBB address {a} {what}", tool.as_str()));
+        }
+        if !missing.is_empty() {
+            return Err(DeviceError::Device(format!(
+                "Flock of Birds on {}: {} (FLOCK SYSTEM STATUS); check the addresses set on the \
+                 birds' DIP switches and the FBB cabling, or the witness=/receiver= options",
+                self.path,
+                missing.join("; ")
+            )));
+        }
         Ok(())
     }
 
@@ -561,21 +709,34 @@ impl FobTracker {
                         }
                         self.last_point = Some((record, t));
                     }
+                    let Some(tool) = self.tool_of(record.address) else {
+                        let path = &self.path;
+                        let a = record.address.unwrap_or(0);
+                        self.faults.note(
+                            "unknown bird",
+                            || format!("{path}: a record from FBB address {a}, which carries no configured receiver; dropped"),
+                            &mut self.warnings,
+                        );
+                        continue;
+                    };
                     self.prev_sample_t = t;
                     let reading = Reading::from_record(&record, self.options.range);
                     match reading.to_pose(self.options.rotation) {
                         Ok(pose) => {
-                            self.frame += 1;
+                            let k = usize::from(tool == Tool::Witness);
+                            self.frames[k] += 1;
                             self.last_record = Instant::now();
-                            self.last_valid = Some(self.last_record);
-                            self.recent.push_back(t);
+                            self.last_valid[k] = Some(self.last_record);
+                            if tool == Tool::Receiver {
+                                self.recent.push_back(t);
+                            }
                             out.push(Sample {
                                 device: Device::Magnetic,
-                                tool: Tool::Receiver,
+                                tool,
                                 t_host_s: t,
                                 valid: true,
                                 tool_in_device: pose,
-                                frame: Some(self.frame),
+                                frame: Some(self.frames[k]),
                             });
                         }
                         Err(e) => {
@@ -591,6 +752,21 @@ impl FobTracker {
             }
         }
         self.prev_chunk_t = t_read;
+    }
+
+    /// The tool a record's FBB address belongs to: every record is the
+    /// receiver's for a standalone bird; in a flock the receiver's or the
+    /// witness's address (a master may send 0 for itself), else `None`.
+    fn tool_of(&self, address: Option<u8>) -> Option<Tool> {
+        let flock = self.options.flock();
+        if flock.is_empty() {
+            return Some(Tool::Receiver);
+        }
+        let a = match address {
+            Some(0) | None => 1,
+            Some(a) => a,
+        };
+        flock.iter().find(|(b, _)| *b == a).map(|(_, t)| *t)
     }
 
     fn close_port(&mut self) {
@@ -744,13 +920,15 @@ impl Tracker for FobTracker {
     }
 
     fn status(&self) -> DeviceStatus {
-        let visible = self
-            .last_valid
-            .is_some_and(|t| t.elapsed() < Duration::from_secs(1));
+        let visible = |k: usize| self.last_valid[k].is_some_and(|t| t.elapsed() < Duration::from_secs(1));
+        let mut tools_visible = vec![(Tool::Receiver, visible(0))];
+        if self.options.witness_address.is_some() {
+            tools_visible.push((Tool::Witness, visible(1)));
+        }
         DeviceStatus {
             connected: self.port.is_some(),
             rate_hz: self.recent.len() as f64,
-            tools_visible: vec![(Tool::Receiver, visible)],
+            tools_visible,
             message: self.message.clone(),
             faults: self.faults.counts(),
         }
