@@ -9,8 +9,9 @@
 //!   comes within 3 s of it (an alarm before it is a false alarm).
 //!
 //! Prints per configuration and scenario the rate (and its binomial
-//! standard error), the delays (median, 95th percentile), and the rates
-//! pooled over the rig seeds. One JSON line per session to `--json PATH`.
+//! standard error), the delays (median, 95th percentile), the share of
+//! sessions whose combined state said LOCAL (the rod's excess while the
+//! witness held), and the rates pooled over the rig seeds. One JSON line per session to `--json PATH`.
 //!
 //! `cargo run --profile test --example alarm_scenarios -- --sessions 50`.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -63,8 +64,13 @@ struct Args {
     dump: Option<std::path::PathBuf>,
 }
 
+/// Per scenario: the change, sessions, hits, delays (s), sessions saying LOCAL.
+type Row = (Option<WorldChange>, usize, usize, Vec<f64>, usize);
+
 struct Outcome {
     false_alarm: bool,
+    /// The combined state said LOCAL (the rod's excess, the witness holding).
+    local: bool,
     delay_s: Option<f64>,
     max_ratio_before: f64,
 }
@@ -101,6 +107,7 @@ fn session(
     }
     let mut out = Outcome {
         false_alarm: false,
+        local: false,
         delay_s: None,
         max_ratio_before: 0.0,
     };
@@ -111,9 +118,10 @@ fn session(
                 let c = w.correction.receiver_in_transmitter.translation.vector;
                 let o = w.pair.truth.translation.vector;
                 let m = w.pair.measured.translation.vector;
+                let q = w.pair.measured.rotation;
                 writeln!(
                     f,
-                    "{seed},{},{:.4},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{}",
+                    "{seed},{},{:.4},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{},{:.3},{},{:.5},{:.5},{:.5},{:.5}",
                     change.map_or("none", |c| c.label()),
                     w.pair.t_s,
                     if t_change.is_finite() { t_change } else { -1.0 },
@@ -124,7 +132,13 @@ fn session(
                     c.y - o.y,
                     c.z - o.z,
                     w.correction.expected_error_mm,
-                    u8::from(w.correction.inside)
+                    u8::from(w.correction.inside),
+                    st.ratio,
+                    st.state.as_str(),
+                    q.w,
+                    q.i,
+                    q.j,
+                    q.k
                 )
                 .unwrap();
             }
@@ -133,6 +147,7 @@ fn session(
             }
         }
         for e in watch.take_changes() {
+            out.local |= e.status.state == AlarmState::Local;
             if e.status.state == AlarmState::Stale {
                 if e.t_s < t_change {
                     out.false_alarm = true;
@@ -178,11 +193,13 @@ fn main() {
         return;
     }
     let mut json = args.json.as_ref().map(|p| std::fs::File::create(p).unwrap());
-    println!("| style | field | scenario | sessions | flagged / false alarms | delay median / p95 (s) |");
-    println!("|---|---|---|---|---|---|");
+    println!(
+        "| style | field | scenario | sessions | flagged / false alarms | delay median / p95 (s) | LOCAL said |"
+    );
+    println!("|---|---|---|---|---|---|---|");
     for &style in &args.styles {
         for &field in &args.fields {
-            let mut per: Vec<(Option<WorldChange>, usize, usize, Vec<f64>)> = Vec::new();
+            let mut per: Vec<Row> = Vec::new();
             for rig_seed in 1..=args.rigs {
                 let mut options = SimOptions {
                     seed: rig_seed,
@@ -238,6 +255,19 @@ fn main() {
                         )
                         .unwrap();
                     }
+                    let mut m = std::fs::File::create(d.join(format!("em_{tag}.csv"))).unwrap();
+                    for s in v.recording.samples.iter().chain(&w.recording.samples) {
+                        if s.tool == emcal::core::sample::Tool::Receiver && s.valid {
+                            let p = s.tool_in_device.translation.vector;
+                            let q = s.tool_in_device.rotation;
+                            writeln!(
+                                m,
+                                "{:.3},{:.3},{:.3},{:.5},{:.5},{:.5},{:.5}",
+                                p.x, p.y, p.z, q.w, q.i, q.j, q.k
+                            )
+                            .unwrap();
+                        }
+                    }
                     std::fs::File::create(d.join(format!("watch_{tag}.csv"))).unwrap()
                 });
                 eprintln!(
@@ -248,7 +278,7 @@ fn main() {
                     std::iter::once(None).chain(WorldChange::ALL.map(Some)).collect();
                 for (i, change) in scenarios.into_iter().enumerate() {
                     if per.len() <= i {
-                        per.push((change, 0, 0, vec![]));
+                        per.push((change, 0, 0, vec![], 0));
                     }
                     for k in 0..args.sessions {
                         let seed = rig_seed * 100_000 + k;
@@ -268,6 +298,7 @@ fn main() {
                             Some(_) => !o.false_alarm && o.delay_s.is_some_and(|d| d <= 3.0),
                         };
                         row.2 += usize::from(hit);
+                        row.4 += usize::from(o.local);
                         if let Some(d) = o.delay_s {
                             row.3.push(d);
                         }
@@ -275,19 +306,20 @@ fn main() {
                             writeln!(
                                 f,
                                 "{{\"style\":\"{style:?}\",\"field\":\"{field:?}\",\"rig\":{rig_seed},\"scenario\":\"{}\",\
-                                 \"seed\":{seed},\"t_change\":{},\"false_alarm\":{},\"delay_s\":{},\"max_ratio_before\":{:.3}}}",
+                                 \"seed\":{seed},\"t_change\":{},\"false_alarm\":{},\"delay_s\":{},\"max_ratio_before\":{:.3},\"local\":{}}}",
                                 change.map_or("none", |c| c.label()),
                                 if t_change.is_finite() { t_change } else { -1.0 },
                                 o.false_alarm,
                                 o.delay_s.map_or("null".into(), |d| format!("{d:.3}")),
-                                o.max_ratio_before
+                                o.max_ratio_before,
+                                o.local
                             )
                             .unwrap();
                         }
                     }
                 }
             }
-            for (change, n, hits, mut delays) in per {
+            for (change, n, hits, mut delays, local) in per {
                 delays.sort_by(f64::total_cmp);
                 let q = |p: f64| {
                     delays
@@ -297,12 +329,13 @@ fn main() {
                 let rate = hits as f64 / n.max(1) as f64;
                 let se = (rate * (1.0 - rate) / n.max(1) as f64).sqrt();
                 println!(
-                    "| {style:?} | {field:?} | {} | {n} | {:.1}% +- {:.1}% | {} / {} |",
+                    "| {style:?} | {field:?} | {} | {n} | {:.1}% +- {:.1}% | {} / {} | {:.1}% |",
                     change.map_or("unchanged (false alarms)", |c| c.label()),
                     100.0 * rate,
                     100.0 * se,
                     q(0.5).map_or("-".into(), |d| format!("{d:.2}")),
                     q(0.95).map_or("-".into(), |d| format!("{d:.2}")),
+                    100.0 * local as f64 / n.max(1) as f64,
                 );
             }
         }

@@ -2,9 +2,10 @@
 //! scenarios: one calibration per sweep style (pattern D, default field,
 //! latency from the sweeps), then 50 sessions per scenario of the operator
 //! sweeping on while `core::alarm::CalibrationWatch` watches; the truth is
-//! the simulator's own world (changed at a known time or not at all). The
-//! harder field is measured in README (example `alarm_scenarios`), not
-//! asserted: there the model's own error exceeds what the changes do.
+//! the simulator's own world (changed at a known time or not at all). On
+//! the harder field the rod's alarm alone is measured in README (example
+//! `alarm_scenarios`), not asserted: there the model's own error exceeds
+//! what the changes do; with a witness the goals are asserted there too.
 
 use emcal::core::alarm::{AlarmState, CalibrationWatch};
 use emcal::core::calibration::{Calibration, CalibrationOptions, LatencySource, calibrate};
@@ -38,61 +39,88 @@ fn calibrated(style: SweepStyle, field: FieldKind, witness: bool) -> (Rig, Calib
     (rig, cal)
 }
 
+/// What one session showed.
+struct Session {
+    /// Times the calibration was called stale (the combined state).
+    stale_at: Vec<f64>,
+    /// Whether the combined state was ever LOCAL (the rod's excess while
+    /// the witness held).
+    local: bool,
+    /// Times the rod's own alarm was raised.
+    rod_raised: usize,
+}
+
 /// One session: the operator sweeps on (pattern E paths) and the world
-/// changes at `t_change_s` (never for None). Returns the times the
-/// calibration was called stale (by either alarm when there is a witness).
-fn raised_at(
+/// changes at `t_change_s` (never for None).
+fn session(
     rig: &Rig,
     cal: &Calibration,
     change: Option<WorldChange>,
     seed: u64,
     t_change_s: f64,
     end_s: f64,
-) -> Vec<f64> {
+) -> Session {
     let after = change.map_or_else(|| rig.clone(), |c| rig.changed(c, seed));
     let samples: Vec<Sample> = rig
         .live_changing(&after, t_change_s, Pattern::E, 40.0, 1000 + seed, 0.0)
         .take_while(|s| s.t_host_s < end_s)
         .collect();
     let mut watch = CalibrationWatch::new(rig.nominal_setup(), &cal.report);
-    let mut out = vec![];
+    let mut out = Session {
+        stale_at: vec![],
+        local: false,
+        rod_raised: 0,
+    };
     assert_eq!(watch.witness().is_some(), cal.report.witness.is_some());
     for batch in samples.chunks(8) {
         watch.push(batch, &cal.model);
         for e in watch.take_changes() {
-            if e.status.state == AlarmState::Stale {
-                out.push(e.t_s);
+            match e.status.state {
+                AlarmState::Stale => out.stale_at.push(e.t_s),
+                AlarmState::Local => out.local = true,
+                _ => {}
             }
         }
     }
+    out.rod_raised = watch.alarm().summary().raised;
     out
 }
 
 struct Rates {
     false_alarms: usize,
     flagged: [usize; 3],
+    /// Unchanged sessions in which the rod's own alarm was raised, and
+    /// those in which the combined state said LOCAL.
+    rod_raised_unchanged: usize,
+    local_unchanged: usize,
 }
 
-fn rates(style: SweepStyle, witness: bool) -> Rates {
-    let (rig, cal) = calibrated(style, FieldKind::Default, witness);
+fn rates(style: SweepStyle, field: FieldKind, witness: bool) -> Rates {
+    let (rig, cal) = calibrated(style, field, witness);
     let mut r = Rates {
         false_alarms: 0,
         flagged: [0; 3],
+        rod_raised_unchanged: 0,
+        local_unchanged: 0,
     };
     for k in 0..SESSIONS {
-        let raised = raised_at(&rig, &cal, None, k, f64::INFINITY, UNCHANGED_S);
-        r.false_alarms += usize::from(!raised.is_empty());
+        let s = session(&rig, &cal, None, k, f64::INFINITY, UNCHANGED_S);
+        r.false_alarms += usize::from(!s.stale_at.is_empty());
+        r.rod_raised_unchanged += usize::from(s.rod_raised > 0);
+        r.local_unchanged += usize::from(s.local);
         for (i, change) in WorldChange::ALL.into_iter().enumerate() {
             let t_change = 5.0 + (k % 11) as f64;
-            let raised = raised_at(&rig, &cal, Some(change), k, t_change, t_change + WITHIN_S);
+            let s = session(&rig, &cal, Some(change), k, t_change, t_change + WITHIN_S);
             // flagged: raised after the change, not before it
-            let ok = raised.first().is_some_and(|t| *t >= t_change);
+            let ok = s.stale_at.first().is_some_and(|t| *t >= t_change);
             r.flagged[i] += usize::from(ok);
         }
     }
     eprintln!(
-        "{style:?}, witness {witness}: false alarms {}/{SESSIONS} in {UNCHANGED_S} s; flagged within {WITHIN_S} s: {:?} of {SESSIONS} ({:?})",
+        "{style:?}, {field:?}, witness {witness}: false alarms {}/{SESSIONS} in {UNCHANGED_S} s (rod raised in {}, LOCAL in {}); flagged within {WITHIN_S} s: {:?} of {SESSIONS} ({:?})",
         r.false_alarms,
+        r.rod_raised_unchanged,
+        r.local_unchanged,
         r.flagged,
         WorldChange::ALL.map(|c| c.label())
     );
@@ -106,7 +134,7 @@ fn rates(style: SweepStyle, witness: bool) -> Rates {
 /// of 50 swaying), so their bounds here are what is reached, not the goal. With a witness receiver on the table
 /// every goal is met.
 fn check(style: SweepStyle, witness: bool) {
-    let r = rates(style, witness);
+    let r = rates(style, FieldKind::Default, witness);
     let n = SESSIONS as f64;
     let (metal, shift) = if witness { (0.95, 0.95) } else { (0.8, 0.6) };
     assert!(
@@ -144,6 +172,29 @@ fn the_alarm_flags_changed_worlds_within_3_s_and_holds_in_unchanged_ones_straigh
 #[test]
 fn with_a_witness_receiver_on_the_table_every_change_is_flagged_within_3_s() {
     check(SweepStyle::Straight, true);
+}
+
+/// The harder field (a metal object by a corner): the model's error near
+/// the object is 30-60 mm where its held-out errors showed 5-15 mm, and
+/// the rod's alarm fires in unchanged sessions that pass there (11-14%,
+/// README). With a witness the witness decides whether the world changed:
+/// every goal holds, and each unchanged session in which the rod's alarm
+/// fired says LOCAL (a correction poor at that place) instead of STALE.
+#[test]
+fn on_the_harder_field_the_witness_decides_and_the_rods_excess_is_local() {
+    let r = rates(SweepStyle::Swaying, FieldKind::Harder, true);
+    let n = SESSIONS as f64;
+    assert!(
+        r.false_alarms as f64 / n <= 0.02,
+        "{} false alarms",
+        r.false_alarms
+    );
+    for (i, label) in WorldChange::ALL.map(|c| c.label()).iter().enumerate() {
+        assert!(r.flagged[i] as f64 / n >= 0.95, "{label}: {}", r.flagged[i]);
+    }
+    // the sessions exercise the spot, and none of them goes unreported
+    assert!(r.rod_raised_unchanged >= 1);
+    assert_eq!(r.local_unchanged, r.rod_raised_unchanged);
 }
 
 /// `emcal serve` with the optical tracker: the EM and optical rows of one

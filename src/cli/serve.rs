@@ -22,7 +22,9 @@
 //! samples are paired with the optical ones (the model's latency), and
 //! every change of the alarm's state goes to all clients as a STATUS under
 //! `--alarm-name`: code 1 `HOLDS` when the calibration holds, code 10
-//! (configuration error) `STALE` when it does not, the subcode the windowed
+//! (configuration error) `STALE` when it does not, code 1 `LOCAL` when a
+//! witness holds but the rod's correction is poor where it is
+//! (`core::alarm::AlarmState::Local`), the subcode the windowed
 //! residual in micrometres, the message "STALE calibration: residual X mm
 //! vs expected Y mm", and v3 metadata `CalibrationStatus`, `residual_mm`,
 //! `expected_mm`, `CalibrationSource` (`rod` or `witness`). Every v3

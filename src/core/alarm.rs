@@ -32,6 +32,10 @@
 //! normal one in between for [`AlarmOptions::gross_persist_s`] make the
 //! calibration stale.
 //!
+//! With a witness receiver ([`CalibrationWatch::with_witness`]) the witness
+//! decides whether the world changed, and the rod's excess alone is
+//! [`AlarmState::Local`]: a place the model corrects poorly.
+//!
 //! The tolerance, 1.8, is the error map's own accuracy (its true /
 //! expected ratio at the 90th percentile: 1.3-2.2 on the simulator's
 //! pattern D calibrations; about 1.5 before the map was built from the
@@ -146,6 +150,14 @@ pub enum AlarmState {
     Holds,
     /// The calibration is stale.
     Stale,
+    /// The rod's residual is past what the model promised here while the
+    /// witness receiver holds: the field is as calibrated, the correction
+    /// is poor at this place (a sharp feature of the field the model
+    /// smooths over, a rod orientation the sweeps did not show), or a
+    /// change too local for the witness to feel. Only the combined state
+    /// of a [`CalibrationWatch`] with a witness says this; without one,
+    /// the rod's excess is [`AlarmState::Stale`].
+    Local,
 }
 
 impl AlarmState {
@@ -154,6 +166,7 @@ impl AlarmState {
             AlarmState::Waiting => "WAITING",
             AlarmState::Holds => "HOLDS",
             AlarmState::Stale => "STALE",
+            AlarmState::Local => "LOCAL",
         }
     }
 }
@@ -209,6 +222,7 @@ impl AlarmStatus {
                 AlarmState::Waiting => "calibration check: waiting for the witness receiver".into(),
                 AlarmState::Holds => format!("calibration holds: {nums}"),
                 AlarmState::Stale => format!("STALE calibration: {nums}"),
+                AlarmState::Local => format!("calibration holds: {nums}"),
             };
         }
         let nums = format!(
@@ -219,6 +233,9 @@ impl AlarmStatus {
             AlarmState::Waiting => "calibration check: waiting for the optical tracker to see the rod".into(),
             AlarmState::Holds => format!("calibration holds: {nums}"),
             AlarmState::Stale => format!("STALE calibration: {nums}"),
+            AlarmState::Local => format!(
+                "correction poor here: {nums} (the witness has not moved: the field is as calibrated)"
+            ),
         }
     }
 }
@@ -561,8 +578,19 @@ impl WitnessReference {
 /// Live pairing, correction and the alarm together: what the verify step
 /// and `serve` run on the samples of both trackers. With a witness
 /// reference in the fit report, the witness receiver's samples are watched
-/// too, and the calibration is stale when either alarm says so
-/// ([`Self::status`], [`Self::take_changes`]).
+/// too, and the witness decides whether the field changed: the
+/// calibration is stale when the witness says so, and the rod's excess
+/// while the witness holds is [`AlarmState::Local`], a correction poor at
+/// that place rather than a changed world ([`Self::status`],
+/// [`Self::take_changes`]). Without a witness (or before it is seen) the
+/// rod's alarm alone says stale.
+///
+/// Why: on the simulator's harder field (a metal object by a corner) the
+/// model's error near the object is 30-60 mm where the calibration's
+/// held-out errors, a few mm from the live path, showed 5-15 mm; 11-14%
+/// of unchanged 60 s sessions passed such a spot and the rod's alarm
+/// fired, while the witness alone flagged 99-100% of the changes with no
+/// false alarm on both fields (README, "Stale-calibration alarm").
 #[derive(Debug, Clone)]
 pub struct CalibrationWatch {
     pairing: LivePairing,
@@ -628,16 +656,23 @@ impl CalibrationWatch {
         self.witness.as_ref().map(|(r, a)| (r, a))
     }
 
-    /// Both alarms in one: the stale one if either is (the witness first),
-    /// else the rod's unless it is still waiting and the witness is not.
+    /// Both alarms in one: the witness's when it is stale; the rod's
+    /// excess as [`AlarmState::Local`] while the witness holds; else the
+    /// rod's, unless it is still waiting and the witness is not.
     pub fn status(&self) -> AlarmStatus {
         let rod = self.alarm.status();
         match &self.witness {
             Some((_, w)) => {
                 let w = w.status();
-                let pick_witness = w.state == AlarmState::Stale
-                    || (rod.state == AlarmState::Waiting && w.state != AlarmState::Waiting);
-                if pick_witness { w } else { rod }
+                match (rod.state, w.state) {
+                    (_, AlarmState::Stale) => w,
+                    (AlarmState::Stale, AlarmState::Holds) => AlarmStatus {
+                        state: AlarmState::Local,
+                        ..rod
+                    },
+                    (AlarmState::Waiting, AlarmState::Holds) => w,
+                    _ => rod,
+                }
             }
             None => rod,
         }

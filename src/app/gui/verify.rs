@@ -98,7 +98,8 @@ pub(super) fn show(app: &mut EmcalApp, ui: &mut egui::Ui) {
 }
 
 /// The stale-calibration alarm: "calibration holds: residual X mm vs
-/// expected Y mm" in green, or a red banner when it is stale.
+/// expected Y mm" in green, a red banner when it is stale, an amber one
+/// when the correction is poor where the rod is while the witness holds.
 fn alarm_line(ui: &mut egui::Ui, a: &AlarmStatus) {
     let text = RichText::new(a.describe()).size(20.0);
     match a.state {
@@ -115,5 +116,56 @@ fn alarm_line(ui: &mut egui::Ui, a: &AlarmStatus) {
                  promised: something changed (bed, metal, transmitter). Recalibrate.",
             );
         }),
+        AlarmState::Local => widgets::alert_frame(ui, false, |ui| {
+            ui.label(text.strong().color(widgets::AMBER));
+            ui.label(
+                "The witness receiver has not moved, so the field is as it was at calibration, \
+                 but here the model corrects worse than it promised (a sharp spot of the field, \
+                 or a rod orientation the sweeps did not show). Trust positions here less; sweep \
+                 this place more and recalibrate if you work here.",
+            );
+        }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use egui_kittest::Harness;
+    use egui_kittest::kittest::Queryable;
+
+    /// Which of `texts` the alarm line shows for `status`.
+    fn shows(status: AlarmStatus, texts: &[&str]) -> Vec<bool> {
+        let mut h = Harness::new_ui(move |ui| alarm_line(ui, &status));
+        h.run();
+        texts
+            .iter()
+            .map(|t| h.query_by_label_contains(t).is_some())
+            .collect()
+    }
+
+    #[test]
+    fn a_local_excess_is_an_amber_warning_not_a_call_to_recalibrate() {
+        let status = |state| AlarmStatus {
+            state,
+            residual_mm: 36.0,
+            expected_mm: 9.5,
+            ratio: 2.1,
+            ..AlarmStatus::default()
+        };
+        let texts = [
+            "correction poor here: residual 36.0 mm vs expected 9.5 mm",
+            "witness receiver has not moved",
+            "STALE calibration: residual 36.0 mm",
+            "Recalibrate.",
+        ];
+        assert_eq!(
+            shows(status(AlarmState::Local), &texts),
+            [true, true, false, false]
+        );
+        assert_eq!(
+            shows(status(AlarmState::Stale), &texts),
+            [false, false, true, true]
+        );
     }
 }

@@ -61,7 +61,13 @@ impl ReportContext {
                 match (rod, witness) {
                     (Some(r), w) => {
                         let mut section = alarm_section(&r);
-                        section.paragraphs.extend(w.map(|w| witness_paragraph(&w)));
+                        if let Some(w) = w {
+                            section.paragraphs.push(witness_paragraph(&w));
+                            section.paragraphs.push(
+                                "With the witness watched, it decides whether the field changed:                                  the rod's alarm raised while the witness held means the correction                                  was poor at that place (LOCAL), not a stale calibration."
+                                    .into(),
+                            );
+                        }
                         Some(section)
                     }
                     (None, Some(w)) => Some(ReportSection {
