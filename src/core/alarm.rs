@@ -233,9 +233,7 @@ impl AlarmStatus {
             AlarmState::Waiting => "calibration check: waiting for the optical tracker to see the rod".into(),
             AlarmState::Holds => format!("calibration holds: {nums}"),
             AlarmState::Stale => format!("STALE calibration: {nums}"),
-            AlarmState::Local => format!(
-                "correction poor here: {nums} (the witness has not moved: the field is as calibrated)"
-            ),
+            AlarmState::Local => format!("correction poor here: {nums} (the witness has not moved)"),
         }
     }
 }

@@ -119,10 +119,11 @@ fn alarm_line(ui: &mut egui::Ui, a: &AlarmStatus) {
         AlarmState::Local => widgets::alert_frame(ui, false, |ui| {
             ui.label(text.strong().color(widgets::AMBER));
             ui.label(
-                "The witness receiver has not moved, so the field is as it was at calibration, \
-                 but here the model corrects worse than it promised (a sharp spot of the field, \
-                 or a rod orientation the sweeps did not show). Trust positions here less; sweep \
-                 this place more and recalibrate if you work here.",
+                "The witness receiver has not moved, so the field is most likely as it was at \
+                 calibration and the model corrects worse here than it promised (a sharp spot of \
+                 the field, or a rod orientation the sweeps did not show): trust positions here \
+                 less. If this shows wherever the rod goes, something changed near the volume but \
+                 away from the witness: recalibrate.",
             );
         }),
     }
@@ -158,14 +159,15 @@ mod tests {
             "witness receiver has not moved",
             "STALE calibration: residual 36.0 mm",
             "Recalibrate.",
+            "wherever the rod goes",
         ];
         assert_eq!(
             shows(status(AlarmState::Local), &texts),
-            [true, true, false, false]
+            [true, true, false, false, true]
         );
         assert_eq!(
             shows(status(AlarmState::Stale), &texts),
-            [false, false, true, true]
+            [false, false, true, true, false]
         );
     }
 }
