@@ -10,6 +10,9 @@
 #   CALLGRIND=1   also count instructions per row with valgrind's callgrind
 #                 (repeatable on a loaded machine, unlike wall time): the
 #                 difference between runs on ROWS/10 and ROWS/5 rows, per row
+#   DIGITS=tracker  numbers as trackers print them (t in ms, positions to
+#                 0.01 mm, quaternions to 4 decimals, as NDI's BX/TX replies)
+#                 instead of Python's shortest round-trip (17 digits)
 #   EMCAL_BIN=path  measure that binary instead of building one
 #   COMPARE=path    also that binary (e.g. an older build), runs alternating
 #   OVERWRITE=1   each run replaces the previous run's output (the kernel
@@ -43,18 +46,20 @@ import json, sys
 m = json.load(open(sys.argv[1]))['model']
 print('; '.join(k + ' ' + json.dumps(m[k]['family']) for k in ('position', 'orientation')))" "$work/model.json")
 # rows like a tracker's: 40 Hz timestamps, positions in the volume, unit
-# quaternions, all with Python's shortest round-trip digits
+# quaternions, all with Python's shortest round-trip digits (or DIGITS)
 gen() {
-python3 - "$1" "$2" <<'PY'
+python3 - "$1" "$2" "${DIGITS:-shortest}" <<'PY'
 import math, random, sys
 random.seed(13)
-path, n = sys.argv[1], int(sys.argv[2])
+path, n, digits = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+row = ("%.3f,1,%.2f,%.2f,%.2f,%.4f,%.4f,%.4f,%.4f\n" if digits == "tracker"
+       else "%r,1,%r,%r,%r,%r,%r,%r,%r\n")
 with open(path, "w") as f:
     f.write("t,valid,x,y,z,qw,qx,qy,qz\n")
     for i in range(n):
         a = random.uniform(0, 2 * math.pi)
         h = random.uniform(0, 0.7)
-        f.write("%r,1,%r,%r,%r,%r,%r,%r,%r\n" % (
+        f.write(row % (
             1.7e9 + 0.025 * i, random.uniform(-100, 100), random.uniform(-100, 100),
             200 + random.uniform(-10, 10), math.cos(h), math.sin(h) * math.cos(a),
             math.sin(h) * math.sin(a), 0.0))
