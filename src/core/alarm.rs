@@ -151,8 +151,8 @@ pub enum AlarmState {
     /// The calibration is stale.
     Stale,
     /// The rod's residual is past what the model promised here while the
-    /// witness receiver holds: the field is as calibrated, the correction
-    /// is poor at this place (a sharp feature of the field the model
+    /// witness receiver holds: most likely the field is as calibrated and
+    /// the correction is poor at this place (a sharp feature of the field the model
     /// smooths over, a rod orientation the sweeps did not show), or a
     /// change too local for the witness to feel. Only the combined state
     /// of a [`CalibrationWatch`] with a witness says this; without one,
@@ -587,8 +587,9 @@ impl WitnessReference {
 /// model's error near the object is 30-60 mm where the calibration's
 /// held-out errors, a few mm from the live path, showed 5-15 mm; 11-14%
 /// of unchanged 60 s sessions passed such a spot and the rod's alarm
-/// fired, while the witness alone flagged 99-100% of the changes with no
-/// false alarm on both fields (README, "Stale-calibration alarm").
+/// fired, while the witness alone flagged 98.5-100% of the changes with
+/// no false alarm on both fields (4 rigs; README, "Stale-calibration
+/// alarm").
 #[derive(Debug, Clone)]
 pub struct CalibrationWatch {
     pairing: LivePairing,
