@@ -155,7 +155,6 @@ fn refuse_missing_inverse(check: &InverseCheck, spacing_mm: f64, allow: bool) ->
         return Ok(());
     }
     let allow = allow || check.acceptable();
-    let [x, y, z] = check.worst_at_mm;
     let at = |v: [f64; 3]| format!("({:.1}, {:.1}, {:.1})", v[0], v[1], v[2]);
     let why = if let Some((a, b)) = check.ambiguous_example {
         format!(
@@ -181,11 +180,12 @@ fn refuse_missing_inverse(check: &InverseCheck, spacing_mm: f64, allow: bool) ->
     };
     let what = format!(
         "the .h5 transform misses the correction by more than {INVERSE_MISS_MM} mm at {} of {} readings \
-         inside the model's region ({:.2}%; worst {:.1} mm, at reading ({x:.1}, {y:.1}, {z:.1}) mm): {why}",
+         inside the model's region ({:.2}%; worst {:.1} mm, at reading {} mm): {why}",
         check.missed,
         check.points,
         100.0 * check.missed_share(),
-        check.worst_mm
+        check.worst_mm,
+        at(check.worst_at_mm)
     );
     if allow {
         let because = if check.acceptable() {

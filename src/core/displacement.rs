@@ -217,16 +217,24 @@ pub(crate) fn near_inside(geometry: GridGeometry, inside: &[bool]) -> Vec<bool> 
         .collect()
 }
 
+/// [`export_box`] with `padding_mm` checked (finite, >= 0).
+pub(crate) fn padded_export_box(
+    model: &DistortionModel,
+    padding_mm: f64,
+) -> Result<([f64; 3], [f64; 3]), GridError> {
+    if !(padding_mm.is_finite() && padding_mm >= 0.0) {
+        return Err(GridError::Padding(padding_mm));
+    }
+    Ok(export_box(model, padding_mm))
+}
+
 /// The whole export grid of a model: [`export_box`] + [`grid_over`] + [`sample`].
 pub fn displacement_grid(
     model: &DistortionModel,
     padding_mm: f64,
     spacing_mm: f64,
 ) -> Result<DisplacementGrid, GridError> {
-    if !(padding_mm.is_finite() && padding_mm >= 0.0) {
-        return Err(GridError::Padding(padding_mm));
-    }
-    let (lo, hi) = export_box(model, padding_mm);
+    let (lo, hi) = padded_export_box(model, padding_mm)?;
     Ok(sample(model, grid_over(lo, hi, spacing_mm)?))
 }
 
@@ -237,18 +245,6 @@ pub fn displacement_grid(
 /// interpolator gives there, where its error is largest). 0 without
 /// such cells.
 pub fn interpolation_error_mm(model: &DistortionModel, grid: &DisplacementGrid) -> f64 {
-    cell_centre_error_mm(grid, |p| {
-        model
-            .region
-            .inside(p)
-            .then(|| transmitter_to_lps(correction_at(model, p)))
-    })
-}
-
-/// The largest distance, over the cells of `grid` where `want` (at the
-/// cell's centre, transmitter frame) gives the exact LPS vector, between it
-/// and the mean of the cell's eight corners.
-fn cell_centre_error_mm(grid: &DisplacementGrid, want: impl Fn([f64; 3]) -> Option<[f64; 3]>) -> f64 {
     let g = &grid.geometry;
     let [nx, ny, nz] = g.dims;
     let mut worst: f64 = 0.0;
@@ -257,15 +253,17 @@ fn cell_centre_error_mm(grid: &DisplacementGrid, want: impl Fn([f64; 3]) -> Opti
             for i in 0..nx.saturating_sub(1) {
                 let lps: [f64; 3] =
                     std::array::from_fn(|a| g.origin_lps_mm[a] + ([i, j, k][a] as f64 + 0.5) * g.spacing_mm);
-                let Some(want) = want(lps_to_transmitter(lps)) else {
+                let p = lps_to_transmitter(lps);
+                if !model.region.inside(p) {
                     continue;
-                };
+                }
                 let mut mean = [0.0; 3];
                 for c in 0..8 {
                     let (a, b, d) = (i + (c & 1), j + ((c >> 1) & 1), k + ((c >> 2) & 1));
                     let v = grid.values_lps_mm[a + nx * (b + ny * d)];
                     (0..3).for_each(|x| mean[x] += v[x] / 8.0);
                 }
+                let want = transmitter_to_lps(correction_at(model, p));
                 let e = (0..3).map(|x| (mean[x] - want[x]).powi(2)).sum::<f64>().sqrt();
                 worst = worst.max(e);
             }

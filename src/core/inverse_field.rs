@@ -28,7 +28,8 @@
 use crate::core::coverage::SampledRegion;
 use crate::core::displacement::{
     AUTO_SPACINGS_MM, AUTO_TOLERANCE_MM, DisplacementGrid, GridError, GridGeometry, MAX_NODES, export_box,
-    grid_over, interpolate_lps, lps_to_transmitter, near_inside, nodes, transmitter_to_lps,
+    grid_over, interpolate_lps, lps_to_transmitter, near_inside, nodes, padded_export_box,
+    transmitter_to_lps,
 };
 use crate::core::model::DistortionModel;
 
@@ -323,11 +324,8 @@ pub fn inverse_geometry(
     padding_mm: f64,
     spacing_mm: f64,
 ) -> Result<GridGeometry, GridError> {
-    if !(padding_mm.is_finite() && padding_mm >= 0.0) {
-        return Err(GridError::Padding(padding_mm));
-    }
     let c = Correction { model };
-    let (mut lo, mut hi) = export_box(model, padding_mm);
+    let (mut lo, mut hi) = padded_export_box(model, padding_mm)?;
     for m in region_readings(model)? {
         let t = c.limited(m);
         for a in 0..3 {

@@ -310,6 +310,7 @@ impl Bird {
                     Err(std::sync::mpsc::TryRecvError::Empty) => break,
                 }
             }
+            let busy = self.streaming && !self.muted && self.has_queued();
             let Some(master) = self.master.as_mut() else {
                 // Port closed: only wait for Stop.
                 match rx.recv() {
@@ -317,9 +318,6 @@ impl Bird {
                     Ok(_) => continue,
                 }
             };
-            let busy = self.streaming
-                && !self.muted
-                && (!self.queue.is_empty() || (self.group_mode && !self.witness_queue.is_empty()));
             let wait = if busy {
                 self.next_due
                     .saturating_duration_since(Instant::now())
@@ -530,28 +528,6 @@ impl Bird {
         !self.queue.is_empty() || (self.group_mode && !self.witness_queue.is_empty())
     }
 
-    /// The witness bird's record (group mode), logged as such.
-    fn send_witness_record(&mut self, p: Pose, from_queue: bool) {
-        let Some(address) = self.config.witness_address else {
-            return;
-        };
-        let reading = Reading::from_pose(&p, self.config.rotation);
-        let Ok(mut record) = reading.to_record(self.config.range) else {
-            return;
-        };
-        record.address = Some(address);
-        let (m, cv) = &*self.shared;
-        if let Ok(mut s) = m.lock() {
-            s.served_witness.push(p);
-            if from_queue {
-                s.queued = s.queued.saturating_sub(1);
-            }
-        }
-        cv.notify_all();
-        self.write(&record.encode(self.layout()));
-        self.witness_last = p;
-    }
-
     fn layout(&self) -> RecordLayout {
         RecordLayout {
             button: false,
@@ -559,30 +535,54 @@ impl Bird {
         }
     }
 
-    /// Put one record on the wire (after any pending garbage) and log it.
+    /// Put one record of the master (the rod's receiver) on the wire,
+    /// after any pending garbage, and log it.
     fn send_record(&mut self, p: Pose, from_queue: bool) {
         let garbage = std::mem::take(&mut self.garbage);
         if !garbage.is_empty() {
             self.write(&garbage);
         }
+        if self.send_bird_record(1, p, from_queue) {
+            self.last = p;
+        }
+    }
+
+    /// The witness bird's record (group mode), logged as such.
+    fn send_witness_record(&mut self, p: Pose, from_queue: bool) {
+        if let Some(address) = self.config.witness_address
+            && self.send_bird_record(address, p, from_queue)
+        {
+            self.witness_last = p;
+        }
+    }
+
+    /// Encode `p` as a record of the bird at `address` (the address byte
+    /// only in group mode), log it as served (before writing: the driver
+    /// may decode it before we return) and write it. False when the pose
+    /// has no record (out of range): nothing is written.
+    fn send_bird_record(&mut self, address: u8, p: Pose, from_queue: bool) -> bool {
         let reading = Reading::from_pose(&p, self.config.rotation);
         let record = reading.to_record(self.config.range);
-        // Log before writing: the driver may decode it before we return.
         let (m, cv) = &*self.shared;
         if let Ok(mut s) = m.lock() {
             if record.is_ok() {
-                s.served.push(p);
+                if address == 1 {
+                    s.served.push(p);
+                } else {
+                    s.served_witness.push(p);
+                }
             }
             if from_queue {
                 s.queued = s.queued.saturating_sub(1);
             }
         }
         cv.notify_all();
-        if let Ok(mut record) = record {
-            record.address = Some(1);
-            self.write(&record.encode(self.layout()));
-            self.last = p;
-        }
+        let Ok(mut record) = record else {
+            return false;
+        };
+        record.address = Some(address);
+        self.write(&record.encode(self.layout()));
+        true
     }
 
     fn write(&mut self, bytes: &[u8]) {

@@ -758,15 +758,22 @@ impl FobTracker {
     /// receiver's for a standalone bird; in a flock the receiver's or the
     /// witness's address (a master may send 0 for itself), else `None`.
     fn tool_of(&self, address: Option<u8>) -> Option<Tool> {
-        let flock = self.options.flock();
-        if flock.is_empty() {
+        let Some(witness) = self.options.witness_address else {
             return Some(Tool::Receiver);
-        }
-        let a = match address {
-            Some(0) | None => 1,
-            Some(a) => a,
         };
-        flock.iter().find(|(b, _)| *b == a).map(|(_, t)| *t)
+        match address {
+            Some(0) | None => Some(1),
+            a => a,
+        }
+        .and_then(|a| {
+            if a == self.options.receiver_address {
+                Some(Tool::Receiver)
+            } else if a == witness {
+                Some(Tool::Witness)
+            } else {
+                None
+            }
+        })
     }
 
     fn close_port(&mut self) {
