@@ -606,6 +606,7 @@ fn sample_model() -> (DistortionModel, FitReport) {
             non_physical: 1,
             spikes: 4,
             residual_outliers: 2,
+            misfit: 1,
         },
         volume: volume(),
         coverage_fraction: 0.85,

@@ -392,6 +392,14 @@ pub const ERROR_MAP_SIGMA_MM: f64 = 25.0;
 /// the point's fold, noise taken out) to the mean error of the final model
 /// (fitted on all folds) at that place.
 pub const ERROR_MAP_FACTOR: f64 = 0.92;
+/// Width of the Gaussian weights of the misfit pairs in the error map
+/// (mm; [`robust::in_runs`]). Narrower than [`ERROR_MAP_SIGMA_MM`]: they
+/// lie where the field is steepest, and its error falls off within a few
+/// cm. With the 25 mm of the other samples the harder field's estimate
+/// was 1.1-2.2x the true error (9 of 36 C-E runs within +-30%); with 10
+/// mm, 0.68-1.72x (31 of 36; 28 of 36 without them), the per-pose 90th
+/// percentile of true / expected <= 1.5 on 14 of 36 (13 without).
+pub const MISFIT_SIGMA_MM: f64 = 10.0;
 /// Smallest value of the error map (mm).
 pub const ERROR_MAP_FLOOR_MM: f64 = 0.05;
 /// Degree of the polynomial basis whose leverage shapes the error map
@@ -641,6 +649,20 @@ pub fn fit_pairs(
             .collect()
     };
     let n_flagged: usize = flagged.iter().flatten().filter(|b| **b).count();
+    // the rejected pairs that come in runs along a sweep mark a place the
+    // model cannot follow (not a bad sample): their errors under the final
+    // model, which never saw them, go into the error map
+    let misfit: Vec<Pair> = per_sweep
+        .iter()
+        .zip(&flagged)
+        .flat_map(|(s, f)| {
+            robust::in_runs(f)
+                .into_iter()
+                .zip(s)
+                .filter(|(run, _)| *run)
+                .map(|(_, p)| *p)
+        })
+        .collect();
     if n_flagged > 0 {
         per_sweep = per_sweep
             .into_iter()
@@ -654,6 +676,7 @@ pub fn fit_pairs(
             })
             .collect();
         rejected.residual_outliers = n_flagged;
+        rejected.misfit = misfit.len();
         fitted = fit_once(&per_sweep, volume, options)?;
     }
     let map_held_out = held_out_schemes(&fitted, &per_sweep);
@@ -683,6 +706,21 @@ pub fn fit_pairs(
     // one (pessimistic in its own way); the map of the smaller mean is kept
     let noise2 = cv.noise_position_rms_mm.powi(2);
     let slope = correction_slope(&model, &points);
+    let misfit_points: Vec<[f64; 3]> = misfit.iter().map(measured_position).collect();
+    let misfit_held: Vec<HeldOutPoint> = misfit
+        .iter()
+        .zip(crate::core::coverage::nearest_distances_mm(
+            &points,
+            &misfit_points,
+            200.0,
+        ))
+        .map(|(p, d)| HeldOutPoint {
+            measured_mm: measured_position(p),
+            error_mm: residual_of(&model, p),
+            scored: true,
+            distance_mm: d,
+        })
+        .collect();
     // the estimate: the error map's mean over the target volume, where
     // the truth grid of the paper's protocol lies
     let lattice: Vec<[f64; 3]> = volume_lattice(&volume)
@@ -701,18 +739,19 @@ pub fn fit_pairs(
             }
         };
         let g2 = distance_growth(&held, noise2);
-        let samples: Vec<([f64; 3], f64)> = held
-            .iter()
-            .map(|h| {
-                let model_sq = h.error_mm * h.error_mm - noise2 - g2 * h.distance_mm * h.distance_mm;
-                (h.measured_mm, model_sq)
-            })
-            .collect();
+        let sample = |h: &HeldOutPoint| {
+            let model_sq = h.error_mm * h.error_mm - noise2 - g2 * h.distance_mm * h.distance_mm;
+            (h.measured_mm, model_sq)
+        };
+        let samples: Vec<([f64; 3], f64)> = held.iter().map(|h| sample(h)).collect();
+        let local: Vec<([f64; 3], f64)> = misfit_held.iter().map(sample).collect();
         let mut region = model.region.clone();
         let Some(base) = region.error_map_base(
             &samples,
+            &local,
             &points,
             ERROR_MAP_SIGMA_MM,
+            MISFIT_SIGMA_MM,
             g2,
             ERROR_MAP_FLOOR_MM,
             ERROR_MAP_FACTOR,
@@ -815,11 +854,20 @@ pub fn fit_pairs(
     if rejected.total() > 0 {
         warnings.push(format!(
             "{} pairs rejected as bad samples: {} non-physical, {} spikes against their neighbours in time, \
-             {} far outside the model's residuals",
+             {} far outside the model's residuals{}",
             rejected.total(),
             rejected.non_physical,
             rejected.spikes,
-            rejected.residual_outliers
+            rejected.residual_outliers,
+            if rejected.misfit > 0 {
+                format!(
+                    " ({} of them in runs along a sweep: a place the model cannot follow, such as metal close \
+                     by; the error map counts them there)",
+                    rejected.misfit
+                )
+            } else {
+                String::new()
+            }
         ));
     }
     if coverage_fraction < POOR_COVERAGE {

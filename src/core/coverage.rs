@@ -749,14 +749,20 @@ impl SampledRegion {
     /// (measured position, model-error squared at the data, mm^2), `d(c)`
     /// the distance from `c` to the nearest of `data_mm` and `g2` how fast
     /// the squared error grows with that distance; where the weights are
-    /// too thin, `b2` is the nearest such value. The expensive part (blur,
+    /// too thin, `b2` is the nearest such value. `local` samples (pairs the
+    /// model cannot follow, left out of the fit) join that mean with
+    /// narrower weights (`local_sigma_mm`), as what they show does not
+    /// reach far. The expensive part (blur,
     /// nearest data); [`Self::apply_error_map`] makes the map from it, and
     /// can reshape it cheaply. None with no samples or voxels.
+    #[allow(clippy::too_many_arguments)]
     pub fn error_map_base(
         &self,
         samples: &[([f64; 3], f64)],
+        local: &[([f64; 3], f64)],
         data_mm: &[[f64; 3]],
         sigma_mm: f64,
+        local_sigma_mm: f64,
         g2: f64,
         floor_mm: f64,
         factor: f64,
@@ -765,19 +771,32 @@ impl SampledRegion {
         if total == 0 || samples.is_empty() {
             return None;
         }
-        let mut sum = vec![0.0f64; total];
-        let mut count = vec![0.0f64; total];
-        for (p, e2) in samples {
-            if let Some(i) = self.voxel_of(*p)
-                && e2.is_finite()
-            {
-                sum[i] += e2;
-                count[i] += 1.0;
+        // per voxel, the Gaussian-weighted sums of the samples' values and
+        // of their weights
+        let weighted = |set: &[([f64; 3], f64)], sigma_vox: f64| {
+            let mut sum = vec![0.0f64; total];
+            let mut count = vec![0.0f64; total];
+            for (p, e2) in set {
+                if let Some(i) = self.voxel_of(*p)
+                    && e2.is_finite()
+                {
+                    sum[i] += e2;
+                    count[i] += 1.0;
+                }
+            }
+            self.blur(&mut sum, sigma_vox);
+            self.blur(&mut count, sigma_vox);
+            (sum, count)
+        };
+        let sigma_vox = (sigma_mm / self.voxel_mm).max(0.3);
+        let (mut sum, mut count) = weighted(samples, sigma_vox);
+        if !local.is_empty() {
+            let (lsum, lcount) = weighted(local, (local_sigma_mm / self.voxel_mm).max(0.3));
+            for i in 0..total {
+                sum[i] += lsum[i];
+                count[i] += lcount[i];
             }
         }
-        let sigma_vox = (sigma_mm / self.voxel_mm).max(0.3);
-        self.blur(&mut sum, sigma_vox);
-        self.blur(&mut count, sigma_vox);
         // weight of about one point at the kernel's peak
         let peak = 1.0 / ((2.0 * std::f64::consts::PI).sqrt() * sigma_vox).powi(3).max(1.0);
         let known: Vec<u8> = (0..total)

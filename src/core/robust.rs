@@ -13,7 +13,10 @@
 //!    pairs) stands out whatever the model.
 //!
 //! [`residual_outliers`] is the third gate, applied after a first fit: the
-//! pairs the model leaves far from its own residual scale.
+//! pairs the model leaves far from its own residual scale. Those that come
+//! in runs along a sweep ([`in_runs`]) are where the field changes faster
+//! than the model can follow (metal close by): left out of the fit, they
+//! still tell the expected-error map how poor the model is there.
 
 use crate::core::hybrid::Pair;
 use crate::core::model::{orientation_error, position_error};
@@ -29,7 +32,19 @@ pub const SPIKE_HALF_WINDOW: usize = 7;
 /// the median departure is a spike.
 pub const SPIKE_FACTOR: f64 = 8.0;
 /// Residuals beyond this many times the median residual are outliers.
-pub const RESIDUAL_FACTOR: f64 = 6.0;
+///
+/// Where a fit's residuals are noise (a 3-D Gaussian error: Maxwell
+/// distributed, median 1.54 sigma), 4x the median is 6.2 sigma, which one
+/// pair in ~10^8 exceeds: no clean pair is lost (none of the simulator's
+/// default-field sweeps loses one at its noise x1 or x2; 0-0.9% at x0.11).
+/// What it removes is the pairs the smooth model cannot follow, by metal
+/// close to the volume, which otherwise pull the fit everywhere else: on
+/// the simulator's harder field it removes 1-9% of the pairs (up to 15% at
+/// low noise), and the mean error over the volume of patterns B-E falls by
+/// 3-27% against the 6x used until 2026-12-24 (README, "Accuracy"). Those
+/// that come in runs ([`in_runs`]) still speak for their place in the
+/// error map.
+pub const RESIDUAL_FACTOR: f64 = 4.0;
 /// Departures below this never count as spikes (mm; deg for orientation).
 pub const SPIKE_FLOOR_MM: f64 = 0.5;
 /// Neighbours further apart in time than this (s) are not compared.
@@ -45,6 +60,11 @@ pub struct Rejections {
     pub spikes: usize,
     /// Pairs far outside the first fit's residual scale.
     pub residual_outliers: usize,
+    /// Of the residual outliers, those in runs along a sweep ([`in_runs`]):
+    /// a place the model cannot follow rather than bad samples; their
+    /// errors under the final model go into the expected-error map.
+    #[serde(default)]
+    pub misfit: usize,
 }
 
 impl Rejections {
@@ -134,6 +154,43 @@ pub fn residual_outliers(residuals_mm: &[f64]) -> Vec<bool> {
         .collect()
 }
 
+/// Pairs a run of this many or more flagged pairs (of one sweep, in time
+/// order, gaps of one allowed) belongs to mark a place the model cannot
+/// follow; a lone flagged pair is a bad sample.
+pub const MISFIT_RUN: usize = 3;
+
+/// Which flagged pairs of one sweep (in time order) belong to a run of at
+/// least [`MISFIT_RUN`] flagged pairs, a single unflagged pair between two
+/// flagged ones not breaking the run.
+pub fn in_runs(flagged: &[bool]) -> Vec<bool> {
+    let mut out = vec![false; flagged.len()];
+    let mut start = 0;
+    while start < flagged.len() {
+        if !flagged[start] {
+            start += 1;
+            continue;
+        }
+        // extend the run while the next flagged pair is at most two ahead
+        let mut end = start;
+        let mut count = 1;
+        loop {
+            match (flagged.get(end + 1), flagged.get(end + 2)) {
+                (Some(true), _) => end += 1,
+                (Some(false), Some(true)) => end += 2,
+                _ => break,
+            }
+            count += 1;
+        }
+        if count >= MISFIT_RUN {
+            for (i, f) in flagged.iter().enumerate().take(end + 1).skip(start) {
+                out[i] = *f;
+            }
+        }
+        start = end + 1;
+    }
+    out
+}
+
 /// The first two gates on every sweep: the kept pairs and what was removed.
 /// `spike_gate` false skips the second (pairs that are no time series).
 pub fn clean(per_sweep: Vec<Vec<Pair>>, spike_gate: bool) -> (Vec<Vec<Pair>>, Rejections) {
@@ -194,6 +251,19 @@ mod tests {
         let bad = spikes(&s);
         assert!(bad[100] && bad[250]);
         assert_eq!(bad.iter().filter(|b| **b).count(), 2);
+    }
+
+    #[test]
+    fn flagged_pairs_in_runs_are_told_from_lone_ones() {
+        let f = |s: &str| s.chars().map(|c| c == 'x').collect::<Vec<bool>>();
+        // a run of three; three with single gaps; two; a lone one
+        let flagged = f(".xxx..x.x.x...xx...x.");
+        let runs = f(".xxx..x.x.x..........");
+        assert_eq!(in_runs(&flagged), runs);
+        // a gap of two breaks a run
+        assert_eq!(in_runs(&f("xx..x")), f("....."));
+        assert_eq!(in_runs(&f("")), f(""));
+        assert_eq!(in_runs(&f("xxxxx")), f("xxxxx"));
     }
 
     #[test]

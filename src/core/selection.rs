@@ -290,7 +290,7 @@ pub struct SelectionOptions {
 /// Default centre spacings of the spline candidates (mm).
 pub const SPLINE_SPACINGS_MM: [f64; 3] = [40.0, 25.0, 18.0];
 /// Default relative smoothings of the spline candidates, heaviest first.
-pub const SPLINE_SMOOTHINGS: [f64; 4] = [1e-2, 1e-3, 1e-4, 1e-5];
+pub const SPLINE_SMOOTHINGS: [f64; 5] = [1e-2, 1e-3, 1e-4, 1e-5, 1e-6];
 
 /// A fold whose held-out points fall inside their training region fewer
 /// than this many times (or for less than [`MIN_INSIDE_FRACTION`] of its

@@ -394,11 +394,13 @@ fn data(out: &mut String, cal: &Calibration) {
                 "Rejected by the robust gates",
                 format!(
                     "{} in all: {} non-physical, {} spikes against their neighbours in time, {} far outside \
-                     the model's residuals",
+                     the model's residuals ({} of those in runs along a sweep: where the model cannot follow \
+                     the field)",
                     r.rejected.total(),
                     r.rejected.non_physical,
                     r.rejected.spikes,
-                    r.rejected.residual_outliers
+                    r.rejected.residual_outliers,
+                    r.rejected.misfit
                 ),
             ),
             (
