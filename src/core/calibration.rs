@@ -395,11 +395,15 @@ pub const ERROR_MAP_FACTOR: f64 = 0.92;
 /// Width of the Gaussian weights of the misfit pairs in the error map
 /// (mm; [`robust::in_runs`]). Narrower than [`ERROR_MAP_SIGMA_MM`]: they
 /// lie where the field is steepest, and its error falls off within a few
-/// cm. With the 25 mm of the other samples the harder field's estimate
-/// was 1.1-2.2x the true error (9 of 36 C-E runs within +-30%); with 10
-/// mm, 0.68-1.72x (31 of 36; 28 of 36 without them), the per-pose 90th
-/// percentile of true / expected <= 1.5 on 14 of 36 (13 without).
-pub const MISFIT_SIGMA_MM: f64 = 10.0;
+/// cm. On the simulator's harder field (C-E, six seeds, both styles; 36
+/// runs) the estimate is within +-30% of the true error on 28 runs
+/// without them, 31 / 28 / 16 / 9 with 10 / 15 / 20 / 25 mm; the per-pose
+/// 90th percentile of true / expected <= 1.5 on 13 without, 14 / 19 / 22
+/// / 25 with; the rod-alone stale alarm's false alarms on the straight
+/// sweeps (rigs 1-2) 11% before the residual gate at 4x, 27 / 15 / 7%
+/// with 10 / 15 / 20 mm. 15 mm keeps the estimate as it was and makes the
+/// map's local values more honest.
+pub const MISFIT_SIGMA_MM: f64 = 15.0;
 /// Smallest value of the error map (mm).
 pub const ERROR_MAP_FLOOR_MM: f64 = 0.05;
 /// Degree of the polynomial basis whose leverage shapes the error map

@@ -45,6 +45,12 @@ pub const SPIKE_FACTOR: f64 = 8.0;
 /// that come in runs ([`in_runs`]) still speak for their place in the
 /// error map.
 pub const RESIDUAL_FACTOR: f64 = 4.0;
+
+/// The residual gate never takes more than this share of the pairs (the
+/// largest residuals). Beyond it the first fit is too poor to judge by;
+/// the simulator's harder field at low noise, the most it has needed, is
+/// 15%.
+pub const MAX_RESIDUAL_OUTLIER_SHARE: f64 = 0.2;
 /// Departures below this never count as spikes (mm; deg for orientation).
 pub const SPIKE_FLOOR_MM: f64 = 0.5;
 /// Neighbours further apart in time than this (s) are not compared.
@@ -144,13 +150,23 @@ pub fn spikes(pairs: &[Pair]) -> Vec<bool> {
 }
 
 /// Residual outliers: true where a residual (mm) exceeds
-/// [`RESIDUAL_FACTOR`] times the median residual (and 1 mm).
+/// [`RESIDUAL_FACTOR`] times the median residual (and 1 mm), or is not
+/// finite; of the finite ones at most [`MAX_RESIDUAL_OUTLIER_SHARE`] of
+/// all, the largest.
 pub fn residual_outliers(residuals_mm: &[f64]) -> Vec<bool> {
     let mut v: Vec<f64> = residuals_mm.iter().copied().filter(|r| r.is_finite()).collect();
     let m = median(&mut v);
+    let mut limit = (RESIDUAL_FACTOR * m).max(1.0);
+    let most = (MAX_RESIDUAL_OUTLIER_SHARE * residuals_mm.len() as f64).floor() as usize;
+    if v.len() > most && most > 0 {
+        // the residual the largest `most` lie above
+        let k = v.len() - most - 1;
+        let (_, at, _) = v.select_nth_unstable_by(k, f64::total_cmp);
+        limit = limit.max(*at);
+    }
     residuals_mm
         .iter()
-        .map(|r| !r.is_finite() || (m.is_finite() && *r > (RESIDUAL_FACTOR * m).max(1.0)))
+        .map(|r| !r.is_finite() || (m.is_finite() && *r > limit))
         .collect()
 }
 
@@ -277,5 +293,12 @@ mod tests {
         r[8] = f64::NAN;
         let out = residual_outliers(&r);
         assert!(out[7] && out[8] && !out[0]);
+        // 30 of 100 far off: only the largest 20 go
+        let r: Vec<f64> = (0..100)
+            .map(|i| if i < 30 { 10.0 + i as f64 } else { 0.5 })
+            .collect();
+        let out = residual_outliers(&r);
+        assert_eq!(out.iter().filter(|b| **b).count(), 20);
+        assert!(out[10..30].iter().all(|b| *b) && !out[9]);
     }
 }
