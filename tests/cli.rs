@@ -628,8 +628,10 @@ fn fit_with_a_setup_that_carries_its_uncertainty_includes_it_in_the_estimate() {
         (est1 * est1 - (est0 * est0 + share1 * share1)).abs() < 0.35 * est1 * est1,
         "{est0} {share1} {est1}"
     );
+    // a pose is told the RMS: the mean in quadrature, times sqrt(3 pi / 8)
+    let rms_share = emcal::core::coverage::RMS_OVER_MEAN_3D * share1;
     assert!(
-        pose1 > pose0 && ((pose1 * pose1 - pose0 * pose0).sqrt() - share1).abs() < 1e-6,
+        pose1 > pose0 && ((pose1 * pose1 - pose0 * pose0).sqrt() - rms_share).abs() < 1e-6,
         "{pose0} {pose1} {share1}"
     );
     assert!(said.contains("set-up's own error"), "{said}");

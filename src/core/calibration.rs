@@ -5,7 +5,7 @@
 
 use crate::core::alarm::WitnessReference;
 use crate::core::basis::Normalisation;
-use crate::core::coverage::{RegionOptions, SampledRegion, TargetVolume};
+use crate::core::coverage::{MEAN_OVER_RMS_3D, RegionOptions, SampledRegion, TargetVolume};
 use crate::core::hybrid::{HybridOptions, Pair, Setup, SetupUncertainty, build_pairs};
 use crate::core::model::{
     DistortionModel, FieldFamily, PowerCap, measured_position, orientation_error, pair_targets,
@@ -415,9 +415,6 @@ pub const ERROR_MAP_LEVERAGE_DEGREE: u32 = 4;
 const LEVERAGE_SHAPE_EXPONENT: f64 = 0.375;
 /// Bounds of the leverage shape, relative to its median over the volume.
 const LEVERAGE_SHAPE_RANGE: (f64, f64) = (0.25, 4.0);
-/// Mean over RMS of the length of a 3-D isotropic Gaussian error,
-/// `sqrt(8 / (3 pi))`.
-const MEAN_OVER_RMS_3D: f64 = 0.921_317_731_923_561;
 
 /// How fast the squared held-out error grows with the distance to the
 /// training data (mm^2 per mm^2): the least-squares slope of
@@ -575,7 +572,7 @@ impl LeverageShape {
 fn map_mean_mm(region: &SampledRegion, measured_mm: &[[f64; 3]]) -> Option<f64> {
     let (sum, n) = measured_mm
         .iter()
-        .map(|m| region.expected_error_mm(*m))
+        .map(|m| region.mean_error_mm(*m))
         .filter(|v| v.is_finite())
         .fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
     (n > 0).then(|| sum / n as f64)

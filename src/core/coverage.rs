@@ -228,6 +228,12 @@ impl GrownHull {
 /// the points spread further (keeps model files and memory bounded).
 pub const MAX_REGION_VOXELS: usize = 1 << 20;
 
+/// Mean over RMS of the length of a 3-D isotropic Gaussian error,
+/// `sqrt(8 / (3 pi))`.
+pub const MEAN_OVER_RMS_3D: f64 = 0.921_317_731_923_561;
+/// Its inverse, `sqrt(3 pi / 8)`: the RMS over the mean.
+pub const RMS_OVER_MEAN_3D: f64 = 1.085_401_881_837_401;
+
 /// The region a model was fitted on (its extrapolation guard), serialised in
 /// the model file: a voxel occupancy of the fitted (measured) positions on a
 /// grid around their bounding box. A measured position is *inside* when its
@@ -907,18 +913,31 @@ impl SampledRegion {
         !self.expected_error_mm.is_empty()
     }
 
-    /// Expected position error of a corrected pose measured at `p_mm`
-    /// (mm), against the true pose: [`Self::model_error_mm`] and the
-    /// set-up's own error ([`Self::set_setup_error`]) in quadrature. NaN
+    /// Mean position error of a corrected pose measured at `p_mm` (mm),
+    /// against the true pose: [`Self::model_error_mm`] and the set-up's
+    /// own error ([`Self::set_setup_error`]) in quadrature. What the map
+    /// stores; its mean over the target volume is the fit's estimate. NaN
     /// without a map or for non-finite input. Does not allocate.
     #[inline]
-    pub fn expected_error_mm(&self, p_mm: [f64; 3]) -> f64 {
+    pub fn mean_error_mm(&self, p_mm: [f64; 3]) -> f64 {
         let e = self.model_error_mm(p_mm);
         if self.setup_error_mm > 0.0 {
             e.hypot(self.setup_error_mm)
         } else {
             e
         }
+    }
+
+    /// Expected position error of a corrected pose measured at `p_mm`
+    /// (mm), as an RMS: [`Self::mean_error_mm`] times [`RMS_OVER_MEAN_3D`],
+    /// the RMS of a 3-D Gaussian error over its mean. What a pose is told
+    /// (`correct`'s `expected_error_mm`, `serve`'s metadata, the results
+    /// step's map): 90% of such errors lie within 1.44x their RMS, against
+    /// 1.57x their mean, and trackers quote RMS accuracy. NaN without a map
+    /// or for non-finite input. Does not allocate.
+    #[inline]
+    pub fn expected_error_mm(&self, p_mm: [f64; 3]) -> f64 {
+        RMS_OVER_MEAN_3D * self.mean_error_mm(p_mm)
     }
 
     /// The mean position error the set-up's uncertainty leaves everywhere
@@ -928,7 +947,7 @@ impl SampledRegion {
         self.setup_error_mm = if mm.is_finite() { mm.clamp(0.0, 999.0) } else { 0.0 };
     }
 
-    /// The set-up's share of [`Self::expected_error_mm`] (mm, 0 = none).
+    /// The set-up's share of [`Self::mean_error_mm`] (mm, 0 = none).
     pub fn setup_error_mm(&self) -> f64 {
         self.setup_error_mm
     }
@@ -1004,6 +1023,41 @@ impl SampledRegion {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_rms_a_pose_is_told_is_that_of_a_3d_gaussian_error_of_the_maps_mean() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        // the lengths of 3-D standard Gaussian vectors: mean 2 sqrt(2 / pi),
+        // RMS sqrt(3), 90th percentile 2.500 (Maxwell)
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut len: Vec<f64> = (0..200_000)
+            .map(|_| {
+                let v: [f64; 3] = std::array::from_fn(|_| StandardNormal.sample(&mut rng));
+                (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+            })
+            .collect();
+        let mean = len.iter().sum::<f64>() / len.len() as f64;
+        let rms = (len.iter().map(|l| l * l).sum::<f64>() / len.len() as f64).sqrt();
+        assert!((rms / mean - RMS_OVER_MEAN_3D).abs() < 0.003, "{}", rms / mean);
+        assert!((RMS_OVER_MEAN_3D * MEAN_OVER_RMS_3D - 1.0).abs() < 1e-12);
+        len.sort_by(f64::total_cmp);
+        let p90 = len[len.len() * 9 / 10];
+        assert!((p90 / rms - 1.443).abs() < 0.01 && (p90 / mean - 1.567).abs() < 0.01);
+        // and the region tells a pose the mean times that ratio
+        let pts: Vec<[f64; 3]> = (0..50).map(|i| [i as f64 * 2.0 - 50.0, 0.0, 0.0]).collect();
+        let mut r = SampledRegion::occupancy_of(&pts, VOL, &RegionOptions::default());
+        let samples: Vec<([f64; 3], f64)> = pts.iter().map(|p| (*p, 4.0)).collect();
+        let base = r
+            .error_map_base(&samples, &[], &pts, 25.0, 10.0, 0.0, 0.05, 1.0)
+            .unwrap();
+        r.apply_error_map(&base, 0.0, None);
+        r.set_setup_error(1.5);
+        let p = [0.0, 0.0, 0.0];
+        let mean_here = r.mean_error_mm(p);
+        assert!((mean_here - 2.0f64.hypot(1.5)).abs() < 1e-3, "{mean_here}");
+        assert!((r.expected_error_mm(p) - RMS_OVER_MEAN_3D * mean_here).abs() < 1e-12);
+    }
 
     const VOL: TargetVolume = TargetVolume {
         centre_mm: [0.0, 0.0, 0.0],

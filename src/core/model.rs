@@ -202,9 +202,9 @@ pub struct DistortionModel {
 pub struct Correction {
     pub receiver_in_transmitter: Pose,
     pub inside: bool,
-    /// Expected position error of the corrected pose (mm), from the model's
-    /// error map ([`SampledRegion::expected_error_mm`]); NaN when the model
-    /// has none or the input was not finite.
+    /// Expected position error of the corrected pose (mm, RMS), from the
+    /// model's error map ([`SampledRegion::expected_error_mm`]); NaN when
+    /// the model has none or the input was not finite.
     pub expected_error_mm: f64,
 }
 

@@ -2,7 +2,7 @@
 //! read and written as a stream, for `emcal correct` (constant memory on
 //! huge files). Output files add the columns `inside` (1 if the model
 //! interpolates at the pose) and `expected_error_mm` (the model's expected
-//! error there, NaN if unknown). The reader accepts all three forms.
+//! error there as an RMS, NaN if unknown). The reader accepts all three forms.
 //! Comment (`#`) and blank lines are skipped; a valid row must be finite
 //! with a near-unit quaternion, an invalid row may carry NaN/zeros.
 
