@@ -1027,8 +1027,11 @@ mod tests {
         let d_lim = limited.receiver_in_transmitter.translation.x - 1000.0;
         let d_raw = raw.receiver_in_transmitter.translation.x - 1000.0;
         assert!((d_raw - 1000.0).abs() < 1e-6, "raw extrapolation is 0.001 x^2");
-        // the region ends near x = 85 mm: the limited correction is the model's there
-        let edge_max = 0.001 * 90.0f64.powi(2);
+        // the region ends near x = 85 mm: the limited correction is the
+        // model's there, followed at most the region's follow distance on
+        let follow = model.region.follow_mm();
+        assert!(follow > 0.0 && follow <= crate::core::coverage::MAX_FOLLOW_MM);
+        let edge_max = 0.001 * (90.0 + follow).powi(2);
         assert!(
             d_lim <= edge_max + 1e-9 && d_lim >= 0.001 * 75.0f64.powi(2),
             "{d_lim}"
