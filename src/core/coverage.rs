@@ -242,12 +242,12 @@ pub const FOLLOW_SHARE_OF_SPAN: f64 = 0.1;
 /// and a smooth field goes on much as it did for a few mm: on the
 /// simulator's swaying pattern B, a loop round the edge that leaves 26-40%
 /// of the volume outside, the default field's error over the volume falls
-/// from 1.97 to 1.75 mm (six seeds, median; the best free polynomial 1.74),
-/// and no C-E row moves by more than 0.01 mm. A single line pins nothing
+/// from 1.97 to 1.76 mm (six seeds, median; the best free polynomial 1.74),
+/// and no C-E median moves by more than 0.02 mm. A single line pins nothing
 /// across itself, and a model followed across it goes wherever its
-/// unconstrained terms point: on pattern A a fixed 10 mm would take the
-/// error from 8.7 to 11.0 mm (harder field 12.9 to 23.2); with this
-/// share 9.0 (13.2).
+/// unconstrained terms point: on pattern A (six seeds) a fixed 10 mm would
+/// take the error from 8.7 to 11.0 mm (harder field 12.9 to 23.2); with
+/// this share 9.0 (13.2).
 pub fn follow_distance_mm(points_mm: &[[f64; 3]], thin: &[bool; 3]) -> f64 {
     let axes: Vec<usize> = (0..3).filter(|&a| !thin[a]).collect();
     let finite: Vec<&[f64; 3]> = points_mm
@@ -820,7 +820,7 @@ impl SampledRegion {
         }
         let n = self.nearest[self.index(c)] as usize;
         let lo = self.corner(self.coords(n));
-        // stay strictly inside the voxel so `inside(result)` holds
+        // stay strictly inside the voxel so `inside(at)` holds
         let eps = 1e-6 * self.voxel_mm;
         let at: [f64; 3] = std::array::from_fn(|a| p_mm[a].clamp(lo[a] + eps, lo[a] + self.voxel_mm - eps));
         if self.follow_mm > 0.0 {

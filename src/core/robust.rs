@@ -34,14 +34,16 @@ pub const SPIKE_FACTOR: f64 = 8.0;
 /// Residuals beyond this many times the median residual are outliers.
 ///
 /// Where a fit's residuals are noise (a 3-D Gaussian error: Maxwell
-/// distributed, median 1.54 sigma), 4x the median is 6.2 sigma, which one
-/// pair in ~10^8 exceeds: no clean pair is lost (none of the simulator's
-/// default-field sweeps loses one at its noise x1 or x2; 0-0.9% at x0.11).
-/// What it removes is the pairs the smooth model cannot follow, by metal
-/// close to the volume, which otherwise pull the fit everywhere else: on
-/// the simulator's harder field it removes 1-9% of the pairs (up to 15% at
-/// low noise), and the mean error over the volume of patterns B-E falls by
-/// 3-27% against the 6x used until 2026-12-24 (README, "Accuracy"). Those
+/// distributed, median 1.54 sigma), 4x the median is 6.2 sigma, which
+/// about two pairs in 10^8 exceed: no clean pair is lost (none of the
+/// simulator's default-field sweeps loses one at its noise x1 or x2; 0-0.9%
+/// at x0.11). What it removes is the pairs the smooth model cannot follow,
+/// by metal close to the volume, which otherwise pull the fit everywhere
+/// else: on the simulator's harder field it removes 1-9% of the pairs (up
+/// to 15% at low noise), and against the 6x used until 2026-12-24 the mean
+/// error over the volume (medians over six seeds) fell by 2-27% on seven of
+/// the eight B-E x sweep-style rows and rose by 3% on swaying E (README,
+/// "Accuracy"). Those
 /// that come in runs ([`in_runs`]) still speak for their place in the
 /// error map.
 pub const RESIDUAL_FACTOR: f64 = 4.0;
