@@ -854,7 +854,7 @@ pub fn fit_pairs(
     }
     if rejected.total() > 0 {
         warnings.push(format!(
-            "{} pairs left out of the fit: {} non-physical, {} spikes against their neighbours in time, \
+            "{} pairs rejected, left out of the fit: {} non-physical, {} spikes against their neighbours in time, \
              {} far outside the model's residuals{}",
             rejected.total(),
             rejected.non_physical,
