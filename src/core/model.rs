@@ -670,9 +670,10 @@ impl DistortionModel {
     /// Correct one measured receiver pose (eqs. 15-17): `p = p_meas +
     /// e_p(p_meas)`, `R = R_err * R_meas` with `R_err` rebuilt from
     /// `q_e(p_meas)`. Outside the sampled region the fields are evaluated
-    /// at the nearest sampled point instead (the limiter) and `inside` is
-    /// false. Non-finite input comes back unchanged with `inside = false`.
-    /// Does not allocate.
+    /// at the nearest sampled point moved back towards the pose by at most
+    /// the region's follow distance (the limiter, [`SampledRegion::limit`])
+    /// and `inside` is false. Non-finite input comes back unchanged with
+    /// `inside = false`. Does not allocate.
     #[inline]
     pub fn correct(&self, receiver_in_transmitter: &Pose) -> Correction {
         self.correct_with(receiver_in_transmitter, true)
