@@ -399,7 +399,7 @@ pub const ERROR_MAP_FACTOR: f64 = 0.92;
 /// runs) the estimate is within +-30% of the true error on 28 runs
 /// without them, 31 / 28 / 16 / 9 with 10 / 15 / 20 / 25 mm; the per-pose
 /// 90th percentile of true / expected <= 1.5 on 13 without, 14 / 19 / 22
-/// / 25 with; the rod-alone stale alarm's false alarms on the straight
+/// / 25 with (the pose then told the map's mean, not yet the RMS); the rod-alone stale alarm's false alarms on the straight
 /// sweeps (rigs 1-2) 11% before the residual gate at 4x, 27 / 15 / 7%
 /// with 10 / 15 / 20 mm. 15 mm keeps the estimate as it was and makes the
 /// map's local values more honest.

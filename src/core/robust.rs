@@ -35,9 +35,10 @@ pub const SPIKE_FACTOR: f64 = 8.0;
 ///
 /// Where a fit's residuals are noise (a 3-D Gaussian error: Maxwell
 /// distributed, median 1.54 sigma), 4x the median is 6.2 sigma, which
-/// about two pairs in 10^8 exceed: no clean pair is lost (none of the
-/// simulator's default-field sweeps loses one at its noise x1 or x2; 0-0.9%
-/// at x0.11). What it removes is the pairs the smooth model cannot follow,
+/// about two pairs in 10^8 exceed: hardly a clean pair is lost (on the
+/// simulator's default field one pair of ~106,000 in 60 runs, patterns A-E,
+/// both sweep styles, six seeds, at noise x1 and again at x2; 0-0.9% at
+/// x0.11, where the model's own misfit outweighs the noise). What it removes is the pairs the smooth model cannot follow,
 /// by metal close to the volume, which otherwise pull the fit everywhere
 /// else: on the simulator's harder field it removes 1-9% of the pairs (up
 /// to 15% at low noise), and against the 6x used until 2026-12-24 the mean
