@@ -6,9 +6,11 @@
 //! grid (an oracle: `ReferencePolynomial`, not the engine's code).
 
 use emcal::core::calibration::{Calibration, CalibrationOptions, LatencySource, calibrate};
+use emcal::core::pose::Pose;
 use emcal::devices::sim::{
     FieldKind, Pattern, ReferencePolynomial, Rig, SimOptions, SweepStyle, TruthGrid, spearman,
 };
+use nalgebra::{Translation3, UnitQuaternion};
 
 struct Case {
     cal: Calibration,
@@ -183,6 +185,56 @@ fn splines_beat_the_best_polynomial_near_metal_and_say_where_they_err() {
         "{} vs oracle {}",
         c.guarded_mm,
         c.best_poly_mm
+    );
+}
+
+/// The estimate is the expected-error map's mean over the target volume
+/// (a 10 mm lattice of cell centres), at the places where the volume's
+/// points read on the EM tracker. The fit finds those places by inverting
+/// its own correction; here they are the simulator's noise-free readings,
+/// so a fit that inverted its field extrapolated far beyond the data (and
+/// so averaged the map hundreds of mm away) disagrees: such a fit
+/// estimated 3.87 mm here, where the map's mean at the readings is 2.44.
+/// The inverse is only as good as the model (2.4 mm off on average here,
+/// tens of mm by the corner object), hence the 15%.
+#[test]
+fn the_estimate_is_the_maps_mean_where_the_volume_truly_reads() {
+    let e = case(FieldKind::Harder, SweepStyle::Swaying, Pattern::E);
+    // the rig of `case`, built again (it is a function of its options)
+    let options = SimOptions {
+        seed: 1,
+        sweep_style: SweepStyle::Swaying,
+        metal: FieldKind::Harder.metal(),
+        ..SimOptions::default()
+    };
+    let rig = Rig::new(&options);
+    let v = &options.volume;
+    let steps = v.size_mm.map(|s| (s / 10.0).round() as usize);
+    let mut values = Vec::new();
+    for iz in 0..steps[2] {
+        for iy in 0..steps[1] {
+            for ix in 0..steps[0] {
+                let idx = [ix, iy, iz];
+                let p: [f64; 3] = std::array::from_fn(|a| {
+                    v.centre_mm[a] - 0.5 * v.size_mm[a]
+                        + (idx[a] as f64 + 0.5) * v.size_mm[a] / steps[a] as f64
+                });
+                let truth = Pose::from_parts(Translation3::new(p[0], p[1], p[2]), UnitQuaternion::identity());
+                let reading = rig
+                    .reading_noise_free(&truth, true)
+                    .expect("a reading inside the volume");
+                let t = reading.translation.vector;
+                values.push(e.cal.model.region.mean_error_mm([t.x, t.y, t.z]));
+            }
+        }
+    }
+    assert!(values.iter().all(|x| x.is_finite()));
+    let map_mean = values.iter().sum::<f64>() / values.len() as f64;
+    let estimate = e.cal.report.cv.estimated_accuracy_mm;
+    eprintln!("estimate {estimate:.3}, map's mean where the lattice reads {map_mean:.3}");
+    assert!(
+        (estimate / map_mean - 1.0).abs() <= 0.15,
+        "estimate {estimate} against the map's mean {map_mean} where the lattice reads"
     );
 }
 

@@ -599,14 +599,32 @@ fn volume_lattice(volume: &TargetVolume) -> Vec<[f64; 3]> {
 }
 
 /// Where a true position reads on the EM tracker, by the model's own
-/// correction (two fixed-point steps of `p_meas = p_true - e_p(p_meas)`).
+/// correction as [`DistortionModel::correct`] applies it (the limiter
+/// included): fixed-point steps of `p_meas = p_true - e_p(limit(p_meas))`,
+/// at most four, until a step moves less than 0.01 mm. The limiter
+/// matters: the raw field extrapolated beyond the data can send the
+/// iteration hundreds of mm away (a spline on the harder field put a
+/// lattice point by the volume's edge at (707, -773, 293) mm, whose map
+/// value, 329 mm, lifted the estimate from 3.4 to 6.4 mm). The true
+/// position when the result is not finite.
 fn measured_of(model: &DistortionModel, true_mm: [f64; 3]) -> [f64; 3] {
     let mut m = true_mm;
-    for _ in 0..2 {
-        let e = model.position.eval(m);
-        m = std::array::from_fn(|a| true_mm[a] - e[a]);
+    for _ in 0..4 {
+        let (_, at) = model.region.limit(m);
+        let e = model.position.eval(at);
+        let next: [f64; 3] = std::array::from_fn(|a| true_mm[a] - e[a]);
+        let step = (0..3).map(|a| (next[a] - m[a]).powi(2)).sum::<f64>().sqrt();
+        m = next;
+        // (a NaN step stops too)
+        if step.is_nan() || step < 0.01 {
+            break;
+        }
     }
-    m
+    if m.iter().all(|v| v.is_finite()) {
+        m
+    } else {
+        true_mm
+    }
 }
 
 /// The fit from ready-made pairs (one or two sweeps), given the latency
