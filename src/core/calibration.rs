@@ -598,35 +598,6 @@ fn volume_lattice(volume: &TargetVolume) -> Vec<[f64; 3]> {
     out
 }
 
-/// Where a true position reads on the EM tracker, by the model's own
-/// correction as [`DistortionModel::correct`] applies it (the limiter
-/// included): fixed-point steps of `p_meas = p_true - e_p(limit(p_meas))`,
-/// at most four, until a step moves less than 0.01 mm. The limiter
-/// matters: the raw field extrapolated beyond the data can send the
-/// iteration hundreds of mm away (a spline on the harder field put a
-/// lattice point by the volume's edge at (707, -773, 293) mm, whose map
-/// value, 329 mm, lifted the estimate from 3.4 to 6.4 mm). The true
-/// position when the result is not finite.
-fn measured_of(model: &DistortionModel, true_mm: [f64; 3]) -> [f64; 3] {
-    let mut m = true_mm;
-    for _ in 0..4 {
-        let (_, at) = model.region.limit(m);
-        let e = model.position.eval(at);
-        let next: [f64; 3] = std::array::from_fn(|a| true_mm[a] - e[a]);
-        let step = (0..3).map(|a| (next[a] - m[a]).powi(2)).sum::<f64>().sqrt();
-        m = next;
-        // (a NaN step stops too)
-        if step.is_nan() || step < 0.01 {
-            break;
-        }
-    }
-    if m.iter().all(|v| v.is_finite()) {
-        m
-    } else {
-        true_mm
-    }
-}
-
 /// The fit from ready-made pairs (one or two sweeps), given the latency
 /// report they were built with. `calibrate` calls this after building the
 /// pairs; tests and tools with pairs at hand may call it directly.
@@ -744,7 +715,15 @@ pub fn fit_pairs(
     // the truth grid of the paper's protocol lies
     let lattice: Vec<[f64; 3]> = volume_lattice(&volume)
         .into_iter()
-        .map(|t| measured_of(&model, t))
+        // through the limited correction: the raw field's inverse can
+        // land hundreds of mm away where it extrapolates (a spline on the
+        // harder field put a lattice point by the volume's edge at (707,
+        // -773, 293) mm, whose map value, 329 mm, lifted the estimate
+        // from 3.3 to 6.4 mm)
+        .map(|t| {
+            let m = crate::core::inverse_field::limited_reading_of(&model, t);
+            if m.iter().all(|v| v.is_finite()) { m } else { t }
+        })
         .collect();
     // per scheme: the map, its mean over the volume, and its inside values
     let mut best: Option<(SampledRegion, f64, Vec<f64>)> = None;

@@ -151,6 +151,15 @@ impl Correction<'_> {
     }
 }
 
+/// The EM reading that [`DistortionModel::correct`] (the limiter
+/// included) moves to the position `t` (mm, transmitter frame): fixed-point
+/// steps `m = t - c(limit(m))` from `t`, which settle where the limited
+/// correction changes slowly (outside the region it holds or follows
+/// the edge). What the fit's estimate averages its error map at.
+pub fn limited_reading_of(model: &DistortionModel, t: [f64; 3]) -> [f64; 3] {
+    Correction { model }.limited_reading(t)
+}
+
 /// `v` above `limit`, or not a number.
 fn beyond(v: f64, limit: f64) -> bool {
     v.is_nan() || v > limit
