@@ -13,6 +13,7 @@ use emcal::devices::sim::{
 use nalgebra::{Translation3, UnitQuaternion};
 
 struct Case {
+    rig: Rig,
     cal: Calibration,
     grid: TruthGrid,
     /// emcal, guard on and off (mm).
@@ -44,9 +45,14 @@ fn case_at_heights(
         straight_bob_mm: bob_mm,
         ..SimOptions::default()
     };
-    let rig = Rig::new(&options);
+    case_of(&options, pattern)
+}
+
+/// [`case`] on a rig of any options (its seed also seeds the sweeps).
+fn case_of(options: &SimOptions, pattern: Pattern) -> Case {
+    let rig = Rig::new(options);
     let grid = rig.truth_grid(10.0);
-    let [v, w] = rig.sweep_pair(pattern, 40.0, 1);
+    let [v, w] = rig.sweep_pair(pattern, 40.0, options.seed);
     let pairs: Vec<_> = rig
         .true_clock_pairs(&v)
         .into_iter()
@@ -73,13 +79,17 @@ fn case_at_heights(
         .count();
     let inside_share = inside as f64 / grid.measured.len() as f64;
     eprintln!(
-        "{field:?} {style:?} {pattern:?}: {guarded_mm:.3} mm (guard off {unguarded_mm:.3}), inside {:.0}%, \
-         best polynomial {best_poly_mm:.3}, chosen {}, estimate {:.3}",
+        "{:?} {pattern:?} seed {}: {guarded_mm:.3} mm (guard off {unguarded_mm:.3}), inside {:.0}%, \
+         best polynomial {best_poly_mm:.3}, chosen {}, estimate {:.3}, follow {} mm",
+        options.sweep_style,
+        options.seed,
         100.0 * inside_share,
         cal.report.cv.chosen_position.label(),
-        cal.report.cv.estimated_accuracy_mm
+        cal.report.cv.estimated_accuracy_mm,
+        cal.model.region.follow_mm()
     );
     Case {
+        rig,
         cal,
         grid,
         guarded_mm,
@@ -200,15 +210,7 @@ fn splines_beat_the_best_polynomial_near_metal_and_say_where_they_err() {
 #[test]
 fn the_estimate_is_the_maps_mean_where_the_volume_truly_reads() {
     let e = case(FieldKind::Harder, SweepStyle::Swaying, Pattern::E);
-    // the rig of `case`, built again (it is a function of its options)
-    let options = SimOptions {
-        seed: 1,
-        sweep_style: SweepStyle::Swaying,
-        metal: FieldKind::Harder.metal(),
-        ..SimOptions::default()
-    };
-    let rig = Rig::new(&options);
-    let v = &options.volume;
+    let v = &e.rig.options().volume;
     let steps = v.size_mm.map(|s| (s / 10.0).round() as usize);
     let mut values = Vec::new();
     for iz in 0..steps[2] {
@@ -220,7 +222,8 @@ fn the_estimate_is_the_maps_mean_where_the_volume_truly_reads() {
                         + (idx[a] as f64 + 0.5) * v.size_mm[a] / steps[a] as f64
                 });
                 let truth = Pose::from_parts(Translation3::new(p[0], p[1], p[2]), UnitQuaternion::identity());
-                let reading = rig
+                let reading = e
+                    .rig
                     .reading_noise_free(&truth, true)
                     .expect("a reading inside the volume");
                 let t = reading.translation.vector;
@@ -236,6 +239,48 @@ fn the_estimate_is_the_maps_mean_where_the_volume_truly_reads() {
         (estimate / map_mean - 1.0).abs() <= 0.15,
         "estimate {estimate} against the map's mean {map_mean} where the lattice reads"
     );
+}
+
+/// How far the limiter follows the model beyond its region is chosen by
+/// cross-validation between the sweeps. At low noise a smooth field is
+/// pinned well enough to be followed: on free-hand pattern B (a loop round
+/// the edge that leaves a third of the volume outside) the default
+/// field's median over six seeds was 46% worse than the best free
+/// polynomial while the limiter held a few mm out; it must now be within
+/// 3% of it. And a single line, which pins nothing across itself, is
+/// still held.
+#[test]
+fn the_limiter_follows_the_model_as_far_as_the_sweeps_show_it_pays() {
+    let d = SimOptions::default();
+    let (mut emcal, mut oracle) = (vec![], vec![]);
+    for seed in 1..=6 {
+        let options = SimOptions {
+            seed,
+            sweep_style: SweepStyle::Swaying,
+            metal: FieldKind::Default.metal(),
+            em_position_noise_rms_mm: 0.11 * d.em_position_noise_rms_mm,
+            em_orientation_noise_deg: 0.11 * d.em_orientation_noise_deg,
+            optical_position_noise_rms_mm: 0.11 * d.optical_position_noise_rms_mm,
+            optical_orientation_noise_deg: 0.11 * d.optical_orientation_noise_deg,
+            ..SimOptions::default()
+        };
+        let b = case_of(&options, Pattern::B);
+        emcal.push(b.guarded_mm);
+        oracle.push(b.best_poly_mm);
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        0.5 * (v[2] + v[3])
+    };
+    let (e, o) = (median(&mut emcal), median(&mut oracle));
+    assert!(
+        e <= 1.03 * o,
+        "median {e:.3} mm against the best polynomial's {o:.3}"
+    );
+    // the A line: nothing across it is followed further than the data's rule
+    let a = case(FieldKind::Default, SweepStyle::Swaying, Pattern::A);
+    let follow = a.cal.model.region.follow_mm();
+    assert!(follow <= 1.0, "A line followed {follow} mm");
 }
 
 #[test]

@@ -658,7 +658,9 @@ fn an_unplug_longer_than_2_s_is_waited_out_and_recording_goes_on_in_the_same_fil
     }
     unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
     let status = child.wait().unwrap();
-    seen.extend(lines.try_iter());
+    // every line up to the pipe's end: the reader thread may still be
+    // forwarding the last ones (the summary) when the child has exited
+    seen.extend(lines.iter());
     let err = seen.join("\n");
     assert!(status.success(), "{err}");
     assert!(err.contains("reconnected"), "{err}");

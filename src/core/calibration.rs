@@ -567,6 +567,88 @@ impl LeverageShape {
     }
 }
 
+/// Follow distances of the limiter the sweeps choose between
+/// (`region.follow_mm`, mm): hold (0), the data's own rule
+/// ([`crate::core::coverage::follow_distance_mm`]) and these, as far as
+/// the data's narrowest span across the volume's plane (at most
+/// [`crate::core::coverage::LARGEST_FOLLOW_MM`]).
+pub const FOLLOW_CANDIDATES_MM: [f64; 4] = [10.0, 20.0, 40.0, 80.0];
+
+/// Fewest held-out pairs outside their training sweep's region for
+/// [`cross_validated_follow`] to choose.
+pub const MIN_FOLLOW_PAIRS: usize = 50;
+
+/// How far beyond its region the limiter follows the model, by 2-fold CV
+/// between the sweeps: each sweep's fit of the chosen candidate, limited
+/// by that sweep's own region at each candidate distance (hold, the
+/// data's rule, [`FOLLOW_CANDIDATES_MM`] up to the narrowest span of both
+/// sweeps' positions across the volume's plane), is scored by its mean
+/// error on the other sweep's pairs outside that region; the least wins.
+/// None (keep the data's rule) with one sweep, or fewer than
+/// [`MIN_FOLLOW_PAIRS`] such pairs (sweeps that each cover the other's
+/// ground). The span bounds it because held-out pairs test only the
+/// distances they lie at: two sweeps along one line test the model along
+/// it, never across, where a line pins nothing. How far a smooth field may be followed
+/// depends on how well the data pin it, which the data show: on the
+/// simulator's free-hand pattern B (a loop round the edge, 26-40% of the
+/// volume outside) at the independent rig's EM noise (x0.11), the default
+/// field's error went from 1.26 to 0.85 mm (six seeds, median; the best
+/// free polynomial 0.86), at the paper's noise from 1.76 to 1.70, while
+/// on the harder field it rose from 5.19 to 5.53 (the best polynomial
+/// 6.26); the A line holds (9.00 mm at the paper's noise, 7.01 -> 6.79 at
+/// low noise), and no C-E median moved by more than 0.01 mm.
+fn cross_validated_follow(
+    fitted: &Fitted,
+    per_sweep: &[Vec<Pair>],
+    volume: TargetVolume,
+    options: &CalibrationOptions,
+) -> Option<f64> {
+    if per_sweep.len() != 2 || per_sweep.iter().any(|s| s.len() < MIN_PAIRS) {
+        return None;
+    }
+    let all: Vec<[f64; 3]> = per_sweep.iter().flatten().map(measured_position).collect();
+    let span =
+        crate::core::coverage::narrowest_span_mm(&all, &volume.thin_axes(options.region.thin_axis_fraction));
+    let mut candidates = vec![0.0, fitted.model.region.follow_mm()];
+    candidates.extend(
+        FOLLOW_CANDIDATES_MM
+            .into_iter()
+            .filter(|f| *f <= span.min(crate::core::coverage::LARGEST_FOLLOW_MM)),
+    );
+    let candidate = fitted.selection.report.chosen_position;
+    let cap = fitted.sel_options.power_cap;
+    let mut sums = vec![0.0; candidates.len()];
+    let mut n = 0usize;
+    for f in 0..2 {
+        let (train, test) = (&per_sweep[f], &per_sweep[1 - f]);
+        let points: Vec<[f64; 3]> = train.iter().map(measured_position).collect();
+        let targets: Vec<[f64; 6]> = train.iter().map(pair_targets).collect();
+        let field = fit_candidate(&candidate, &points, &targets, 0, &fitted.normalisation, cap)?;
+        let mut region = SampledRegion::from_points(&points, volume, &options.region);
+        let outside: Vec<&Pair> = test
+            .iter()
+            .filter(|p| !region.inside(measured_position(p)))
+            .collect();
+        for (sum, follow) in sums.iter_mut().zip(&candidates) {
+            region.set_follow_mm(*follow);
+            for p in &outside {
+                let (_, at) = region.limit(measured_position(p));
+                let (e, v) = (position_error(p), field.eval(at));
+                let err = (0..3).map(|a| (e[a] - v[a]).powi(2)).sum::<f64>().sqrt();
+                if err.is_finite() {
+                    *sum += err;
+                }
+            }
+        }
+        n += outside.len();
+    }
+    if n < MIN_FOLLOW_PAIRS {
+        return None;
+    }
+    let best = (0..candidates.len()).min_by(|a, b| sums[*a].total_cmp(&sums[*b]))?;
+    Some(candidates[best])
+}
+
 /// Mean of a region's expected-error map over measured positions (its
 /// finite values; None when there are none): the estimate.
 fn map_mean_mm(region: &SampledRegion, measured_mm: &[[f64; 3]]) -> Option<f64> {
@@ -670,12 +752,16 @@ pub fn fit_pairs(
         fitted = fit_once(&per_sweep, volume, options)?;
     }
     let map_held_out = held_out_schemes(&fitted, &per_sweep);
+    let follow = cross_validated_follow(&fitted, &per_sweep, volume, options);
     let Fitted {
         selection,
         mut model,
         sweeps_pooled,
         ..
     } = fitted;
+    if let Some(f) = follow {
+        model.region.set_follow_mm(f);
+    }
     let all: Vec<Pair> = per_sweep.iter().flatten().copied().collect();
     let points: Vec<[f64; 3]> = all.iter().map(measured_position).collect();
     let true_points = true_of(&all);

@@ -228,8 +228,12 @@ impl GrownHull {
 /// the points spread further (keeps model files and memory bounded).
 pub const MAX_REGION_VOXELS: usize = 1 << 20;
 
-/// Largest follow distance of the limiter (mm; [`follow_distance_mm`]).
+/// Largest follow distance of the data's rule (mm; [`follow_distance_mm`]).
 pub const MAX_FOLLOW_MM: f64 = 10.0;
+/// Largest follow distance a region may carry (mm; the sweeps may choose
+/// one beyond the data's rule by cross-validation,
+/// `calibration::cross_validated_follow`).
+pub const LARGEST_FOLLOW_MM: f64 = 80.0;
 /// The follow distance's share of the data's narrowest span.
 pub const FOLLOW_SHARE_OF_SPAN: f64 = 0.1;
 
@@ -249,6 +253,13 @@ pub const FOLLOW_SHARE_OF_SPAN: f64 = 0.1;
 /// take the error from 8.7 to 11.0 mm (harder field 12.9 to 23.2); with
 /// this share 9.0 (13.2).
 pub fn follow_distance_mm(points_mm: &[[f64; 3]], thin: &[bool; 3]) -> f64 {
+    (FOLLOW_SHARE_OF_SPAN * narrowest_span_mm(points_mm, thin)).clamp(0.0, MAX_FOLLOW_MM)
+}
+
+/// The data's narrowest span across the volume's non-thin axes (mm): the
+/// uniform spread `2 sqrt(3) sigma` along the least principal axis of
+/// their positions; 0 with fewer than 10 finite points or no such axis.
+pub fn narrowest_span_mm(points_mm: &[[f64; 3]], thin: &[bool; 3]) -> f64 {
     let axes: Vec<usize> = (0..3).filter(|&a| !thin[a]).collect();
     let finite: Vec<&[f64; 3]> = points_mm
         .iter()
@@ -279,8 +290,7 @@ pub fn follow_distance_mm(points_mm: &[[f64; 3]], thin: &[bool; 3]) -> f64 {
     if !least.is_finite() {
         return 0.0;
     }
-    let span = 2.0 * 3f64.sqrt() * least.max(0.0).sqrt();
-    (FOLLOW_SHARE_OF_SPAN * span).clamp(0.0, MAX_FOLLOW_MM)
+    2.0 * 3f64.sqrt() * least.max(0.0).sqrt()
 }
 
 /// Mean over RMS of the length of a 3-D isotropic Gaussian error,
@@ -316,8 +326,10 @@ pub struct SampledRegion {
     /// (mm, 0 when unknown): added in quadrature to the map.
     setup_error_mm: f64,
     /// How far beyond the sampled region the limiter still follows the
-    /// model (mm; [`Self::limit`], [`follow_distance_mm`]); 0 holds the
-    /// value of the nearest sampled voxel.
+    /// model (mm; [`Self::limit`]: [`follow_distance_mm`], or what the
+    /// fit's cross-validation between two sweeps chose, at most
+    /// [`LARGEST_FOLLOW_MM`]); 0 holds the value of the nearest sampled
+    /// voxel.
     follow_mm: f64,
     /// Derived, not serialised: for every voxel, the index of the nearest
     /// sampled voxel (empty when none is sampled).
@@ -408,9 +420,9 @@ impl TryFrom<RegionData> for SampledRegion {
                 d.error_slope
             ));
         }
-        if !(d.follow_mm.is_finite() && (0.0..=MAX_FOLLOW_MM).contains(&d.follow_mm)) {
+        if !(d.follow_mm.is_finite() && (0.0..=LARGEST_FOLLOW_MM).contains(&d.follow_mm)) {
             return Err(format!(
-                "follow_mm must be finite, between 0 and {MAX_FOLLOW_MM}, got {}",
+                "follow_mm must be finite, between 0 and {LARGEST_FOLLOW_MM}, got {}",
                 d.follow_mm
             ));
         }
@@ -1038,6 +1050,17 @@ impl SampledRegion {
     /// (mm; 0 = it holds the nearest sampled voxel's value).
     pub fn follow_mm(&self) -> f64 {
         self.follow_mm
+    }
+
+    /// Set how far beyond the sampled region [`Self::limit`] follows the
+    /// model (mm; non-finite or negative counts as 0, the hold; at most
+    /// [`LARGEST_FOLLOW_MM`]).
+    pub fn set_follow_mm(&mut self, mm: f64) {
+        self.follow_mm = if mm.is_finite() {
+            mm.clamp(0.0, LARGEST_FOLLOW_MM)
+        } else {
+            0.0
+        };
     }
 
     /// The set-up's share of [`Self::mean_error_mm`] (mm, 0 = none).
