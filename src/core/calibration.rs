@@ -574,8 +574,9 @@ impl LeverageShape {
 /// [`crate::core::coverage::LARGEST_FOLLOW_MM`]).
 pub const FOLLOW_CANDIDATES_MM: [f64; 4] = [10.0, 20.0, 40.0, 80.0];
 
-/// Fewest held-out pairs outside their training sweep's region for
-/// [`cross_validated_follow`] to choose.
+/// Fewest held-out pairs outside their training sweep's region for the
+/// fit to choose the limiter's follow distance by cross-validation
+/// between the sweeps (else the data's rule stays).
 pub const MIN_FOLLOW_PAIRS: usize = 50;
 
 /// How far beyond its region the limiter follows the model, by 2-fold CV
