@@ -589,14 +589,14 @@ pub const MIN_FOLLOW_PAIRS: usize = 50;
 /// [`MIN_FOLLOW_PAIRS`] such pairs (sweeps that each cover the other's
 /// ground). The span bounds it because held-out pairs test only the
 /// distances they lie at: two sweeps along one line test the model along
-/// it, never across, where a line pins nothing. How far a smooth field may be followed
-/// depends on how well the data pin it, which the data show: on the
-/// simulator's free-hand pattern B (a loop round the edge, 26-40% of the
-/// volume outside) at the independent rig's EM noise (x0.11), the default
-/// field's error went from 1.26 to 0.85 mm (six seeds, median; the best
-/// free polynomial 0.86), at the paper's noise from 1.76 to 1.70, while
-/// on the harder field it rose from 5.19 to 5.53 (the best polynomial
-/// 6.26); the A line holds (9.00 mm at the paper's noise, 7.01 -> 6.79 at
+/// it, never across, where a line pins nothing. How far a smooth field
+/// may be followed depends on how well the data pin it, which the data
+/// show: on the simulator's free-hand pattern B (a loop round the edge,
+/// 26-40% of the volume outside) at the independent rig's EM noise
+/// (x0.11), the default field's error went from 1.26 to 0.85 mm (six
+/// seeds, median; the best free polynomial 0.86), at the paper's noise
+/// from 1.76 to 1.70, while on the harder field it rose from 5.19 to 5.53
+/// (the best polynomial 6.26); the A line holds (9.00 mm at the paper's noise, 7.01 -> 6.79 at
 /// low noise), and no C-E median moved by more than 0.01 mm.
 fn cross_validated_follow(
     fitted: &Fitted,
@@ -775,6 +775,18 @@ pub fn fit_pairs(
         _ => {}
     }
     let mut cv = selection.report.clone();
+    if let Some(f) = follow {
+        cv.reason.push_str(&if f > 0.0 {
+            format!(
+                " Beyond the sampled region the correction follows the model for {f:.1} mm, then holds \
+                 (the distance whose corrections were best on each sweep's pairs outside the other's region)."
+            )
+        } else {
+            " Beyond the sampled region the correction holds the model's value at its edge \
+             (following it was worse on each sweep's pairs outside the other's region)."
+                .to_string()
+        });
+    }
     // the expected-error map, from the held-out errors inside their
     // training regions (all of them when too few are): their squared
     // error less the pairs' own noise splits into a local part and one
