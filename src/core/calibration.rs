@@ -399,9 +399,9 @@ pub const ERROR_MAP_FACTOR: f64 = 0.92;
 /// runs) the estimate is within +-30% of the true error on 28 runs
 /// without them, 31 / 28 / 16 / 9 with 10 / 15 / 20 / 25 mm; the per-pose
 /// 90th percentile of true / expected <= 1.5 on 13 without, 14 / 19 / 22
-/// / 25 with (the pose then told the map's mean, not yet the RMS); the rod-alone stale alarm's false alarms on the straight
-/// sweeps (rigs 1-2) 11% before the residual gate at 4x, 27 / 15 / 7%
-/// with 10 / 15 / 20 mm. 15 mm keeps the estimate as it was and makes the
+/// / 25 with (the pose then told the map's mean, not yet the RMS); the
+/// rod-alone stale alarm's false alarms on the straight sweeps (rigs 1-2)
+/// 11% before the residual gate at 4x, 27 / 15 / 7% with 10 / 15 / 20 mm. 15 mm keeps the estimate as it was and makes the
 /// map's local values more honest.
 pub const MISFIT_SIGMA_MM: f64 = 15.0;
 /// Smallest value of the error map (mm).
@@ -596,8 +596,10 @@ pub const MIN_FOLLOW_PAIRS: usize = 50;
 /// (x0.11), the default field's error went from 1.26 to 0.85 mm (six
 /// seeds, median; the best free polynomial 0.86), at the paper's noise
 /// from 1.76 to 1.70, while on the harder field it rose from 5.19 to 5.53
-/// (the best polynomial 6.26); the A line holds (9.00 mm at the paper's noise, 7.01 -> 6.79 at
-/// low noise), and no C-E median moved by more than 0.01 mm.
+/// (the best polynomial 6.26); the A line holds (9.00 mm at the paper's
+/// noise, 7.01 -> 6.79 at low noise), and no C-E median moved by more
+/// than 0.02 mm (1%; the paper's noise, x0.11, the rig's noise, x2, 100 /
+/// 60 Hz, latency given, 20 and 80 mm/s; seeds 1-3).
 fn cross_validated_follow(
     fitted: &Fitted,
     per_sweep: &[Vec<Pair>],
@@ -819,10 +821,7 @@ pub fn fit_pairs(
         // harder field put a lattice point by the volume's edge at (707,
         // -773, 293) mm, whose map value, 329 mm, lifted the estimate
         // from 3.3 to 6.4 mm)
-        .map(|t| {
-            let m = crate::core::inverse_field::limited_reading_of(&model, t);
-            if m.iter().all(|v| v.is_finite()) { m } else { t }
-        })
+        .map(|t| crate::core::inverse_field::limited_reading_of(&model, t))
         .collect();
     // per scheme: the map, its mean over the volume, and its inside values
     let mut best: Option<(SampledRegion, f64, Vec<f64>)> = None;

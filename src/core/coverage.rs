@@ -811,7 +811,7 @@ impl SampledRegion {
     /// Inside, the point itself; outside, the point clamped into the
     /// nearest sampled voxel (found from the grid voxel nearest to `p_mm`),
     /// then moved back towards `p_mm` by up to the region's follow distance
-    /// ([`follow_distance_mm`]): the model is followed a short way beyond
+    /// ([`Self::follow_mm`]): the model is followed a short way beyond
     /// its data and held there. Non-finite input and a region without
     /// sampled voxels give `(false, p_mm)`. Does not allocate.
     #[inline]
@@ -857,9 +857,9 @@ impl SampledRegion {
     /// too thin, `b2` is the nearest such value. `local` samples (pairs the
     /// model cannot follow, left out of the fit) join that mean with
     /// narrower weights (`local_sigma_mm`), as what they show does not
-    /// reach far. The expensive part (blur,
-    /// nearest data); [`Self::apply_error_map`] makes the map from it, and
-    /// can reshape it cheaply. None with no samples or voxels.
+    /// reach far. This is the expensive part (blur, nearest data);
+    /// [`Self::apply_error_map`] makes the map from it, and can reshape it
+    /// cheaply. None with no samples or voxels.
     #[allow(clippy::too_many_arguments)]
     pub fn error_map_base(
         &self,

@@ -155,7 +155,9 @@ impl Correction<'_> {
 /// included) moves to the position `t` (mm, transmitter frame): fixed-point
 /// steps `m = t - c(limit(m))` from `t`, which settle where the limited
 /// correction changes slowly (outside the region it holds or follows
-/// the edge). What the fit's estimate averages its error map at.
+/// the edge); a step that would leave the finite numbers is not taken,
+/// so the reading is finite whenever `t` is. What the fit's estimate
+/// averages its error map at.
 pub fn limited_reading_of(model: &DistortionModel, t: [f64; 3]) -> [f64; 3] {
     Correction { model }.limited_reading(t)
 }

@@ -38,15 +38,15 @@ pub const SPIKE_FACTOR: f64 = 8.0;
 /// about two pairs in 10^8 exceed: hardly a clean pair is lost (on the
 /// simulator's default field one pair of ~106,000 in 60 runs, patterns A-E,
 /// both sweep styles, six seeds, at noise x1 and again at x2; 0-0.9% at
-/// x0.11, where the model's own misfit outweighs the noise). What it removes is the pairs the smooth model cannot follow,
-/// by metal close to the volume, which otherwise pull the fit everywhere
-/// else: on the simulator's harder field it removes 1-9% of the pairs (up
-/// to 15% at low noise), and against the 6x used until 2026-12-24 the mean
-/// error over the volume (medians over six seeds) fell by 2-27% on seven of
-/// the eight B-E x sweep-style rows and rose by 3% on swaying E (README,
-/// "Accuracy"). Those
-/// that come in runs ([`in_runs`]) still speak for their place in the
-/// error map.
+/// x0.11, where the model's own misfit outweighs the noise). What it
+/// removes is the pairs the smooth model cannot follow, by metal close to
+/// the volume, which otherwise pull the fit everywhere else: on the
+/// simulator's harder field it removes 1-9% of the pairs (up to 15% at low
+/// noise), and against the 6x used until 2026-12-24 the mean error over
+/// the volume (medians over six seeds) fell by 2-27% on seven of the eight
+/// B-E x sweep-style rows and rose by 3% on swaying E (README, "Accuracy").
+/// Those that come in runs ([`in_runs`]) still speak for their place in
+/// the error map.
 pub const RESIDUAL_FACTOR: f64 = 4.0;
 
 /// The residual gate never takes more than this share of the pairs (the
