@@ -1050,8 +1050,18 @@ mod with_sim {
 /// Pairs along a straight pass at 40 Hz whose EM readings carry white
 /// noise `em_sigma` and whose truths are interpolated between optical
 /// readings at 20 Hz (first reading `phase_s` into the pass) that carry
-/// `optical_sigma` (mm per axis); with each pair's optical bracket.
-fn pairs_with_shared_optical_noise(em_sigma: f64, optical_sigma: f64, phase_s: f64, seed: u64) -> Vec<Pair> {
+/// `optical_sigma` (mm per axis); with each pair's optical bracket. The
+/// distortion is smooth, plus a steep bump of `bump_mm` (a place the
+/// model cannot follow) across y = 0, which the pass (at most 8 mm/s
+/// across it) crosses in about half a second, as a 40 mm/s pass crosses a
+/// 20 mm feature.
+fn pairs_with_shared_optical_noise(
+    em_sigma: f64,
+    optical_sigma: f64,
+    phase_s: f64,
+    bump_mm: f64,
+    seed: u64,
+) -> Vec<Pair> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let (em, opt) = (
         Normal::new(0.0, em_sigma).unwrap(),
@@ -1066,8 +1076,10 @@ fn pairs_with_shared_optical_noise(em_sigma: f64, optical_sigma: f64, phase_s: f
             let frame = (t - phase_s) / 0.05;
             let (k, w) = (frame.floor() as usize, frame - frame.floor());
             let path = [-100.0 + 20.0 * (0.3 * t).sin(), 40.0 * (0.2 * t).cos(), 200.0];
-            // a smooth distortion: the second differences cancel it
-            let distortion = [5.0 + 0.02 * path[0], -3.0 + 0.01 * path[1], 2.0];
+            // a smooth distortion (what is smooth along the path cancels)
+            // and the bump
+            let bump = bump_mm * (-(path[1] / 1.5).powi(2)).exp();
+            let distortion = [5.0 + 0.02 * path[0] + bump, -3.0 + 0.01 * path[1], 2.0];
             let truth: [f64; 3] =
                 std::array::from_fn(|a| path[a] + (1.0 - w) * optical[k][a] + w * optical[k + 1][a]);
             let measured: [f64; 3] = std::array::from_fn(|a| path[a] - distortion[a] + em.sample(&mut rng));
@@ -1081,6 +1093,21 @@ fn pairs_with_shared_optical_noise(em_sigma: f64, optical_sigma: f64, phase_s: f
         .collect()
 }
 
+/// The 3-D RMS noise of [`pairs_with_shared_optical_noise`]'s pairs: 3
+/// axes of EM noise plus optical noise weighted `(1 - w)^2 + w^2` by each
+/// pair's interpolation.
+fn pairs_noise_truth(pairs: &[Pair], em_sigma: f64, optical_sigma: f64) -> f64 {
+    let share = pairs
+        .iter()
+        .map(|p| {
+            let w = p.optical_frame - p.optical_frame.floor();
+            (1.0 - w).powi(2) + w * w
+        })
+        .sum::<f64>()
+        / pairs.len() as f64;
+    (3.0 * (em_sigma * em_sigma + optical_sigma * optical_sigma * share)).sqrt()
+}
+
 #[test]
 fn the_pairs_noise_counts_the_optical_noise_their_truths_share() {
     use emcal::core::selection::pair_noise_rms;
@@ -1089,25 +1116,15 @@ fn the_pairs_noise_counts_the_optical_noise_their_truths_share() {
     for (k, (em, opt)) in [(0.02, 0.1), (0.5, 0.1), (0.1, 0.1)].into_iter().enumerate() {
         // optical phases: the pairs' weights alternate 0.4 / 0.9, 0.1 / 0.6, 0.35 / 0.85
         for phase_s in [0.005, 0.02, 0.0325] {
-            let pairs = pairs_with_shared_optical_noise(em, opt, phase_s, 40 + k as u64);
-            // the truth: 3 axes of EM noise plus optical noise weighted
-            // (1 - w)^2 + w^2 by each pair's interpolation
-            let share = pairs
-                .iter()
-                .map(|p| {
-                    let w = p.optical_frame - p.optical_frame.floor();
-                    (1.0 - w).powi(2) + w * w
-                })
-                .sum::<f64>()
-                / pairs.len() as f64;
-            let truth = (3.0 * (em * em + opt * opt * share)).sqrt();
+            let pairs = pairs_with_shared_optical_noise(em, opt, phase_s, 0.0, 40 + k as u64);
+            let truth = pairs_noise_truth(&pairs, em, opt);
             let (got, _) = pair_noise_rms(&[&pairs]).unwrap();
             assert!(
                 (got / truth - 1.0).abs() < 0.1,
                 "em {em} optical {opt} phase {phase_s}: {got:.4} mm against {truth:.4}"
             );
-            // without the brackets, all of it counts as EM noise: the
-            // optical share is lost where it dominates
+            // without the brackets too: a stencil's pairs lie two optical
+            // readings apart or more, so they share none
             let unknown: Vec<Pair> = pairs
                 .iter()
                 .map(|p| Pair {
@@ -1116,9 +1133,51 @@ fn the_pairs_noise_counts_the_optical_noise_their_truths_share() {
                 })
                 .collect();
             let (blind, _) = pair_noise_rms(&[&unknown]).unwrap();
+            assert!(
+                (blind / truth - 1.0).abs() < 0.1,
+                "brackets unknown: {blind:.4} against {truth:.4}"
+            );
+            // neighbouring pairs share optical readings: their second
+            // differences keep only part of the optical noise, which is
+            // what the triplets' spacing avoids
             if em < opt {
-                assert!(blind < 0.7 * truth, "{blind:.4} against {truth:.4}");
+                let d2 = pairs
+                    .windows(3)
+                    .map(|w| {
+                        let e = |p: &Pair| p.truth.translation.vector - p.measured.translation.vector;
+                        (e(&w[0]) - 2.0 * e(&w[1]) + e(&w[2])).norm_squared()
+                    })
+                    .sum::<f64>()
+                    / (pairs.len() - 2) as f64;
+                let neighbours = (d2 / 6.0).sqrt();
+                assert!(neighbours < 0.8 * truth, "{neighbours:.4} against {truth:.4}");
             }
         }
     }
+}
+
+#[test]
+fn a_place_the_model_cannot_follow_does_not_count_as_the_pairs_noise() {
+    use emcal::core::selection::{NOISE_LAGS_S, pair_noise_rms};
+    let (em, opt) = (0.1, 0.1);
+    let pairs = pairs_with_shared_optical_noise(em, opt, 0.02, 15.0, 7);
+    let truth = pairs_noise_truth(&pairs, em, opt);
+    let (got, _) = pair_noise_rms(&[&pairs]).unwrap();
+    assert!((got / truth - 1.0).abs() < 0.1, "{got:.4} mm against {truth:.4}");
+    // the bump bends the stencils where the pass crosses it: the mean of
+    // their squared differences would take it for noise
+    let lag = (NOISE_LAGS_S[1] / 0.025).round() as usize;
+    let e = |p: &Pair| p.truth.translation.vector - p.measured.translation.vector;
+    let (w_near, w_far) = (2.0 / 3.0, -1.0 / 6.0);
+    let c = 1.0 + 2.0 * (w_near * w_near + w_far * w_far);
+    let mean_d2 = (2 * lag..pairs.len() - 2 * lag)
+        .map(|i| {
+            let cubic = w_far * (e(&pairs[i - 2 * lag]) + e(&pairs[i + 2 * lag]))
+                + w_near * (e(&pairs[i - lag]) + e(&pairs[i + lag]));
+            (e(&pairs[i]) - cubic).norm_squared()
+        })
+        .sum::<f64>()
+        / (pairs.len() - 4 * lag) as f64;
+    let from_mean = (mean_d2 / c).sqrt();
+    assert!(from_mean > 1.3 * truth, "{from_mean:.4} against {truth:.4}");
 }

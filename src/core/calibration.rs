@@ -386,8 +386,18 @@ fn fit_once(
     })
 }
 
-/// Smoothing of the expected-error map (mm).
-pub const ERROR_MAP_SIGMA_MM: f64 = 25.0;
+/// Smoothing of the expected-error map (mm). Once the pairs' noise was
+/// measured whole ([`crate::core::selection::pair_noise_rms`], 2026-12-24),
+/// what is left of a held-out error near the data is small against that
+/// noise and scatters; over ten simulator variants (`accuracy_table`:
+/// the paper's noise with and without set-up errors, x0.11 with and
+/// without, the independent rig's noise, x2, 100 / 60 Hz, latency given,
+/// 20 and 80 mm/s; patterns C-E, both fields and styles, six seeds: 720
+/// runs) the per-pose 90th percentile of true / expected <= 1.5 held on
+/// 422 runs with 25 mm and 469 with 40, the estimate within +-30% on 546
+/// and 564 (with the old noise and 25 mm: 499 and 538). 55 mm took the
+/// estimate at x0.11 from 34 to 27 of 72.
+pub const ERROR_MAP_SIGMA_MM: f64 = 40.0;
 /// The error map's factor from held-out RMS error (a model fitted without
 /// the point's fold, noise taken out) to the mean error of the final model
 /// (fitted on all folds) at that place.

@@ -78,8 +78,9 @@ pub struct Pair {
     pub truth: Pose,
     /// Where `truth` lies among the optical stylus readings: the index of
     /// the reading before it plus the weight of the one after (`k + w`,
-    /// `truth ~ (1 - w) o_k + w o_k+1`), so the optical noise pairs share
-    /// is known ([`crate::core::selection::pair_noise_rms`]). NaN when not
+    /// `truth ~ (1 - w) o_k + w o_k+1`), so that the pairs that measure
+    /// the noise share no optical reading
+    /// ([`crate::core::selection::pair_noise_rms`]). NaN when not
     /// known (pairs read from a file; such pairs compare unequal to
     /// themselves with `==`: compare times and poses instead).
     pub optical_frame: f64,

@@ -88,8 +88,8 @@ pub struct CvReport {
     /// Same for orientation (deg).
     #[serde(default)]
     pub eq18_orientation_deg: f64,
-    /// RMS white measurement noise of one hybrid pair's position error
-    /// (3-D, mm), from second differences along each sweep.
+    /// RMS noise of one hybrid pair's position error (3-D, mm): what it
+    /// carries beyond a function of place ([`pair_noise_rms`]).
     #[serde(default)]
     pub noise_position_rms_mm: f64,
     /// Same for the orientation error (deg).
@@ -121,133 +121,157 @@ pub fn one() -> f64 {
     1.0
 }
 
+/// Times from a noise stencil's middle pair to its neighbours, which lie
+/// one and two such times away on either side (s; [`pair_noise_rms`]). At
+/// least two optical readings apart at 20 Hz, so that no two of the five
+/// truths share an optical reading; several, so that periodic motion (a
+/// 10 Hz tremor repeats every 0.1 s) does not cancel at one of them;
+/// short, so that the stencil spans little of the field (24-48 mm at
+/// 40 mm/s).
+pub const NOISE_LAGS_S: [f64; 3] = [0.100, 0.125, 0.150];
+
+/// Median of the chi-square distribution with one degree of freedom.
+const CHI2_1_MEDIAN: f64 = 0.454_936_423_119_572_7;
+/// Standard error of the median of `n` chi-square(1) draws, times
+/// `sqrt n`, relative to that median: `1 / (2 f(m) m)`, `f` the density.
+const MEDIAN_SE_CHI2_1: f64 = 2.332_774_6;
+
+/// How many of its standard errors [`pair_noise_rms`] takes off the
+/// noise's variance. Where a pair's noise is most of its held-out error
+/// (the default field: 1.8 mm of noise against a model error of ~0.7 mm)
+/// the part of the error left to the model is a small difference of
+/// large numbers, and the noise's own sampling error (~2% of its
+/// variance on two sweeps) would move the estimate by a third either way;
+/// what is taken off is what the data are sure of, so that the estimate
+/// errs on the pessimistic side. Over ten simulator variants (720 runs,
+/// see [`crate::core::calibration::ERROR_MAP_SIGMA_MM`]) the estimate was
+/// within +-30% on 565 runs with the discount and 564 without, the
+/// per-pose 90th percentile <= 1.5 on 521 and 469.
+pub const NOISE_STANDARD_ERRORS: f64 = 2.0;
+
+/// Fewest stencils [`pair_noise_rms`] estimates from.
+pub const MIN_NOISE_STENCILS: usize = 30;
+
 /// The pairs' own noise: the RMS (3-D, position mm and orientation deg) of
-/// what a pair's error carries beyond the distortion, from second
-/// differences `D = e[i-1] - 2 e[i] + e[i+1]` along each sweep in time
-/// (the smooth distortion and linear trends cancel). None with too few
-/// consecutive triplets.
+/// what a pair's error carries beyond a function of place, from five pairs
+/// at a time along each sweep: the middle one, at `t`, against the cubic
+/// in time through the pairs nearest `t -+ 2L` and `t -+ L` (each within
+/// `L / 8`; `L` each of [`NOISE_LAGS_S`]). Its difference `D` cancels
+/// whatever the path makes of the distortion up to its third derivative
+/// in time, and keeps the whole noise of each pair:
 ///
-/// A pair's error carries the EM reading's own noise (white, one per
-/// pair: `6 V_em` in `E|D|^2`) and the optical truth's, interpolated
-/// between two optical readings that neighbouring pairs share: at optical
-/// frames of half the EM rate, `D` keeps only 0.06-0.96 of `V_opt`. Where
-/// each pair's optical bracket is known ([`Pair::optical_frame`]),
-/// `E|D|^2 = 6 V_em + b V_opt` is fitted by least squares over the
-/// triplets, `b` the sum of the squared optical coefficients of each, and
-/// the pair's noise is `V_em + V_opt ((1 - w)^2 + w^2)` on average; of
-/// `V_opt` only the part beyond two standard errors is kept (what else
-/// moves with the interpolation weights, a hand's tremor between optical
-/// frames, can bias it either way, and where EM noise dominates an unsure
-/// split would move the estimate by chance). Otherwise (pairs from a file,
-/// or weights too alike to tell the noises apart) all of `D` is taken for
-/// EM noise, `|D|^2 / 6`, which undercounts the optical share.
+/// - the EM reading's, one per pair;
+/// - the optical truth's, interpolated between two optical readings: the
+///   five pairs' brackets ([`Pair::optical_frame`], where known) must not
+///   share a reading, so none of it cancels (second differences of
+///   neighbouring pairs, which share readings, kept 0.6-0.8 of the noise
+///   with the independent rig's optical noise on the simulator);
+/// - what the interpolation misses of the hand's motion between optical
+///   readings (its tremor), which a static reading does not carry either.
+///
+/// Per axis `a`, `E D_a^2 = c s_a^2` with `c = 1 + sum w_m^2` of the
+/// cubic's weights, and `s_a^2` is the median of `D_a^2 / c` over the
+/// chi-square median (Gaussian noise, any covariance): where the model
+/// cannot follow the field (a metal object's steep corner) the stencils
+/// bend, which would lift their mean, not their median. The variance
+/// returned is the axes' sum less [`NOISE_STANDARD_ERRORS`] of its
+/// standard errors. Measured against a noise-free twin of each simulated
+/// session (the same hand, no tracker noise; patterns C-E, both fields
+/// and styles, seeds 1-2), the result is 0.94-1.00x the trackers' noise
+/// at the paper's noise and at twice it, and 0.96-1.13x with the
+/// independent rig's (EM 0.2 mm, optical 0.1 mm + 0.12 deg; above 1, the
+/// tremor between 20 Hz optical frames, which the pairs carry too); the
+/// second differences of neighbouring pairs used until 2026-12-24 gave
+/// 0.96-1.01x and 0.59-2.27x. None with fewer than [`MIN_NOISE_STENCILS`]
+/// stencils.
 pub fn pair_noise_rms(sweeps: &[&[Pair]]) -> Option<(f64, f64)> {
-    const MAX_SPAN_S: f64 = 0.2;
-    let mut triplets: Vec<Triplet> = Vec::new();
-    // the mean over pairs of (1 - w)^2 + w^2
-    let (mut share_sum, mut known_pairs) = (0.0, 0usize);
+    // per target: D_a^2 / c of every stencil
+    let mut scaled: [Vec<f64>; 6] = Default::default();
     for sweep in sweeps {
-        for p in sweep.iter().filter(|p| p.optical_frame.is_finite()) {
-            let w = p.optical_frame - p.optical_frame.floor();
-            share_sum += (1.0 - w).powi(2) + w * w;
-            known_pairs += 1;
+        let r: Vec<[f64; 6]> = sweep.iter().map(pair_targets).collect();
+        let t: Vec<f64> = sweep.iter().map(|p| p.t_s).collect();
+        if t.len() < 5 || !t.windows(2).all(|w| w[1] > w[0]) {
+            continue;
         }
-        for w in sweep.windows(3) {
-            if !(w[2].t_s - w[0].t_s <= MAX_SPAN_S && w[2].t_s > w[0].t_s) {
-                continue;
+        let nearest = |at: f64| -> usize {
+            let k = t.partition_point(|v| *v < at);
+            if k > 0 && (k == t.len() || at - t[k - 1] < t[k] - at) {
+                k - 1
+            } else {
+                k
             }
-            let [a, b, c] = [pair_targets(&w[0]), pair_targets(&w[1]), pair_targets(&w[2])];
-            let d2: [f64; 6] = std::array::from_fn(|k| a[k] - 2.0 * b[k] + c[k]);
-            if d2.iter().any(|v| !v.is_finite()) {
-                continue;
+        };
+        let apart = |a: usize, b: usize| {
+            let (fa, fb) = (sweep[a].optical_frame, sweep[b].optical_frame);
+            !(fa.is_finite() && fb.is_finite()) || fb.floor() >= fa.floor() + 2.0
+        };
+        for i in 0..t.len() {
+            for lag in NOISE_LAGS_S {
+                let Some(idx) = stencil(&t, i, lag, nearest) else {
+                    continue;
+                };
+                if !(apart(idx[0], idx[1]) && apart(idx[1], i) && apart(i, idx[2]) && apart(idx[2], idx[3])) {
+                    continue;
+                }
+                // Lagrange weights of the cubic through the four at t_i
+                let tau: [f64; 4] = std::array::from_fn(|m| t[idx[m]] - t[i]);
+                let w: [f64; 4] = std::array::from_fn(|m| {
+                    (0..4)
+                        .filter(|&n| n != m)
+                        .map(|n| -tau[n] / (tau[m] - tau[n]))
+                        .product()
+                });
+                let c = 1.0 + w.iter().map(|v| v * v).sum::<f64>();
+                for (a, out) in scaled.iter_mut().enumerate() {
+                    let d = r[i][a] - (0..4).map(|m| w[m] * r[idx[m]][a]).sum::<f64>();
+                    if d.is_finite() {
+                        out.push(d * d / c);
+                    }
+                }
             }
-            triplets.push(Triplet {
-                y: [
-                    d2[..3].iter().map(|v| v * v).sum::<f64>(),
-                    d2[3..].iter().map(|v| v * v).sum::<f64>(),
-                ],
-                b: optical_coefficients_sq(w).unwrap_or(f64::NAN),
-            });
         }
     }
-    let n = triplets.len();
-    if n < 10 {
+    if scaled.iter().any(|v| v.len() < MIN_NOISE_STENCILS) {
         return None;
     }
-    let share = share_sum / known_pairs.max(1) as f64;
-    let known: Vec<Triplet> = triplets.iter().copied().filter(|t| t.b.is_finite()).collect();
-    let pair_variance = |k: usize| match noise_components(&known, k) {
-        Some([v_em, v_opt]) => v_em + v_opt * share,
-        None => triplets.iter().map(|t| t.y[k]).sum::<f64>() / (6.0 * n as f64),
+    // per axis: the variance and its standard error (the median of n
+    // draws of s^2 chi2_1 has a standard error of 2.33 s^2 / sqrt n of its
+    // value; a pair is the middle of one stencil per lag)
+    let mut variance = |a: usize| -> (f64, f64) {
+        let v = &mut scaled[a];
+        let n = (v.len() / NOISE_LAGS_S.len()).max(1) as f64;
+        let mid = v.len() / 2;
+        let (_, m, _) = v.select_nth_unstable_by(mid, f64::total_cmp);
+        let s2 = *m / CHI2_1_MEDIAN;
+        (s2, MEDIAN_SE_CHI2_1 * s2 / n.sqrt())
     };
+    let mut lower = |axes: std::ops::Range<usize>| -> f64 {
+        let (sum, se2) = axes
+            .map(&mut variance)
+            .fold((0.0, 0.0), |(s, e), (v, se)| (s + v, e + se * se));
+        (sum - NOISE_STANDARD_ERRORS * se2.sqrt()).max(0.0)
+    };
+    let position = lower(0..3);
+    let orientation = lower(3..6);
     // quaternion vector part -> angle: theta ~ 2 |v| (rad)
     let rad_to_deg = 2.0 * 180.0 / std::f64::consts::PI;
-    Some((pair_variance(0).sqrt(), pair_variance(1).sqrt() * rad_to_deg))
+    Some((position.sqrt(), orientation.sqrt() * rad_to_deg))
 }
 
-/// One second difference of [`pair_noise_rms`]: `|D|^2` of position and
-/// orientation, and the triplet's optical `b` (NaN: brackets unknown).
-#[derive(Debug, Clone, Copy)]
-struct Triplet {
-    y: [f64; 2],
-    b: f64,
-}
-
-/// `sum c_k^2` of the optical readings' coefficients `c_k` in the second
-/// difference of three pairs (+1, -2, +1), each pair's truth being
-/// `(1 - w) o_k + w o_k+1` ([`Pair::optical_frame`] = `k + w`). None if a
-/// bracket is unknown or the three span more than a few readings.
-fn optical_coefficients_sq(w: &[Pair]) -> Option<f64> {
-    let frames: [f64; 3] = [w.first()?, w.get(1)?, w.get(2)?].map(|p| p.optical_frame);
-    if frames.iter().any(|f| !f.is_finite() || *f < 0.0) {
-        return None;
-    }
-    let first = frames[0].floor();
-    let mut c = [0.0; 8];
-    for (f, weight) in frames.iter().zip([1.0, -2.0, 1.0]) {
-        let k = f.floor();
-        let offset = k - first;
-        if !(0.0..=6.0).contains(&offset) {
+/// The pairs nearest `t_i - 2 lag`, `t_i - lag`, `t_i + lag`, `t_i + 2 lag`
+/// (sorted times `t`), each within `lag / 8` of its time; None where one
+/// is missing (the sweep's ends, a gap).
+fn stencil(t: &[f64], i: usize, lag: f64, nearest: impl Fn(f64) -> usize) -> Option<[usize; 4]> {
+    let mut idx = [0usize; 4];
+    for (m, offset) in [-2.0, -1.0, 1.0, 2.0].into_iter().enumerate() {
+        let at = t[i] + offset * lag;
+        let j = nearest(at);
+        if (t.get(j)? - at).abs() > 0.125 * lag {
             return None;
         }
-        let (i, frac) = (offset as usize, f - k);
-        c[i] += weight * (1.0 - frac);
-        c[i + 1] += weight * frac;
+        idx[m] = j;
     }
-    Some(c.iter().map(|v| v * v).sum())
-}
-
-/// `[V_em, V_opt] >= 0` of the least-squares fit `E y = 6 V_em + b V_opt`
-/// over `triplets` (`y` their `|D|^2` of kind `k`: 0 position, 1
-/// orientation; see [`pair_noise_rms`]), `V_opt` less twice its standard
-/// error and `V_em` then from the mean; None when too few triplets or
-/// their `b` vary too little (standard deviation below 0.1) to tell the
-/// two noises apart.
-fn noise_components(triplets: &[Triplet], k: usize) -> Option<[f64; 2]> {
-    if triplets.len() < 50 {
-        return None;
-    }
-    let n = triplets.len() as f64;
-    let mean_b = triplets.iter().map(|t| t.b).sum::<f64>() / n;
-    let mean_y = triplets.iter().map(|t| t.y[k]).sum::<f64>() / n;
-    let (sbb, sby) = triplets.iter().fold((0.0, 0.0), |(bb, by), t| {
-        let db = t.b - mean_b;
-        (bb + db * db, by + db * (t.y[k] - mean_y))
-    });
-    // (NaN b's spread fails too)
-    if sbb.is_nan() || sbb / n < 0.01 {
-        return None;
-    }
-    // the slope is V_opt, the intercept 6 V_em
-    let slope = sby / sbb;
-    let residual2 = triplets
-        .iter()
-        .map(|t| (t.y[k] - mean_y - (t.b - mean_b) * slope).powi(2))
-        .sum::<f64>()
-        / (n - 2.0);
-    let se = (residual2 / sbb).sqrt();
-    let v_opt = (slope - 2.0 * se).clamp(0.0, mean_y / mean_b.max(1e-9));
-    Some([(mean_y - mean_b * v_opt) / 6.0, v_opt])
+    Some(idx)
 }
 
 /// Take the held-out points' own noise out of a cross-validated mean
