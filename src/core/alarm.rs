@@ -12,7 +12,7 @@
 //! Statistic: over the pairs of the last [`AlarmOptions::window_s`], the
 //! mean residual `X = |mean r|` against what a holding calibration leaves
 //! in such a mean, `Y = sqrt(mean e^2 + sigma^2 / n)` (`sigma` the pairs'
-//! white noise, 3-D RMS, from the fit report; `n` pairs). A still-valid
+//! noise, 3-D RMS, from the fit report; `n` pairs). A still-valid
 //! model leaves its local bias (about `e`) and averaged-down noise; a world
 //! that changed adds a smooth offset that does not average away. The ratio
 //! `rho = X / (tolerance * Y)` feeds a one-sided CUSUM in time,
@@ -65,7 +65,7 @@ pub struct AlarmOptions {
     pub window_s: f64,
     /// Fewest pairs in the window before anything is decided.
     pub min_pairs: usize,
-    /// White noise of one pair's position error, 3-D RMS (mm): the fit
+    /// Noise of one pair's position error, 3-D RMS (mm): the fit
     /// report's `noise_position_rms_mm`.
     pub noise_rms_mm: f64,
     /// How far past the expected error the mean residual may go before it

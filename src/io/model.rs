@@ -248,7 +248,7 @@ pub struct ReportFile {
     pub eq18_accuracy_mm: f64,
     #[serde(default)]
     pub eq18_accuracy_deg: f64,
-    /// RMS white noise of one hybrid pair (mm, deg).
+    /// RMS noise of one hybrid pair (mm, deg; `selection::pair_noise_rms`).
     #[serde(default)]
     pub noise_position_rms_mm: f64,
     #[serde(default)]
