@@ -1157,6 +1157,21 @@ fn the_pairs_noise_counts_the_optical_noise_their_truths_share() {
 }
 
 #[test]
+fn the_pairs_noise_takes_a_sweep_in_order_of_time() {
+    use emcal::core::selection::pair_noise_rms;
+    let pairs = pairs_with_shared_optical_noise(0.1, 0.1, 0.02, 0.0, 9);
+    let in_order = pair_noise_rms(&[&pairs]).unwrap();
+    // reversed, with a pair repeated and one at a time that is no time
+    let mut shuffled: Vec<Pair> = pairs.iter().rev().copied().collect();
+    shuffled.push(pairs[100]);
+    shuffled.push(Pair {
+        t_s: f64::NAN,
+        ..pairs[200]
+    });
+    assert_eq!(pair_noise_rms(&[&shuffled]).unwrap(), in_order);
+}
+
+#[test]
 fn a_place_the_model_cannot_follow_does_not_count_as_the_pairs_noise() {
     use emcal::core::selection::{NOISE_LAGS_S, pair_noise_rms};
     let (em, opt) = (0.1, 0.1);

@@ -126,7 +126,7 @@ pub fn one() -> f64 {
 /// least two optical readings apart at 20 Hz, so that no two of the five
 /// truths share an optical reading; several, so that periodic motion (a
 /// 10 Hz tremor repeats every 0.1 s) does not cancel at one of them;
-/// short, so that the stencil spans little of the field (24-48 mm at
+/// short, so that the stencil spans little of the field (16-24 mm at
 /// 40 mm/s).
 pub const NOISE_LAGS_S: [f64; 3] = [0.100, 0.125, 0.150];
 
@@ -158,14 +158,15 @@ pub const MIN_NOISE_STENCILS: usize = 30;
 /// in time through the pairs nearest `t -+ 2L` and `t -+ L` (each within
 /// `L / 8`; `L` each of [`NOISE_LAGS_S`]). Its difference `D` cancels
 /// whatever the path makes of the distortion up to its third derivative
-/// in time, and keeps the whole noise of each pair:
+/// in time, and keeps the whole noise of each pair (a sweep's pairs are
+/// taken in order of time; pairs at a non-finite or repeated time are
+/// left out):
 ///
 /// - the EM reading's, one per pair;
 /// - the optical truth's, interpolated between two optical readings: the
 ///   five pairs' brackets ([`Pair::optical_frame`], where known) must not
 ///   share a reading, so none of it cancels (second differences of
-///   neighbouring pairs, which share readings, kept 0.6-0.8 of the noise
-///   with the independent rig's optical noise on the simulator);
+///   neighbouring pairs share readings and lose part of it);
 /// - what the interpolation misses of the hand's motion between optical
 ///   readings (its tremor), which a static reading does not carry either.
 ///
@@ -188,9 +189,13 @@ pub fn pair_noise_rms(sweeps: &[&[Pair]]) -> Option<(f64, f64)> {
     // per target: D_a^2 / c of every stencil
     let mut scaled: [Vec<f64>; 6] = Default::default();
     for sweep in sweeps {
-        let r: Vec<[f64; 6]> = sweep.iter().map(pair_targets).collect();
+        let mut order: Vec<&Pair> = sweep.iter().filter(|p| p.t_s.is_finite()).collect();
+        order.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+        order.dedup_by(|a, b| a.t_s == b.t_s);
+        let sweep = order;
+        let r: Vec<[f64; 6]> = sweep.iter().map(|p| pair_targets(p)).collect();
         let t: Vec<f64> = sweep.iter().map(|p| p.t_s).collect();
-        if t.len() < 5 || !t.windows(2).all(|w| w[1] > w[0]) {
+        if t.len() < 5 {
             continue;
         }
         let nearest = |at: f64| -> usize {
