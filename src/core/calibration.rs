@@ -395,8 +395,9 @@ fn fit_once(
 /// 20 and 80 mm/s; patterns C-E, both fields and styles, six seeds: 720
 /// runs) the per-pose 90th percentile of true / expected <= 1.5 held on
 /// 422 runs with 25 mm and 469 with 40, the estimate within +-30% on 546
-/// and 564 (with the old noise and 25 mm: 499 and 538). 55 mm took the
-/// estimate at x0.11 from 34 to 27 of 72.
+/// and 564 (before the noise's two-standard-error discount; with it and
+/// 40 mm, 521 and 565; with the old noise and 25 mm, 499 and 538). 55 mm
+/// took the estimate at x0.11 from 34 to 27 of 72.
 pub const ERROR_MAP_SIGMA_MM: f64 = 40.0;
 /// The error map's factor from held-out RMS error (a model fitted without
 /// the point's fold, noise taken out) to the mean error of the final model
@@ -411,8 +412,10 @@ pub const ERROR_MAP_FACTOR: f64 = 0.92;
 /// 90th percentile of true / expected <= 1.5 on 13 without, 14 / 19 / 22
 /// / 25 with (the pose then told the map's mean, not yet the RMS); the
 /// rod-alone stale alarm's false alarms on the straight sweeps (rigs 1-2)
-/// 11% before the residual gate at 4x, 27 / 15 / 7% with 10 / 15 / 20 mm. 15 mm keeps the estimate as it was and makes the
-/// map's local values more honest.
+/// 11% before the residual gate at 4x, 27 / 15 / 7% with 10 / 15 / 20 mm.
+/// 15 mm keeps the estimate as it was and makes the map's local values
+/// more honest. (All measured with the other held-out points' weights at
+/// 25 mm, before [`ERROR_MAP_SIGMA_MM`] went to 40.)
 pub const MISFIT_SIGMA_MM: f64 = 15.0;
 /// Smallest value of the error map (mm).
 pub const ERROR_MAP_FLOOR_MM: f64 = 0.05;

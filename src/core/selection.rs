@@ -140,10 +140,12 @@ const MEDIAN_SE_CHI2_1: f64 = 2.332_774_6;
 /// noise's variance. Where a pair's noise is most of its held-out error
 /// (the default field: 1.8 mm of noise against a model error of ~0.7 mm)
 /// the part of the error left to the model is a small difference of
-/// large numbers, and the noise's own sampling error (~2% of its
-/// variance on two sweeps) would move the estimate by a third either way;
-/// what is taken off is what the data are sure of, so that the estimate
-/// errs on the pessimistic side. Over ten simulator variants (720 runs,
+/// large numbers. Two sweeps of ~1,400 pairs give a standard error of
+/// ~2.5% of the noise's variance (by the formula below), 0.08 mm^2 at
+/// 1.8 mm: 14% of the square of a 0.7 mm model error, 7% of the estimate,
+/// either way, and more where the model's error is smaller against the
+/// noise. What is taken off is what the data are sure of, so that the
+/// estimate errs on the pessimistic side. Over ten simulator variants (720 runs,
 /// see [`crate::core::calibration::ERROR_MAP_SIGMA_MM`]) the estimate was
 /// within +-30% on 565 runs with the discount and 564 without, the
 /// per-pose 90th percentile <= 1.5 on 521 and 469.
@@ -240,8 +242,8 @@ pub fn pair_noise_rms(sweeps: &[&[Pair]]) -> Option<(f64, f64)> {
         return None;
     }
     // per axis: the variance and its standard error (the median of n
-    // draws of s^2 chi2_1 has a standard error of 2.33 s^2 / sqrt n of its
-    // value; a pair is the middle of one stencil per lag)
+    // draws of s^2 chi2_1 has a relative standard error of 2.33 / sqrt n;
+    // a pair is the middle of one stencil per lag)
     let mut variance = |a: usize| -> (f64, f64) {
         let v = &mut scaled[a];
         let n = (v.len() / NOISE_LAGS_S.len()).max(1) as f64;
