@@ -140,11 +140,11 @@ const MEDIAN_SE_CHI2_1: f64 = 2.332_774_6;
 /// noise's variance. Where a pair's noise is most of its held-out error
 /// (the default field: 1.8 mm of noise against a model error of ~0.7 mm)
 /// the part of the error left to the model is a small difference of
-/// large numbers. Two sweeps of ~1,400 pairs give a standard error of
-/// ~2.5% of the noise's variance (by the formula below), 0.08 mm^2 at
-/// 1.8 mm: 14% of the square of a 0.7 mm model error, 7% of the estimate,
-/// either way, and more where the model's error is smaller against the
-/// noise. What is taken off is what the data are sure of, so that the
+/// large numbers. Pattern D's ~2,300 pairs (C-E: 1,500-3,900) give a
+/// standard error of ~2.8% of the noise's variance (by the formula
+/// below), 0.09 mm^2 at 1.8 mm: 16% of the square of a 0.7 mm model
+/// error, 8% of the estimate, either way, and more where the model's
+/// error is smaller against the noise. What is taken off is what the data are sure of, so that the
 /// estimate errs on the pessimistic side. Over ten simulator variants (720 runs,
 /// see [`crate::core::calibration::ERROR_MAP_SIGMA_MM`]) the estimate was
 /// within +-30% on 565 runs with the discount and 564 without, the
