@@ -159,6 +159,8 @@ struct Run {
     emcal_rank_corr: f64,
     /// 90th percentile of true / expected error over the grid nodes.
     emcal_p90_ratio: f64,
+    /// How many times the map's model error a pose is told.
+    emcal_pose_factor: f64,
     emcal_latency_ms: f64,
     /// Error message when emcal's pipeline refused the data.
     emcal_error: Option<String>,
@@ -248,6 +250,7 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
         emcal_candidate: String::new(),
         emcal_rank_corr: f64::NAN,
         emcal_p90_ratio: f64::NAN,
+        emcal_pose_factor: f64::NAN,
         emcal_latency_ms: f64::NAN,
         emcal_error: None,
         seconds: 0.0,
@@ -287,6 +290,7 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
             run.emcal_estimate_mm = cal.report.cv.estimated_accuracy_mm;
             run.emcal_degree = cal.report.cv.chosen_position.polynomial_degree();
             run.emcal_candidate = cal.report.cv.chosen_position.label();
+            run.emcal_pose_factor = cal.model.region.pose_factor();
             let (true_mm, expected_mm): (Vec<f64>, Vec<f64>) = grid
                 .measured
                 .iter()

@@ -164,7 +164,16 @@ fn on_straight_passes_the_expected_error_per_pose_knows_where_the_data_pin_the_f
         let c = case(FieldKind::Default, SweepStyle::Straight, pattern);
         let (rho, p90) = per_pose_agreement(&c);
         assert!(rho >= 0.4, "{pattern:?}: rank correlation {rho}");
-        assert!(p90 <= 2.2, "{pattern:?}: p90 {p90}");
+        // sparse passes: a pose is told the held-out level where the pairs
+        // lie, grown with the leverage, above the map's own level
+        // (1.38x on D, 2x on C here; without it the 90th percentile was
+        // 1.22 and 1.49 on this seed, 1.5-2.5 on C's seeds 2-6)
+        let factor = c.cal.model.region.pose_factor();
+        assert!(
+            factor > 1.0 && factor <= emcal::core::calibration::POSE_FACTOR_LIMIT,
+            "{pattern:?}: pose factor {factor}"
+        );
+        assert!(p90 <= 1.5, "{pattern:?}: p90 {p90}");
         // the map is only reshaped: the estimate stays within 30% of the truth
         let ratio = c.cal.report.cv.estimated_accuracy_mm / c.guarded_mm;
         assert!(

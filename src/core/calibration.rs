@@ -422,6 +422,18 @@ pub const ERROR_MAP_FLOOR_MM: f64 = 0.05;
 /// Degree of the polynomial basis whose leverage shapes the error map
 /// (the shape `fit_pairs` gives the map between and beyond the data).
 pub const ERROR_MAP_LEVERAGE_DEGREE: u32 = 4;
+/// Most a fit raises the map's level for a pose
+/// ([`SampledRegion::set_pose_factor`]): the held-out error where the
+/// pairs lie, grown by the leverage away from them, but at most twice the
+/// level whose mean over the volume is the estimate. On the simulator the
+/// unbounded factor is 1.0-1.25 on swaying D-E, 1.2-2.0 on straight D-E,
+/// 1.2-4.1 on C and 2.6-7.7 on B (paper and rig noise, six seeds); over
+/// ten variants (720 C-E runs) the per-pose 90th percentile of true /
+/// expected is <= 1.5 on 521 runs without it, 671 / 681 / 685 bounded at
+/// 1.5 / 2 / unbounded, the estimate and the rank correlation unchanged.
+/// Above 2 a pose would be told more than twice what the estimate says on
+/// average, where the estimate is within +-30% on most runs.
+pub const POSE_FACTOR_LIMIT: f64 = 2.0;
 /// Power of the relative leverage in the shape: between the standard
 /// error's own (1/2) and its square root (1/4), both of which were better
 /// than no shape on the simulator (README, "Expected error per pose").
@@ -895,6 +907,13 @@ pub fn fit_pairs(
             }
             let scaled: Vec<f64> = shape.iter().map(|s| k * s).collect();
             region.apply_error_map(&base, slope, Some(&scaled));
+            // a pose is told the shape relative to its mean at the pairs,
+            // where the held-out errors were measured, when that is higher
+            let at_pairs: Vec<f64> = points.iter().map(|p| leverage.at(*p)).collect();
+            let mean_at_pairs = at_pairs.iter().sum::<f64>() / at_pairs.len().max(1) as f64;
+            if mean_at_pairs.is_finite() && mean_at_pairs > 0.0 && k > 0.0 {
+                region.set_pose_factor((1.0 / (mean_at_pairs * k)).min(POSE_FACTOR_LIMIT));
+            }
         }
         model.region = region;
         if let Some(m) = map_mean_mm(&model.region, &lattice) {
@@ -920,6 +939,13 @@ pub fn fit_pairs(
         cv.reason.push_str(&format!(
             " The estimate includes the set-up's own error ({:.2} mm over the volume, from its standard errors).",
             model.region.setup_error_mm()
+        ));
+    }
+    if model.region.pose_factor() > 1.0 {
+        cv.reason.push_str(&format!(
+            " A pose is told {:.2}x the map's model error: the held-out error where the pairs lie, \
+             grown with the leverage away from them (the map's own level over the volume is the estimate).",
+            model.region.pose_factor()
         ));
     }
     let inside_fraction =

@@ -325,6 +325,9 @@ pub struct SampledRegion {
     /// Mean position error the set-up's own uncertainty leaves everywhere
     /// (mm, 0 when unknown): added in quadrature to the map.
     setup_error_mm: f64,
+    /// How much more of the map's model error a pose is told (>= 1;
+    /// [`Self::set_pose_factor`]).
+    pose_factor: f64,
     /// How far beyond the sampled region the limiter still follows the
     /// model (mm; [`Self::limit`]: [`follow_distance_mm`], or what the
     /// fit's cross-validation between two sweeps chose, at most
@@ -364,6 +367,11 @@ pub struct RegionData {
     /// without one.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub setup_error_mm: f64,
+    /// A pose is told this many times the map's model error (>= 1; the
+    /// map's own level stays the estimate's); absent (1) in files written
+    /// before 2026-12-24.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub pose_factor: f64,
     /// How far beyond the sampled voxels the limiter follows the model
     /// before it holds its value (mm); absent (0) in files written before
     /// 2026-12-24: held at the nearest sampled voxel.
@@ -374,6 +382,17 @@ pub struct RegionData {
 fn is_zero(v: &f64) -> bool {
     *v == 0.0
 }
+
+fn one() -> f64 {
+    1.0
+}
+
+fn is_one(v: &f64) -> bool {
+    *v == 1.0
+}
+
+/// Largest [`SampledRegion::pose_factor`] a model may carry.
+pub const LARGEST_POSE_FACTOR: f64 = 16.0;
 
 impl TryFrom<RegionData> for SampledRegion {
     type Error = String;
@@ -432,6 +451,12 @@ impl TryFrom<RegionData> for SampledRegion {
                 d.setup_error_mm
             ));
         }
+        if !(d.pose_factor.is_finite() && (1.0..=LARGEST_POSE_FACTOR).contains(&d.pose_factor)) {
+            return Err(format!(
+                "pose_factor must be finite, between 1 and {LARGEST_POSE_FACTOR}, got {}",
+                d.pose_factor
+            ));
+        }
         let mut r = SampledRegion {
             volume: d.volume,
             voxel_mm: d.voxel_mm,
@@ -443,6 +468,7 @@ impl TryFrom<RegionData> for SampledRegion {
             expected_error_mm: d.expected_error_mm,
             error_slope: d.error_slope,
             setup_error_mm: d.setup_error_mm,
+            pose_factor: d.pose_factor,
             follow_mm: d.follow_mm,
             nearest: vec![],
         };
@@ -464,6 +490,7 @@ impl From<SampledRegion> for RegionData {
             expected_error_mm: r.expected_error_mm,
             error_slope: r.error_slope,
             setup_error_mm: r.setup_error_mm,
+            pose_factor: r.pose_factor,
             follow_mm: r.follow_mm,
         }
     }
@@ -606,6 +633,7 @@ impl SampledRegion {
             expected_error_mm: vec![],
             error_slope: 0.0,
             setup_error_mm: 0.0,
+            pose_factor: 1.0,
             follow_mm: 0.0,
             nearest: vec![],
         };
@@ -681,6 +709,7 @@ impl SampledRegion {
             expected_error_mm: vec![],
             error_slope: 0.0,
             setup_error_mm: 0.0,
+            pose_factor: 1.0,
             follow_mm: 0.0,
             nearest: vec![],
         };
@@ -1019,24 +1048,49 @@ impl SampledRegion {
     /// without a map or for non-finite input. Does not allocate.
     #[inline]
     pub fn mean_error_mm(&self, p_mm: [f64; 3]) -> f64 {
-        let e = self.model_error_mm(p_mm);
+        self.with_setup_error(self.model_error_mm(p_mm))
+    }
+
+    /// A model error and the set-up's own error in quadrature (mm).
+    #[inline]
+    fn with_setup_error(&self, model_mm: f64) -> f64 {
         if self.setup_error_mm > 0.0 {
-            e.hypot(self.setup_error_mm)
+            model_mm.hypot(self.setup_error_mm)
         } else {
-            e
+            model_mm
         }
     }
 
     /// Expected position error of a corrected pose measured at `p_mm`
-    /// (mm), as an RMS: [`Self::mean_error_mm`] times [`RMS_OVER_MEAN_3D`],
-    /// the RMS of a 3-D Gaussian error over its mean. What a pose is told
-    /// (`correct`'s `expected_error_mm`, `serve`'s metadata, the results
-    /// step's map): 90% of such errors lie within 1.44x their RMS, against
-    /// 1.57x their mean, and trackers quote RMS accuracy. NaN without a map
-    /// or for non-finite input. Does not allocate.
+    /// (mm), as an RMS: the map's model error times
+    /// [`Self::pose_factor`] and the set-up's error in quadrature, times
+    /// [`RMS_OVER_MEAN_3D`], the RMS of a 3-D Gaussian error over its
+    /// mean. What a pose is told (`correct`'s `expected_error_mm`,
+    /// `serve`'s metadata, the results step's map): 90% of such errors lie
+    /// within 1.44x their RMS, against 1.57x their mean, and trackers quote
+    /// RMS accuracy. NaN without a map or for non-finite input. Does not
+    /// allocate.
     #[inline]
     pub fn expected_error_mm(&self, p_mm: [f64; 3]) -> f64 {
-        RMS_OVER_MEAN_3D * self.mean_error_mm(p_mm)
+        RMS_OVER_MEAN_3D * self.with_setup_error(self.pose_factor * self.model_error_mm(p_mm))
+    }
+
+    /// How many times the map's model error a pose is told (>= 1): the
+    /// map's level is that of the held-out errors over the volume (its
+    /// mean is the estimate), while a pose is told the held-out error
+    /// where the pairs lie, grown by the leverage away from them.
+    pub fn pose_factor(&self) -> f64 {
+        self.pose_factor
+    }
+
+    /// Set [`Self::pose_factor`] (non-finite or below 1 counts as 1; at
+    /// most [`LARGEST_POSE_FACTOR`]).
+    pub fn set_pose_factor(&mut self, factor: f64) {
+        self.pose_factor = if factor.is_finite() {
+            factor.clamp(1.0, LARGEST_POSE_FACTOR)
+        } else {
+            1.0
+        };
     }
 
     /// The mean position error the set-up's uncertainty leaves everywhere
@@ -1173,6 +1227,34 @@ mod tests {
         let mean_here = r.mean_error_mm(p);
         assert!((mean_here - 2.0f64.hypot(1.5)).abs() < 1e-3, "{mean_here}");
         assert!((r.expected_error_mm(p) - RMS_OVER_MEAN_3D * mean_here).abs() < 1e-12);
+        // a pose factor scales the model's share of what a pose is told,
+        // not the set-up's, nor the map's mean (the estimate's)
+        r.set_pose_factor(1.5);
+        assert!((r.mean_error_mm(p) - mean_here).abs() < 1e-12);
+        let told = RMS_OVER_MEAN_3D * (1.5 * 2.0f64).hypot(1.5);
+        assert!(
+            (r.expected_error_mm(p) - told).abs() < 1e-3,
+            "{}",
+            r.expected_error_mm(p)
+        );
+        // it round-trips; a file without it holds 1; out of range is refused
+        let json = serde_json::to_string(&r).unwrap();
+        assert!(json.contains("\"pose_factor\":1.5"), "{json}");
+        let back: SampledRegion = serde_json::from_str(&json).unwrap();
+        assert_eq!(back.pose_factor(), 1.5);
+        let old = json.replace(",\"pose_factor\":1.5", "");
+        let back: SampledRegion = serde_json::from_str(&old).unwrap();
+        assert_eq!(back.pose_factor(), 1.0);
+        for bad in [0.5, f64::NAN, 17.0] {
+            let mut data = RegionData::from(r.clone());
+            data.pose_factor = bad;
+            let err = SampledRegion::try_from(data).unwrap_err();
+            assert!(err.contains("pose_factor"), "{err}");
+        }
+        r.set_pose_factor(f64::NAN);
+        assert_eq!(r.pose_factor(), 1.0);
+        r.set_pose_factor(0.2);
+        assert_eq!(r.pose_factor(), 1.0);
     }
 
     const VOL: TargetVolume = TargetVolume {
