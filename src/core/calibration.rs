@@ -426,7 +426,7 @@ pub const ERROR_MAP_LEVERAGE_DEGREE: u32 = 4;
 /// ([`SampledRegion::set_pose_factor`]): the held-out error where the
 /// pairs lie, grown by the leverage away from them, but at most twice the
 /// level whose mean over the volume is the estimate. On the simulator the
-/// unbounded factor is 1.0-1.25 on swaying D-E, 1.2-2.0 on straight D-E,
+/// unbounded factor is 1.0-1.44 on swaying D-E, 1.2-2.0 on straight D-E,
 /// 1.2-4.1 on C and 2.6-7.7 on B (paper and rig noise, six seeds); over
 /// ten variants (720 C-E runs) the per-pose 90th percentile of true /
 /// expected is <= 1.5 on 521 runs without it, 671 / 681 / 685 bounded at
