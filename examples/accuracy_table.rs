@@ -13,7 +13,9 @@
 //!   the sweeps, default options): the error with the guard on
 //!   (`model.correct`) and off (`correct_unlimited`), the share of grid
 //!   nodes flagged inside, the report's estimated accuracy and the chosen
-//!   degree.
+//!   degree;
+//! - with `--one-sweep`, the same pipeline on the first sweep alone (what
+//!   the 2-fold CV's held-out errors judge), scored on the same grid.
 //!
 //! Prints a Markdown table (median and min-max over the seeds) on stdout,
 //! progress on stderr, and one JSON object per run and per table row to
@@ -99,6 +101,12 @@ struct Args {
     /// from the sweeps (how much the estimate costs).
     #[arg(long)]
     latency_given: bool,
+    /// Also calibrate on the first sweep alone and score that model on
+    /// the grid (`one_sweep_mm` in the JSON): how much worse a model
+    /// fitted on half the data is, which is what the 2-fold CV's
+    /// held-out errors judge.
+    #[arg(long)]
+    one_sweep: bool,
     /// Fit every power of the slab's thickness freely, as the paper does
     /// (emcal's thin-axis rule off; what the rule gains).
     #[arg(long)]
@@ -164,6 +172,9 @@ struct Run {
     emcal_latency_ms: f64,
     /// Error message when emcal's pipeline refused the data.
     emcal_error: Option<String>,
+    /// `--one-sweep`: grid error of emcal's model fitted on the first
+    /// sweep alone (NaN when not asked or refused).
+    one_sweep_mm: f64,
     seconds: f64,
 }
 
@@ -253,6 +264,7 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
         emcal_pose_factor: f64::NAN,
         emcal_latency_ms: f64::NAN,
         emcal_error: None,
+        one_sweep_mm: f64::NAN,
         seconds: 0.0,
     };
     let cal_options = CalibrationOptions {
@@ -315,6 +327,16 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
             run.emcal_latency_ms = cal.report.latency.latency_ms;
         }
         Err(e) => run.emcal_error = Some(e.to_string()),
+    }
+    if args.one_sweep
+        && let Ok(cal) = calibrate(
+            &[&v.recording],
+            &rig.nominal_setup(),
+            LatencySource::FromSweeps,
+            &cal_options,
+        )
+    {
+        run.one_sweep_mm = grid.mean_error_mm(|m| cal.model.correct(m).receiver_in_transmitter);
     }
     run.seconds = t.elapsed().as_secs_f64();
     run
