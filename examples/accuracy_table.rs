@@ -279,14 +279,17 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
         }),
         ..CalibrationOptions::default()
     };
-    match calibrate(
-        &[&v.recording, &w.recording],
-        &rig.nominal_setup(),
+    let latency = || {
         if args.latency_given {
             LatencySource::FixedMs(1000.0 * options.latency_s)
         } else {
             LatencySource::FromSweeps
-        },
+        }
+    };
+    match calibrate(
+        &[&v.recording, &w.recording],
+        &rig.nominal_setup(),
+        latency(),
         &cal_options,
     ) {
         Ok(cal) => {
@@ -329,12 +332,7 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
         Err(e) => run.emcal_error = Some(e.to_string()),
     }
     if args.one_sweep
-        && let Ok(cal) = calibrate(
-            &[&v.recording],
-            &rig.nominal_setup(),
-            LatencySource::FromSweeps,
-            &cal_options,
-        )
+        && let Ok(cal) = calibrate(&[&v.recording], &rig.nominal_setup(), latency(), &cal_options)
     {
         run.one_sweep_mm = grid.mean_error_mm(|m| cal.model.correct(m).receiver_in_transmitter);
     }
