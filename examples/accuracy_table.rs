@@ -175,6 +175,7 @@ struct Run {
     /// `--one-sweep`: grid error of emcal's model fitted on the first
     /// sweep alone (NaN when not asked or refused).
     one_sweep_mm: f64,
+    /// Time of the run (s), without the `--one-sweep` fit.
     seconds: f64,
 }
 
@@ -331,12 +332,12 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
         }
         Err(e) => run.emcal_error = Some(e.to_string()),
     }
+    run.seconds = t.elapsed().as_secs_f64();
     if args.one_sweep
         && let Ok(cal) = calibrate(&[&v.recording], &rig.nominal_setup(), latency(), &cal_options)
     {
         run.one_sweep_mm = grid.mean_error_mm(|m| cal.model.correct(m).receiver_in_transmitter);
     }
-    run.seconds = t.elapsed().as_secs_f64();
     run
 }
 
