@@ -30,9 +30,12 @@
 use anyhow::Context;
 use clap::Parser;
 use emcal::core::calibration::{CalibrationOptions, LatencySource, calibrate};
-use emcal::core::hybrid::SetupUncertainty;
+use emcal::core::hybrid::{HybridOptions, Pair, SetupUncertainty, build_pairs};
+use emcal::core::selection::pair_noise_rms;
+use emcal::core::temporal::ClockCorrection;
 use emcal::devices::sim::{
-    FieldKind, Pattern, ReferencePolynomial, Rig, SimOptions, SweepStyle, paper_method, spearman,
+    FieldKind, Pattern, ReferencePolynomial, Rig, SimOptions, SimulatedRecording, SweepStyle, paper_method,
+    spearman,
 };
 use serde::Serialize;
 use std::path::PathBuf;
@@ -116,6 +119,14 @@ struct Args {
     /// estimate includes the set-up's share.
     #[arg(long)]
     setup_sigma_known: bool,
+    /// Also measure the pairs' own noise against the simulator's truth
+    /// (`noise_true_mm`: the RMS of each pair's error, built with the true
+    /// clock and set-up, less the noise-free reading's at the same instant,
+    /// i.e. tracker noise, tremor and motion the optical interpolation
+    /// misses, stamp jitter) and what emcal's estimator makes of the pairs
+    /// (`noise_estimated_mm`).
+    #[arg(long)]
+    noise_truth: bool,
     /// EM tracker sample rate (Hz).
     #[arg(long, default_value_t = SimOptions::default().em_rate_hz)]
     em_rate_hz: f64,
@@ -175,6 +186,11 @@ struct Run {
     /// `--one-sweep`: grid error of emcal's model fitted on the first
     /// sweep alone (NaN when not asked or refused).
     one_sweep_mm: f64,
+    /// `--noise-truth`: RMS of what the pairs carry beyond a function of
+    /// place (mm, 3-D; NaN when not asked).
+    noise_true_mm: f64,
+    /// `--noise-truth`: `selection::pair_noise_rms` of the same pairs (mm).
+    noise_estimated_mm: f64,
     /// Time of the run (s), without the `--one-sweep` fit.
     seconds: f64,
 }
@@ -266,6 +282,8 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
         emcal_latency_ms: f64::NAN,
         emcal_error: None,
         one_sweep_mm: f64::NAN,
+        noise_true_mm: f64::NAN,
+        noise_estimated_mm: f64::NAN,
         seconds: 0.0,
     };
     let cal_options = CalibrationOptions {
@@ -333,12 +351,63 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
         Err(e) => run.emcal_error = Some(e.to_string()),
     }
     run.seconds = t.elapsed().as_secs_f64();
+    if args.noise_truth
+        && let Some((true_mm, estimated_mm)) = noise_against_truth(&rig, &[&v, &w])
+    {
+        run.noise_true_mm = true_mm;
+        run.noise_estimated_mm = estimated_mm;
+    }
     if args.one_sweep
         && let Ok(cal) = calibrate(&[&v.recording], &rig.nominal_setup(), latency(), &cal_options)
     {
         run.one_sweep_mm = grid.mean_error_mm(|m| cal.model.correct(m).receiver_in_transmitter);
     }
     run
+}
+
+/// The pairs' own noise (3-D RMS, mm) against the simulator's truth, and
+/// emcal's estimate of it from the pairs the user's set-up gives: each
+/// pair built with the rig's true clock and set-up, its error less the
+/// error of the noise-free reading at its magnetic sample (matched by
+/// host stamp).
+fn noise_against_truth(rig: &Rig, recordings: &[&SimulatedRecording]) -> Option<(f64, f64)> {
+    let o = rig.options();
+    let clock = ClockCorrection {
+        latency_s: o.latency_s,
+        drift_ppm: o.drift_ppm,
+        t_ref_s: 0.0,
+    };
+    let (mut sum2, mut n) = (0.0, 0usize);
+    let mut per_sweep: Vec<Vec<Pair>> = Vec::new();
+    for rec in recordings {
+        // through the true set-up (whose error is a function of place, not
+        // noise); the estimator sees the pairs the user's set-up gives
+        let pairs = |setup| build_pairs(&rec.recording, &setup, &clock, &HybridOptions::default()).ok();
+        let exact = pairs(rig.true_setup())?;
+        let built = pairs(rig.nominal_setup())?;
+        let stamps: Vec<f64> = rec.magnetic_truth.iter().map(|m| m.t_host_s).collect();
+        for p in &exact.pairs {
+            // the magnetic samples are in time order
+            let k = stamps.partition_point(|t| *t < p.t_s - 1e-9);
+            let Some(mt) = rec
+                .magnetic_truth
+                .get(k)
+                .filter(|m| (m.t_host_s - p.t_s).abs() <= 1e-9)
+            else {
+                continue;
+            };
+            let d = (p.measured.translation.vector - p.truth.translation.vector)
+                - (mt.reading_noise_free.translation.vector - mt.receiver_in_transmitter.translation.vector);
+            if d.iter().all(|v| v.is_finite()) {
+                sum2 += d.norm_squared();
+                n += 1;
+            }
+        }
+        per_sweep.push(built.pairs);
+    }
+    let sweeps: Vec<&[Pair]> = per_sweep.iter().map(Vec::as_slice).collect();
+    let (estimated_mm, _) = pair_noise_rms(&sweeps)?;
+    (n > 0).then(|| ((sum2 / n as f64).sqrt(), estimated_mm))
 }
 
 /// Median, min and max of the finite values (NaN when none).

@@ -1157,6 +1157,45 @@ fn the_pairs_noise_counts_the_optical_noise_their_truths_share() {
 }
 
 #[test]
+fn the_pairs_noise_counts_a_tremor_the_optical_frames_cannot_follow() {
+    use emcal::core::selection::pair_noise_rms;
+    // a hand's tremor at 8-12 Hz, which 20 Hz optical frames cannot
+    // follow, is in every pair's error and in no static pose's: it is the
+    // pairs' noise as much as the trackers' (the simulator's tremor is two
+    // sinusoids of 0.03-0.2 mm per axis)
+    let (em, opt, amplitude) = (0.05, 0.02, 0.1);
+    for (k, hz) in [8.0, 9.0, 10.0, 11.0, 12.0].into_iter().enumerate() {
+        let pairs: Vec<Pair> = pairs_with_shared_optical_noise(em, opt, 0.02, 0.0, 60 + k as u64)
+            .into_iter()
+            .map(|p| {
+                let tremor: [f64; 3] = std::array::from_fn(|a| {
+                    amplitude * (2.0 * std::f64::consts::PI * hz * p.t_s + 2.1 * a as f64).sin()
+                });
+                let m = p.measured.translation.vector;
+                Pair {
+                    measured: pose_from_parts(
+                        [m.x + tremor[0], m.y + tremor[1], m.z + tremor[2]],
+                        [1.0, 0.0, 0.0, 0.0],
+                    )
+                    .unwrap(),
+                    ..p
+                }
+            })
+            .collect();
+        let noise = pairs_noise_truth(&pairs, em, opt);
+        let tremor2 = 3.0 * amplitude * amplitude / 2.0;
+        let (got, _) = pair_noise_rms(&[&pairs]).unwrap();
+        // what of the tremor's variance the estimate counts
+        let share = (got * got - noise * noise) / tremor2;
+        eprintln!("{hz} Hz: {got:.4} mm, trackers' {noise:.4}, tremor's share {share:.2}");
+        assert!(
+            (0.3..1.5).contains(&share),
+            "{hz} Hz: {got:.4} mm against trackers' {noise:.4}: {share:.2} of the tremor's variance"
+        );
+    }
+}
+
+#[test]
 fn the_pairs_noise_takes_a_sweep_in_order_of_time() {
     use emcal::core::selection::pair_noise_rms;
     let pairs = pairs_with_shared_optical_noise(0.1, 0.1, 0.02, 0.0, 9);

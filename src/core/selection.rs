@@ -124,11 +124,17 @@ pub fn one() -> f64 {
 /// Times from a noise stencil's middle pair to its neighbours, which lie
 /// one and two such times away on either side (s; [`pair_noise_rms`]). At
 /// least two optical readings apart at 20 Hz, so that no two of the five
-/// truths share an optical reading; several, so that periodic motion (a
-/// 10 Hz tremor repeats every 0.1 s) does not cancel at one of them;
-/// short, so that the stencil spans little of the field (16-24 mm at
-/// 40 mm/s).
-pub const NOISE_LAGS_S: [f64; 3] = [0.100, 0.125, 0.150];
+/// truths share an optical reading; spread over 0.125 s, one period of an
+/// 8 Hz tremor, so that a periodic motion at 8-16 Hz (which a 20 Hz
+/// optical tracker cannot follow, so the pairs carry it) is neither
+/// cancelled nor doubled by one lag: averaged over the lags, the
+/// stencil's response to a sinusoid at 8-12 Hz is 0.72-1.17x its response
+/// to white noise (0.03-1.30x with the lags 0.10, 0.125 and 0.15 s used
+/// until 2026-12-25, 0.03x at 8 Hz); short enough that the stencil spans
+/// little of the field (16-36 mm at 40 mm/s). Measured on the simulator
+/// (its tremor: two sinusoids at 8-12 Hz per axis, 0.03-0.2 mm), see
+/// [`pair_noise_rms`].
+pub const NOISE_LAGS_S: [f64; 6] = [0.100, 0.125, 0.150, 0.175, 0.200, 0.225];
 
 /// Median of the chi-square distribution with one degree of freedom.
 const CHI2_1_MEDIAN: f64 = 0.454_936_423_119_572_7;
@@ -185,8 +191,21 @@ pub const MIN_NOISE_STENCILS: usize = 30;
 /// independent rig's (EM 0.2 mm, optical 0.1 mm + 0.12 deg; above 1, the
 /// tremor between 20 Hz optical frames, which the pairs carry too); the
 /// second differences of neighbouring pairs used until 2026-12-24 gave
-/// 0.96-1.01x and 0.59-2.27x. None with fewer than [`MIN_NOISE_STENCILS`]
-/// stencils.
+/// 0.96-1.01x and 0.59-2.27x. Against all that the pairs carry beyond a
+/// function of place (each pair's error, built with the true clock and
+/// set-up, less the noise-free reading's at its instant: tracker noise,
+/// tremor, motion between optical frames, stamp jitter;
+/// `accuracy_table --noise-truth`, C-E, both fields and styles, six seeds,
+/// medians per cell) the variance returned is 0.94-0.97x at the paper's
+/// noise (0.94-0.95x with the three lags used until 2026-12-25), 0.89-0.96x
+/// at the independent rig's (0.87-0.91x), 0.74-0.97x at noise x0.11
+/// (0.69-0.91x) and 0.94-1.02x at 80 mm/s (0.91-0.96x), the discount
+/// included; what no stencil sees is motion slower than its lags (without
+/// tracker noise the pairs carry 0.21 mm RMS on swaying sweeps, 0.14 mm on
+/// straight passes, and on default swaying D, seed 1, a third of its x
+/// and y variance lies at 0.5-8 Hz). Of a tremor's variance (one sinusoid per axis
+/// at 8-12 Hz) it counts 0.36-0.84 (0.02 at 8 Hz with the old lags).
+/// None with fewer than [`MIN_NOISE_STENCILS`] stencils.
 pub fn pair_noise_rms(sweeps: &[&[Pair]]) -> Option<(f64, f64)> {
     // per target: D_a^2 / c of every stencil
     let mut scaled: [Vec<f64>; 6] = Default::default();
