@@ -133,6 +133,9 @@ struct Args {
     /// Optical tracker sample rate (Hz).
     #[arg(long, default_value_t = SimOptions::default().optical_rate_hz)]
     optical_rate_hz: f64,
+    /// Standard deviation of both trackers' host timestamp jitter (ms).
+    #[arg(long, default_value_t = 1000.0 * SimOptions::default().timestamp_jitter_s)]
+    jitter_ms: f64,
     /// Truth grid spacing (mm).
     #[arg(long, default_value_t = 10.0)]
     grid_spacing_mm: f64,
@@ -225,6 +228,7 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
             .as_ref()
             .and_then(|v| v.get(1).copied())
             .unwrap_or(k * d.optical_orientation_noise_deg),
+        timestamp_jitter_s: 1e-3 * args.jitter_ms,
         setup_error_mm: args.setup_error_scale * d.setup_error_mm,
         setup_error_deg: args.setup_error_scale * d.setup_error_deg,
         ..d

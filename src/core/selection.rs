@@ -200,11 +200,12 @@ pub const MIN_NOISE_STENCILS: usize = 30;
 /// noise (0.94-0.95x with the three lags used until 2026-12-25), 0.89-0.96x
 /// at the independent rig's (0.87-0.91x), 0.74-0.97x at noise x0.11
 /// (0.69-0.91x) and 0.94-1.02x at 80 mm/s (0.91-0.96x), the discount
-/// included; what no stencil sees is motion slower than its lags (without
-/// tracker noise the pairs carry 0.21 mm RMS on swaying sweeps, 0.14 mm on
-/// straight passes, and on default swaying D, seed 1, a third of its x
-/// and y variance lies at 0.5-8 Hz). Of a tremor's variance (one sinusoid per axis
-/// at 8-12 Hz) it counts 0.36-0.84 (0.02 at 8 Hz with the old lags).
+/// included (the simulated hand then still jumped at the corners; since
+/// its sway is continuous, 0.91-0.98x at the rig's noise and 0.90-1.04x at
+/// x0.11). Without tracker noise the pairs carry 0.14 mm RMS (swaying and
+/// straight alike), of which motion slower than the lags is what no
+/// stencil sees. Of a tremor's variance (one sinusoid per axis at 8-12 Hz)
+/// it counts 0.36-0.84 (0.02 at 8 Hz with the old lags).
 /// None with fewer than [`MIN_NOISE_STENCILS`] stencils.
 pub fn pair_noise_rms(sweeps: &[&[Pair]]) -> Option<(f64, f64)> {
     // per target: D_a^2 / c of every stencil

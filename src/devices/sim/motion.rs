@@ -221,13 +221,38 @@ impl Path {
             p.z += taper * b.at(s);
         }
         if let Some(w) = &self.sway_mm {
-            let d = self.points[j] - self.points[j - 1];
-            let across = Vector3::new(-d.y, d.x, 0.0);
+            // the direction blends from one vertex's tangent to the next, so
+            // that the sway turns with the path instead of jumping at each
+            // of a rounded corner's segments (until 2026-12-25 it took each
+            // segment's own direction: jumps of up to 1.6 mm, 7.5 deg apart)
+            let t = self.tangent_at(j - 1) * (1.0 - f) + self.tangent_at(j) * f;
+            let across = Vector3::new(-t.y, t.x, 0.0);
             if across.norm() > 1e-9 {
                 p += across.normalize() * (taper * w.at(s));
             }
         }
         p
+    }
+
+    /// Horizontal unit direction of the segment from point `k` to `k + 1`
+    /// (None when it has no horizontal extent or does not exist).
+    fn segment_direction(&self, k: usize) -> Option<Vector3<f64>> {
+        let d = self.points.get(k + 1)? - self.points.get(k)?;
+        let h = Vector3::new(d.x, d.y, 0.0);
+        (h.norm() > 1e-9).then(|| h.normalize())
+    }
+
+    /// Horizontal tangent at point `i`: the mean of its two segments'
+    /// directions (one at the ends).
+    fn tangent_at(&self, i: usize) -> Vector3<f64> {
+        let before = i.checked_sub(1).and_then(|k| self.segment_direction(k));
+        let after = self.segment_direction(i);
+        match (before, after) {
+            (Some(a), Some(b)) if (a + b).norm() > 1e-9 => (a + b).normalize(),
+            (_, Some(b)) => b,
+            (Some(a), None) => a,
+            (None, None) => Vector3::zeros(),
+        }
     }
 
     pub fn end(&self) -> Vector3<f64> {
@@ -591,5 +616,43 @@ pub(crate) fn strokes<R: Rng>(rng: &mut R, centre_mm: Vector3<f64>, size_mm: [f6
         heading0: rng.random_range(0.0..TAU),
         drift_mm: [drift(rng, 0.5 * size_mm[0]), drift(rng, 0.5 * size_mm[1])],
         hand,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_swaying_path_turns_its_corners_without_jumping() {
+        // a raster's two rows and the turn between them, rounded as the
+        // simulator rounds them, with the free hand's 12 mm sway
+        let corners = [
+            Vector3::new(-100.0, -50.0, 4.0),
+            Vector3::new(100.0, -50.0, 4.0),
+            Vector3::new(100.0, 0.0, -4.0),
+            Vector3::new(-100.0, 0.0, -4.0),
+        ];
+        let path = Path::rounded(&corners, 12.0).with_sway(12.0, 180.0, 1.3);
+        let ds = 0.01;
+        let steps = (path.length_mm() / ds) as usize;
+        let largest = (1..steps)
+            .map(|k| (path.at(k as f64 * ds) - path.at((k - 1) as f64 * ds)).norm())
+            .fold(0.0, f64::max);
+        // the sway's own rate (12 mm over a 180 mm wavelength) and the turn
+        // move the hand at most a few times ds per ds; a jump of a rounded
+        // corner's segment (7.5 deg of a 12 mm sway) would be 1.6 mm
+        assert!(
+            largest < 5.0 * ds,
+            "largest step {largest:.4} mm over {ds} mm of path"
+        );
+        // and the sway is there: the hand leaves the ideal line by up to 12 mm
+        let off = (0..steps)
+            .map(|k| {
+                let p = path.at(k as f64 * ds);
+                (p.y + 50.0).abs().min(p.y.abs())
+            })
+            .fold(0.0, f64::max);
+        assert!(off > 8.0, "largest sway {off:.2} mm");
     }
 }
