@@ -15,7 +15,10 @@
 //!   nodes flagged inside, the report's estimated accuracy and the chosen
 //!   degree;
 //! - with `--one-sweep`, the same pipeline on the first sweep alone (what
-//!   the 2-fold CV's held-out errors judge), scored on the same grid.
+//!   the 2-fold CV's held-out errors judge), scored on the same grid;
+//! - with `--noise-truth`, the pairs' own noise (all they carry beyond a
+//!   function of place) from the simulator's truth, against what emcal's
+//!   noise estimator finds in the same pairs.
 //!
 //! Prints a Markdown table (median and min-max over the seeds) on stdout,
 //! progress on stderr, and one JSON object per run and per table row to

@@ -202,9 +202,9 @@ pub const MIN_NOISE_STENCILS: usize = 30;
 /// (0.69-0.91x) and 0.94-1.02x at 80 mm/s (0.91-0.96x), the discount
 /// included (the simulated hand then still jumped at the corners; since
 /// its sway is continuous, 0.91-0.98x at the rig's noise and 0.90-1.04x at
-/// x0.11). Without tracker noise the pairs carry 0.14 mm RMS (swaying and
-/// straight alike), of which motion slower than the lags is what no
-/// stencil sees. Of a tremor's variance (one sinusoid per axis at 8-12 Hz)
+/// x0.11). Without tracker noise the pairs carry 0.14 mm RMS at 20 Hz
+/// optical (swaying and straight alike; the stencils find 0.11), of which
+/// motion slower than the lags is what no stencil sees. Of a tremor's variance (one sinusoid per axis at 8-12 Hz)
 /// it counts 0.36-0.84 (0.02 at 8 Hz with the old lags).
 /// None with fewer than [`MIN_NOISE_STENCILS`] stencils.
 pub fn pair_noise_rms(sweeps: &[&[Pair]]) -> Option<(f64, f64)> {
