@@ -757,7 +757,14 @@ fn a_replay_is_read_off_the_ui_thread_and_a_bad_file_keeps_the_simulator_streami
             w.devices.iter().map(|d| d.name.as_str()).collect::<Vec<_>>() == ["Replay of sweep.csv"]
         })
     });
-    click(&mut h, "Continue");
+    // by the button's own action, not a pointer at where it was drawn: the
+    // live status above it reflows while the replay streams, so a pointer
+    // click at the last frame's position can land beside it (seen once on
+    // CI, 2026-12-25)
+    h.get_by_role_and_label(egui::accesskit::Role::Button, "Continue")
+        .click_accesskit();
+    h.step();
+    h.step();
     let volume = h.state().wizard().unwrap().volume;
     for a in 0..3 {
         assert!(
