@@ -33,9 +33,8 @@
 use anyhow::Context;
 use clap::Parser;
 use emcal::core::calibration::{CalibrationOptions, LatencySource, calibrate};
-use emcal::core::hybrid::{HybridOptions, Pair, SetupUncertainty, build_pairs};
+use emcal::core::hybrid::{Pair, SetupUncertainty};
 use emcal::core::selection::pair_noise_rms;
-use emcal::core::temporal::ClockCorrection;
 use emcal::devices::sim::{
     FieldKind, Pattern, ReferencePolynomial, Rig, SimOptions, SimulatedRecording, SweepStyle, paper_method,
     spearman,
@@ -378,22 +377,14 @@ fn one_run(args: &Args, pattern: Pattern, field: FieldKind, style: SweepStyle, s
 /// error of the noise-free reading at its magnetic sample (matched by
 /// host stamp).
 fn noise_against_truth(rig: &Rig, recordings: &[&SimulatedRecording]) -> Option<(f64, f64)> {
-    let o = rig.options();
-    let clock = ClockCorrection {
-        latency_s: o.latency_s,
-        drift_ppm: o.drift_ppm,
-        t_ref_s: 0.0,
-    };
     let (mut sum2, mut n) = (0.0, 0usize);
     let mut per_sweep: Vec<Vec<Pair>> = Vec::new();
     for rec in recordings {
         // through the true set-up (whose error is a function of place, not
         // noise); the estimator sees the pairs the user's set-up gives
-        let pairs = |setup| build_pairs(&rec.recording, &setup, &clock, &HybridOptions::default()).ok();
-        let exact = pairs(rig.true_setup())?;
-        let built = pairs(rig.nominal_setup())?;
+        let exact = rig.true_clock_hybrid_pairs(rec, &rig.true_setup());
         let stamps: Vec<f64> = rec.magnetic_truth.iter().map(|m| m.t_host_s).collect();
-        for p in &exact.pairs {
+        for p in &exact {
             // the magnetic samples are in time order
             let k = stamps.partition_point(|t| *t < p.t_s - 1e-9);
             let Some(mt) = rec
@@ -410,7 +401,7 @@ fn noise_against_truth(rig: &Rig, recordings: &[&SimulatedRecording]) -> Option<
                 n += 1;
             }
         }
-        per_sweep.push(built.pairs);
+        per_sweep.push(rig.true_clock_hybrid_pairs(rec, &rig.nominal_setup()));
     }
     let sweeps: Vec<&[Pair]> = per_sweep.iter().map(Vec::as_slice).collect();
     let (estimated_mm, _) = pair_noise_rms(&sweeps)?;

@@ -53,6 +53,19 @@ fn step(app: &EmcalApp) -> Step {
 }
 
 fn click(h: &mut Harness<'static, EmcalApp>, label: &str) {
+    // by the button's own action, not a pointer at where it was drawn: on
+    // a live screen the text above a button reflows as data arrive, and a
+    // pointer press at the last frame's position can land beside it (the
+    // replay test's Continue did once on CI, 2026-12-25)
+    h.get_by_role_and_label(egui::accesskit::Role::Button, label)
+        .click_accesskit();
+    h.step();
+    h.step();
+}
+
+/// Click a button with the pointer, where the last frame drew it: for
+/// what a pointer click does besides pressing (the focus it leaves).
+fn click_pointer(h: &mut Harness<'static, EmcalApp>, label: &str) {
     h.get_by_role_and_label(egui::accesskit::Role::Button, label)
         .click();
     h.step();
@@ -64,7 +77,7 @@ fn click_last(h: &mut Harness<'static, EmcalApp>, label: &str) {
     h.query_all_by_role_and_label(egui::accesskit::Role::Button, label)
         .last()
         .expect("a button")
-        .click();
+        .click_accesskit();
     h.step();
     h.step();
 }
@@ -485,7 +498,7 @@ fn after_clicking_a_button_enter_is_the_shortcut_not_that_button() {
     click(&mut h, "Continue");
     click(&mut h, "Skip rig");
     click(&mut h, "Skip latency");
-    click(&mut h, "Start");
+    click_pointer(&mut h, "Start");
     let run = |h: &Harness<'static, EmcalApp>| h.state().wizard().unwrap().capture(Capture::V).unwrap().run;
     assert_eq!(run(&h), RunState::Running);
     until(&mut h, "some samples", |a| {
@@ -500,7 +513,7 @@ fn after_clicking_a_button_enter_is_the_shortcut_not_that_button() {
     assert_eq!(step(h.state()), Step::SweepW, "Enter pressed the focused button");
     assert_eq!(run(&h), RunState::Finished);
     // Space after clicking Pause resumes (the shortcut), once.
-    click(&mut h, "Start");
+    click_pointer(&mut h, "Start");
     let w_run = |h: &Harness<'static, EmcalApp>| h.state().wizard().unwrap().capture(Capture::W).unwrap().run;
     // (once, under the load of a whole CI run, the click did not pause
     // within two frames while samples streamed; the cause is not known:
@@ -509,7 +522,7 @@ fn after_clicking_a_button_enter_is_the_shortcut_not_that_button() {
         if w_run(&h) == RunState::Paused {
             break;
         }
-        click(&mut h, "Pause");
+        click_pointer(&mut h, "Pause");
     }
     assert_eq!(w_run(&h), RunState::Paused);
     h.key_press(egui::Key::Space);
@@ -757,14 +770,7 @@ fn a_replay_is_read_off_the_ui_thread_and_a_bad_file_keeps_the_simulator_streami
             w.devices.iter().map(|d| d.name.as_str()).collect::<Vec<_>>() == ["Replay of sweep.csv"]
         })
     });
-    // by the button's own action, not a pointer at where it was drawn: the
-    // live status above it reflows while the replay streams, so a pointer
-    // click at the last frame's position can land beside it (seen once on
-    // CI, 2026-12-25)
-    h.get_by_role_and_label(egui::accesskit::Role::Button, "Continue")
-        .click_accesskit();
-    h.step();
-    h.step();
+    click(&mut h, "Continue");
     let volume = h.state().wizard().unwrap().volume;
     for a in 0..3 {
         assert!(

@@ -8,7 +8,7 @@
 //! the engine.
 
 use super::{Pattern, Rig, SimulatedRecording, SweepPath, TruthGrid};
-use crate::core::hybrid::{HybridOptions, build_pairs};
+use crate::core::hybrid::{HybridOptions, Pair, Setup, build_pairs};
 use crate::core::pose::Pose;
 use crate::core::temporal::ClockCorrection;
 use nalgebra::{DMatrix, DVector, Translation3, Vector3};
@@ -73,26 +73,27 @@ impl Rig {
     /// clock (latency and drift) and the user's nominal set-up, as
     /// measured and optical positions. Empty when no pair can be built.
     pub fn true_clock_pairs(&self, recording: &SimulatedRecording) -> Vec<PositionPair> {
+        self.true_clock_hybrid_pairs(recording, &self.nominal_setup())
+            .iter()
+            .map(|p| (p.measured.translation.vector, p.truth.translation.vector))
+            .filter(|(m, t)| m.iter().chain(t.iter()).all(|v| v.is_finite()))
+            .collect()
+    }
+
+    /// The whole hybrid pairs of a simulated recording built with the
+    /// rig's true clock and `setup` (the nominal one, or
+    /// [`Rig::true_setup`] for pairs free of the set-up's error). Empty
+    /// when no pair can be built.
+    pub fn true_clock_hybrid_pairs(&self, recording: &SimulatedRecording, setup: &Setup) -> Vec<Pair> {
         let o = self.options();
         let clock = ClockCorrection {
             latency_s: o.latency_s,
             drift_ppm: o.drift_ppm,
             t_ref_s: 0.0,
         };
-        build_pairs(
-            &recording.recording,
-            &self.nominal_setup(),
-            &clock,
-            &HybridOptions::default(),
-        )
-        .map(|hp| {
-            hp.pairs
-                .iter()
-                .map(|p| (p.measured.translation.vector, p.truth.translation.vector))
-                .filter(|(m, t)| m.iter().chain(t.iter()).all(|v| v.is_finite()))
-                .collect()
-        })
-        .unwrap_or_default()
+        build_pairs(&recording.recording, setup, &clock, &HybridOptions::default())
+            .map(|hp| hp.pairs)
+            .unwrap_or_default()
     }
 }
 
