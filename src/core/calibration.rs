@@ -400,7 +400,9 @@ fn fit_once(
 /// took the estimate at x0.11 from 34 to 27 of 72.
 pub const ERROR_MAP_SIGMA_MM: f64 = 40.0;
 /// The error map's factor from held-out RMS error (a model fitted without
-/// the point's fold, noise taken out) to the mean error of the final model
+/// the point's fold, the pairs' noise and the noise that fit passes on to
+/// its prediction taken out, the final fit's own put back:
+/// [`crate::core::variance`]) to the mean error of the final model
 /// (fitted on all folds) at that place.
 pub const ERROR_MAP_FACTOR: f64 = 0.92;
 /// Width of the Gaussian weights of the misfit pairs in the error map
@@ -451,7 +453,10 @@ fn distance_growth(held: &[&HeldOutPoint], noise2: f64) -> f64 {
         return 0.0;
     }
     let xs: Vec<f64> = held.iter().map(|h| h.distance_mm * h.distance_mm).collect();
-    let ys: Vec<f64> = held.iter().map(|h| h.error_mm * h.error_mm - noise2).collect();
+    let ys: Vec<f64> = held
+        .iter()
+        .map(|h| h.error_mm * h.error_mm - noise2 * (1.0 + h.leverage))
+        .collect();
     let (mx, my) = (xs.iter().sum::<f64>() / n, ys.iter().sum::<f64>() / n);
     let sxx: f64 = xs.iter().map(|x| (x - mx).powi(2)).sum();
     let sxy: f64 = xs.iter().zip(&ys).map(|(x, y)| (x - mx) * (y - my)).sum();
@@ -780,6 +785,7 @@ pub fn fit_pairs(
         fitted = fit_once(&per_sweep, volume, options)?;
     }
     let map_held_out = held_out_schemes(&fitted, &per_sweep);
+    let voxel_leverage = final_leverage(&fitted, &per_sweep);
     let follow = cross_validated_follow(&fitted, &per_sweep, volume, options);
     let Fitted {
         selection,
@@ -816,8 +822,10 @@ pub fn fit_pairs(
     }
     // the expected-error map, from the held-out errors inside their
     // training regions (all of them when too few are): their squared
-    // error less the pairs' own noise splits into a local part and one
-    // that grows with the distance to the training data. Each scheme of
+    // error less the pairs' own noise (and what the fold's fit passes on
+    // of it, its leverage) splits into a local part and one that grows
+    // with the distance to the training data; the final fit's own noise
+    // at each voxel goes back in. Each scheme of
     // held-out points judges models fitted on less data than the final
     // one (pessimistic in its own way); the map of the smaller mean is kept
     let noise2 = cv.noise_position_rms_mm.powi(2);
@@ -835,6 +843,7 @@ pub fn fit_pairs(
             error_mm: residual_of(&model, p),
             scored: true,
             distance_mm: d,
+            leverage: 0.0,
         })
         .collect();
     // the estimate: the error map's mean over the target volume, where
@@ -861,7 +870,8 @@ pub fn fit_pairs(
         };
         let g2 = distance_growth(&held, noise2);
         let sample = |h: &HeldOutPoint| {
-            let model_sq = h.error_mm * h.error_mm - noise2 - g2 * h.distance_mm * h.distance_mm;
+            let model_sq =
+                h.error_mm * h.error_mm - noise2 * (1.0 + h.leverage) - g2 * h.distance_mm * h.distance_mm;
             (h.measured_mm, model_sq)
         };
         let samples: Vec<([f64; 3], f64)> = held.iter().map(|h| sample(h)).collect();
@@ -878,6 +888,16 @@ pub fn fit_pairs(
             ERROR_MAP_FACTOR,
         ) else {
             continue;
+        };
+        // the final fit's own noise variance at each voxel, which the
+        // held-out errors (of fits on fewer pairs) had taken out
+        let base: Vec<f64> = match &voxel_leverage {
+            Some(h) if h.len() == base.len() => base
+                .iter()
+                .zip(h)
+                .map(|(b, h)| (b * b + ERROR_MAP_FACTOR * ERROR_MAP_FACTOR * noise2 * h).sqrt())
+                .collect(),
+            _ => base,
         };
         region.apply_error_map(&base, slope, None);
         let mean = map_mean_mm(&region, &lattice).unwrap_or(f64::INFINITY);
@@ -1091,6 +1111,21 @@ fn held_out_schemes(fitted: &Fitted, per_sweep: &[Vec<Pair>]) -> Vec<Vec<HeldOut
         }
     }
     schemes
+}
+
+/// The final fit's leverage at each voxel centre of its region
+/// ([`crate::core::variance`]): the chosen position candidate fitted on
+/// every pair. None where the design or its system fails.
+fn final_leverage(fitted: &Fitted, per_sweep: &[Vec<Pair>]) -> Option<Vec<f64>> {
+    let points: Vec<[f64; 3]> = per_sweep.iter().flatten().map(measured_position).collect();
+    crate::core::variance::leverages_at(
+        &fitted.selection.report.chosen_position,
+        &points,
+        &points,
+        &fitted.model.region.voxel_centres(),
+        &fitted.normalisation,
+        fitted.sel_options.power_cap,
+    )
 }
 
 /// Where the rod truly went (optical positions of the pairs, mm).

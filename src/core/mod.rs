@@ -23,3 +23,4 @@ pub mod sample;
 pub mod selection;
 pub mod spline;
 pub mod temporal;
+pub mod variance;

@@ -308,6 +308,20 @@ pub struct LeastSquares {
 /// little of an axis to say how the field changes along it.
 pub type PowerCap = Option<(usize, u32)>;
 
+/// The terms of the full basis of `degree` a power cap leaves in a fit, in
+/// order (all of them without a cap).
+pub fn kept_terms(degree: u32, cap: PowerCap) -> Vec<usize> {
+    match cap {
+        Some((axis, power)) if axis < 3 => basis::exponents(degree)
+            .iter()
+            .enumerate()
+            .filter(|(_, e)| e[axis] <= power)
+            .map(|(t, _)| t)
+            .collect(),
+        _ => (0..n_terms(degree)).collect(),
+    }
+}
+
 /// Coefficients solved for one degree.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Solution {
@@ -342,15 +356,7 @@ impl LeastSquares {
     ) -> Self {
         let max_degree = max_degree.min(MAX_DEGREE);
         let n = n_terms(max_degree);
-        let kept: Vec<usize> = match cap {
-            Some((axis, power)) if axis < 3 => basis::exponents(max_degree)
-                .iter()
-                .enumerate()
-                .filter(|(_, e)| e[axis] <= power)
-                .map(|(t, _)| t)
-                .collect(),
-            _ => (0..n).collect(),
-        };
+        let kept = kept_terms(max_degree, cap);
         // full basis index -> column of A
         let mut column = vec![usize::MAX; n];
         for (j, &t) in kept.iter().enumerate() {

@@ -32,6 +32,7 @@ use crate::core::model::{
     vector_rotation_angle_deg,
 };
 use crate::core::spline::{SplineBasis, SplineScale, SplineSystem};
+use crate::core::variance::{Design, leverages};
 use serde::{Deserialize, Serialize};
 
 /// Cross-validation scheme used.
@@ -390,6 +391,10 @@ pub struct HeldOutPoint {
     pub scored: bool,
     /// Distance to the nearest training point (mm, capped at 200).
     pub distance_mm: f64,
+    /// Variance of the fold's prediction here per unit of the pairs' noise
+    /// variance ([`crate::core::variance`]): how much of `error_mm` is the
+    /// noise of the fewer pairs the fold was fitted on (0 when unknown).
+    pub leverage: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -792,7 +797,13 @@ pub fn select(
         r.orientation_deg
     });
     let (noise_mm, noise_deg) = pair_noise_rms(sweeps).unwrap_or((0.0, 0.0));
-    let held_out = held_out_points(&folds, &tried.errors[pos], &scored);
+    let held_out = held_out_points(
+        &folds,
+        &tried.errors[pos],
+        &scored,
+        normalisation,
+        options.power_cap,
+    );
     let scored_points: usize = sums[pos].scored.iter().map(|h| h.points).sum();
     Ok(Selection {
         report: CvReport {
@@ -967,10 +978,18 @@ fn cv_average(scheme: CvScheme, folds: &[HeldOut], value: impl Fn(&HeldOut) -> f
 
 /// The chosen position candidate's held-out points, each with its error,
 /// whether CV scored it, and its distance to the nearest training point.
-fn held_out_points(folds: &Folds, chosen: &CandidateErrors, scored: &[Vec<bool>]) -> Vec<HeldOutPoint> {
+fn held_out_points(
+    folds: &Folds,
+    chosen: &CandidateErrors,
+    scored: &[Vec<bool>],
+    normalisation: &Normalisation,
+    cap: PowerCap,
+) -> Vec<HeldOutPoint> {
+    let leverage = fold_leverages(folds, &chosen.candidate, normalisation, cap);
     (0..folds.len())
         .flat_map(|f| {
             let errs = &chosen.per_fold[f];
+            let leverage = &leverage[f];
             let scored = &scored[f];
             let distances = crate::core::coverage::nearest_distances_mm(
                 &folds.training_points(f),
@@ -987,8 +1006,40 @@ fn held_out_points(folds: &Folds, chosen: &CandidateErrors, scored: &[Vec<bool>]
                     error_mm: *de,
                     scored: scored.get(i).copied().unwrap_or(true),
                     distance_mm: d,
+                    leverage: leverage.get(i).copied().unwrap_or(0.0),
                 })
                 .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+/// Per fold, the leverage of each held-out point under the fit of
+/// `candidate` on the other folds ([`crate::core::variance`]); zeros where
+/// the design or a fold's system fails.
+fn fold_leverages(
+    folds: &Folds,
+    candidate: &FieldFamily,
+    normalisation: &Normalisation,
+    cap: PowerCap,
+) -> Vec<Vec<f64>> {
+    let zeros = || {
+        (0..folds.len())
+            .map(|f| vec![0.0; folds.points[f].len()])
+            .collect()
+    };
+    let Some(design) = Design::new(candidate, &folds.all_points(), normalisation, cap) else {
+        return zeros();
+    };
+    let rows: Vec<nalgebra::DMatrix<f64>> = folds.points.iter().map(|p| design.rows(p)).collect();
+    let grams: Vec<nalgebra::DMatrix<f64>> = rows.iter().map(|r| r.tr_mul(r)).collect();
+    let Some(all) = grams.iter().cloned().reduce(|a, b| a + b) else {
+        return zeros();
+    };
+    rows.iter()
+        .zip(&grams)
+        .map(|(r, g)| match design.covariance(&(&all - g)) {
+            Some(m) => leverages(r, &m),
+            None => vec![0.0; r.nrows()],
         })
         .collect()
 }
@@ -1030,7 +1081,13 @@ pub fn pooled_held_out(
             candidate.label()
         ))
     })?;
-    Ok(held_out_points(&folds, chosen, &scored))
+    Ok(held_out_points(
+        &folds,
+        chosen,
+        &scored,
+        normalisation,
+        options.power_cap,
+    ))
 }
 
 /// The simplest row within `tolerance` of the best score (rows are in

@@ -188,12 +188,14 @@ impl SplineBasis {
         n_terms(self.tail_degree)
     }
 
-    fn columns(&self) -> usize {
+    /// Columns of a design row: kernel weights, then the tail.
+    pub fn columns(&self) -> usize {
         self.centres.len() + self.tail_terms()
     }
 
-    /// One design row `[phi(|u - c_j|)..., m_k(v)...]` into `row`.
-    fn row_into(&self, p_mm: [f64; 3], row: &mut [f64]) {
+    /// One design row `[phi(|u - c_j|)..., m_k(v)...]` into `row` (at
+    /// least [`Self::columns`] long).
+    pub fn row_into(&self, p_mm: [f64; 3], row: &mut [f64]) {
         let u = self.scale.apply(p_mm);
         let m = self.centres.len();
         for (r, c) in row.iter_mut().zip(&self.centres) {
@@ -260,9 +262,25 @@ impl SplineBasis {
         if system.points < n || !(smoothing.is_finite() && smoothing >= 0.0) {
             return None;
         }
-        let tr_a: f64 = (0..m).map(|i| system.g[(i, i)]).sum();
+        let a = self.penalised(&system.g, smoothing);
+        let coef = match a.clone().cholesky() {
+            Some(ch) => ch.solve(&system.h),
+            None => a.lu().solve(&system.h)?,
+        };
+        coef.iter().all(|v| v.is_finite()).then_some(coef)
+    }
+
+    /// The penalised normal matrix `D^T D + lambda' diag(1..1, 0..0)` of
+    /// [`Self::solve`] for normal matrix `g` (`D^T D`), with its whisper of
+    /// ridge and a unit diagonal for dropped tail terms: what
+    /// [`Self::solve`] inverts, and what a prediction's variance is made
+    /// of ([`crate::core::variance`]).
+    pub fn penalised(&self, g: &DMatrix<f64>, smoothing: f64) -> DMatrix<f64> {
+        let m = self.centres.len();
+        let n = m + self.tail_terms();
+        let tr_a: f64 = (0..m).map(|i| g[(i, i)]).sum();
         let lambda = smoothing * tr_a / m as f64;
-        let mut a = system.g.clone();
+        let mut a = g.clone();
         for i in 0..m {
             a[(i, i)] += lambda;
         }
@@ -276,11 +294,7 @@ impl SplineBasis {
         for (t, _) in self.tail_dropped.iter().enumerate().filter(|(_, d)| **d) {
             a[(m + t, m + t)] = 1.0;
         }
-        let coef = match a.clone().cholesky() {
-            Some(ch) => ch.solve(&system.h),
-            None => a.lu().solve(&system.h)?,
-        };
-        coef.iter().all(|v| v.is_finite()).then_some(coef)
+        a
     }
 
     /// Predictions of coefficients `coef` (from [`Self::solve`]) at a point,
