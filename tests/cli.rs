@@ -620,7 +620,7 @@ fn fit_with_a_setup_that_carries_its_uncertainty_includes_it_in_the_estimate() {
             stderr(&o),
         )
     };
-    let (est0, share0, pose0, _) = fit(&plain, "plain");
+    let (est0, share0, pose0, said0) = fit(&plain, "plain");
     let (est1, share1, pose1, said) = fit(&with_sigma, "sigma");
     assert_eq!(share0, 0.0);
     assert!((0.5..0.8).contains(&share1), "{share1}");
@@ -634,7 +634,10 @@ fn fit_with_a_setup_that_carries_its_uncertainty_includes_it_in_the_estimate() {
         pose1 > pose0 && ((pose1 * pose1 - pose0 * pose0).sqrt() - rms_share).abs() < 1e-6,
         "{pose0} {pose1} {share1}"
     );
-    assert!(said.contains("set-up's own error"), "{said}");
+    assert!(said.contains("includes the set-up's own error"), "{said}");
+    // without its standard errors the report says what the estimate leaves out
+    assert!(said0.contains("leaves out the set-up's own error"), "{said0}");
+    assert!(!said.contains("leaves out the set-up's own error"), "{said}");
 }
 
 /// `simulate --witness` puts a witness receiver's rows in the recordings,

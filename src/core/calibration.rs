@@ -960,6 +960,12 @@ pub fn fit_pairs(
             " The estimate includes the set-up's own error ({:.2} mm over the volume, from its standard errors).",
             model.region.setup_error_mm()
         ));
+    } else if model.region.has_error_map() {
+        cv.reason.push_str(
+            " The estimate leaves out the set-up's own error: every pair carries it alike, so no held-out \
+             point shows it (give the set-up's standard errors, from the rig step or as \"uncertainty\" in \
+             the set-up file, to include it).",
+        );
     }
     if model.region.pose_factor() > 1.0 {
         cv.reason.push_str(&format!(
