@@ -139,6 +139,8 @@ fn calibrate_to_results(h: &mut Harness<'static, EmcalApp>, with_latency: bool) 
     record_capture(h);
     until(h, "the compute step", |a| step(a) == Step::Review);
     assert!(shows(h, "Estimated accuracy"));
+    // the rig step skipped, the simulator's set-up comes without standard errors
+    assert!(shows(h, "leaves out the set-up's own error"));
     assert!(shows(h, "« chosen"));
     assert!(shows(h, "Latency used"));
 }

@@ -106,6 +106,21 @@ pub fn cv_rows(cv: &CvReport) -> Vec<CvRowView> {
         .collect()
 }
 
+/// What the estimate says of the set-up's own error (`share_mm` of it
+/// over the volume; 0 when its standard errors are unknown), which no
+/// held-out point can show.
+pub fn setup_share_text(share_mm: f64) -> String {
+    if share_mm > 0.0 {
+        format!(
+            "The estimate includes the set-up's own error: {share_mm:.2} mm over the volume, from its standard errors."
+        )
+    } else {
+        "The estimate leaves out the set-up's own error, which no held-out point shows: the rig step \
+         (or a set-up file with its uncertainty) adds it."
+            .to_string()
+    }
+}
+
 /// Why the chosen position model won, in plain words.
 pub fn choice_reason(rows: &[CvRowView]) -> Option<String> {
     let chosen = rows.iter().find(|r| r.chosen_position)?;
@@ -202,6 +217,9 @@ pub fn show_calibration(ui: &mut egui::Ui, cal: &Calibration) {
             None,
         );
     });
+    if cal.model.region.has_error_map() {
+        ui.label(RichText::new(setup_share_text(cal.model.region.setup_error_mm())).size(16.0));
+    }
     let rows = cv_rows(&r.cv);
     ui.label(format!(
         "Chosen: position {}, orientation {} · {} pairs ({} per sweep) · coverage {:.0}% (both \
