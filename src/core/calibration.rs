@@ -18,7 +18,7 @@ use crate::core::selection::{
     SelectionOptions, fit_candidate, pooled_held_out, select,
 };
 use crate::core::temporal::{self, LatencyMethod, LatencyOptions, LatencyReport};
-use nalgebra::{DMatrix, DVector};
+use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
 /// Where the latency comes from.
@@ -507,9 +507,10 @@ fn correction_slope(model: &DistortionModel, points: &[[f64; 3]]) -> f64 {
 /// error map's rank correlation with the true per-node error from 0.02-0.41
 /// to 0.16-0.55 on the default field (README, "Expected error per pose").
 struct LeverageShape {
-    normalisation: Normalisation,
-    /// Lower Cholesky factor `L` of the (slightly ridged) information matrix.
-    l: DMatrix<f64>,
+    /// The degree-4 monomials of positions normalised to the volume.
+    design: crate::core::variance::Design,
+    /// `(Phi^T Phi + ridge)^-1` of the data positions.
+    inverse: DMatrix<f64>,
     median_q: f64,
 }
 
@@ -520,25 +521,19 @@ impl LeverageShape {
         if points_mm.len() < 2 * n {
             return None;
         }
-        let normalisation = Normalisation::from_volume(volume);
-        let mut info = DMatrix::<f64>::zeros(n, n);
-        let mut phi = vec![0.0; n];
-        for p in points_mm {
-            Self::monomials(&normalisation, *p, &mut phi);
-            if !phi.iter().all(|v| v.is_finite()) {
-                continue;
-            }
-            for a in 0..n {
-                for b in a..n {
-                    info[(a, b)] += phi[a] * phi[b];
-                }
-            }
-        }
-        for a in 0..n {
-            for b in 0..a {
-                info[(a, b)] = info[(b, a)];
-            }
-        }
+        let design = crate::core::variance::Design::new(
+            &FieldFamily::Polynomial { degree },
+            points_mm,
+            &Normalisation::from_volume(volume),
+            None,
+        )?;
+        let finite: Vec<[f64; 3]> = points_mm
+            .iter()
+            .filter(|p| p.iter().all(|v| v.is_finite()))
+            .copied()
+            .collect();
+        let rows = design.rows(&finite);
+        let mut info = rows.tr_mul(&rows);
         let ridge = 1e-6 * info.trace() / n as f64;
         if !(ridge.is_finite() && ridge > 0.0) {
             return None;
@@ -546,49 +541,33 @@ impl LeverageShape {
         for a in 0..n {
             info[(a, a)] += ridge;
         }
-        let l = info.cholesky()?.l();
-        let mut shape = Self {
-            normalisation,
-            l,
-            median_q: 1.0,
-        };
-        let mut q: Vec<f64> = lattice_mm
-            .iter()
-            .map(|p| shape.leverage(*p))
+        let inverse = info.cholesky()?.inverse();
+        let mut q: Vec<f64> = crate::core::variance::leverages(&design.rows(lattice_mm), &inverse)
+            .into_iter()
             .filter(|v| v.is_finite() && *v > 0.0)
             .collect();
         if q.is_empty() {
             return None;
         }
         q.sort_by(f64::total_cmp);
-        shape.median_q = q[q.len() / 2];
-        Some(shape)
+        let median_q = q[q.len() / 2];
+        Some(Self {
+            design,
+            inverse,
+            median_q,
+        })
     }
 
-    fn monomials(normalisation: &Normalisation, p_mm: [f64; 3], out: &mut [f64]) {
-        crate::core::basis::for_each_monomial(
-            normalisation.apply(p_mm),
-            ERROR_MAP_LEVERAGE_DEGREE,
-            |t, x| {
-                if let Some(o) = out.get_mut(t) {
-                    *o = x;
-                }
-            },
-        );
+    /// The shape at each of `points_mm`.
+    fn at_all(&self, points_mm: &[[f64; 3]]) -> Vec<f64> {
+        crate::core::variance::leverages(&self.design.rows(points_mm), &self.inverse)
+            .into_iter()
+            .map(|q| self.shape_of(q))
+            .collect()
     }
 
-    fn leverage(&self, p_mm: [f64; 3]) -> f64 {
-        let mut phi = DVector::<f64>::zeros(self.l.nrows());
-        Self::monomials(&self.normalisation, p_mm, phi.as_mut_slice());
-        // |L^-1 phi|^2 = phi^T (L L^T)^-1 phi
-        match self.l.solve_lower_triangular(&phi) {
-            Some(v) => v.norm_squared(),
-            None => f64::NAN,
-        }
-    }
-
-    fn at(&self, p_mm: [f64; 3]) -> f64 {
-        let r = (self.leverage(p_mm) / self.median_q).powf(LEVERAGE_SHAPE_EXPONENT);
+    fn shape_of(&self, q: f64) -> f64 {
+        let r = (q / self.median_q).powf(LEVERAGE_SHAPE_EXPONENT);
         if r.is_finite() {
             r.clamp(LEVERAGE_SHAPE_RANGE.0, LEVERAGE_SHAPE_RANGE.1)
         } else {
@@ -911,11 +890,7 @@ pub fn fit_pairs(
         if mean.is_finite()
             && let Some(leverage) = LeverageShape::new(&points, &volume, &lattice)
         {
-            let shape: Vec<f64> = region
-                .voxel_centres()
-                .into_iter()
-                .map(|c| leverage.at(c))
-                .collect();
+            let shape = leverage.at_all(&region.voxel_centres());
             let mut k = 1.0;
             for _ in 0..3 {
                 let scaled: Vec<f64> = shape.iter().map(|s| k * s).collect();
@@ -929,7 +904,7 @@ pub fn fit_pairs(
             region.apply_error_map(&base, slope, Some(&scaled));
             // a pose is told the shape relative to its mean at the pairs,
             // where the held-out errors were measured, when that is higher
-            let at_pairs: Vec<f64> = points.iter().map(|p| leverage.at(*p)).collect();
+            let at_pairs = leverage.at_all(&points);
             let mean_at_pairs = at_pairs.iter().sum::<f64>() / at_pairs.len().max(1) as f64;
             if mean_at_pairs.is_finite() && mean_at_pairs > 0.0 && k > 0.0 {
                 region.set_pose_factor((1.0 / (mean_at_pairs * k)).min(POSE_FACTOR_LIMIT));

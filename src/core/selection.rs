@@ -1006,7 +1006,7 @@ fn held_out_points(
                     error_mm: *de,
                     scored: scored.get(i).copied().unwrap_or(true),
                     distance_mm: d,
-                    leverage: leverage.get(i).copied().unwrap_or(0.0),
+                    leverage: leverage.get(i).copied().filter(|v| v.is_finite()).unwrap_or(0.0),
                 })
                 .collect::<Vec<_>>()
         })

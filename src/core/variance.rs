@@ -156,15 +156,19 @@ impl Design {
     }
 }
 
-/// Leverage `r^T M r` of each design row of `rows` under covariance `m`
-/// ([`Design::covariance`]); never negative.
+/// Leverage `r^T M r` of each design row of `rows` under a symmetric
+/// `m` ([`Design::covariance`], or an inverse normal matrix); never
+/// negative, NaN for a row that is not finite.
 pub fn leverages(rows: &DMatrix<f64>, m: &DMatrix<f64>) -> Vec<f64> {
     if rows.ncols() != m.nrows() || rows.nrows() == 0 {
         return vec![0.0; rows.nrows()];
     }
     let rm = rows * m;
     (0..rows.nrows())
-        .map(|i| rm.row(i).dot(&rows.row(i)).max(0.0))
+        .map(|i| {
+            let q = rm.row(i).dot(&rows.row(i));
+            if q < 0.0 { 0.0 } else { q }
+        })
         .collect()
 }
 
